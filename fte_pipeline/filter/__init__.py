@@ -1,0 +1,1 @@
+"""Challenging-scene filter stage."""

@@ -1,0 +1,231 @@
+"""Runs a stage: plan tasks, skip what is done, execute the rest, keep the manifest current.
+
+Executors: ``local`` (in-process, or a process pool with ``workers > 1``) and ``ray`` (one Ray
+task per shard; needs the ``ray`` extra). Every executor writes each output atomically in the
+worker and the driver rewrites the manifest atomically after every finished task, so a run
+killed at any point resumes without duplicate or missing rows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+from fte_pipeline import __version__
+from fte_pipeline.runner.atomic import atomic_write_json, atomic_write_parquet, file_sha256, tree_sha256
+from fte_pipeline.runner.config import build_config, config_hash
+from fte_pipeline.runner.manifest import load_manifest, manifest_path
+from fte_pipeline.runner.registry import load_stage
+from fte_pipeline.runner.stage import RunContext, ShardTask, Stage, config_to_dict
+
+log = logging.getLogger("fte.runner")
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _input_hashes(task: ShardTask, cache: dict[Path, str]) -> dict[str, list[str]]:
+    out = {}
+    for name, paths in sorted(task.inputs.items()):
+        hashes = []
+        for p in paths:
+            p = Path(p)
+            if p not in cache:
+                cache[p] = tree_sha256(p)
+            hashes.append(cache[p])
+        out[name] = hashes
+    return out
+
+
+def _task_key(cfg_hash: str, input_hashes: dict[str, list[str]]) -> str:
+    blob = json.dumps({"config": cfg_hash, "inputs": input_hashes, "version": __version__}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+def _entry_name(stage: Stage, task: ShardTask) -> str:
+    return task.output or f"task-{task.index:05d}-of-{task.num_tasks:05d}"
+
+
+def execute_task(stage_name: str, task: ShardTask, config: Any, ctx: RunContext) -> dict[str, Any]:
+    """Runs one task in the current process and writes its output; returns its manifest entry."""
+    stage = load_stage(stage_name)()
+    start = time.perf_counter()
+    try:
+        result = stage.run_shard(task, config, ctx)
+    except Exception as exc:  # a whole shard failed: record it, let the other shards go on
+        return {
+            "index": task.index,
+            "status": "failed",
+            "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(limit=8),
+            "seconds": round(time.perf_counter() - start, 3),
+            "failures": [],
+        }
+    entry: dict[str, Any] = {
+        "index": task.index,
+        "status": "done",
+        "failures": [asdict(f) for f in result.failures],
+        "artifacts": list(result.artifacts),
+        "stats": result.stats,
+    }
+    if stage.kind == "map":
+        if result.table is None:
+            raise RuntimeError(f"stage {stage_name!r} task {task.index} returned no table")
+        path = ctx.stage_dir / task.output
+        atomic_write_parquet(path, result.table)
+        entry["rows"] = result.table.num_rows
+        entry["sha256"] = file_sha256(path)
+    else:
+        entry["rows"] = int(result.stats.get("rows", 0))
+        entry["sha256"] = {a: tree_sha256(ctx.stage_dir / a) for a in result.artifacts}
+    entry["seconds"] = round(time.perf_counter() - start, 3)
+    return entry
+
+
+def _is_done(entry: dict[str, Any] | None, key: str, stage_dir: Path, name: str) -> bool:
+    if not entry or entry.get("status") != "done" or entry.get("key") != key:
+        return False
+    if entry.get("artifacts"):
+        return all((stage_dir / a).exists() for a in entry["artifacts"])
+    path = stage_dir / name
+    return path.exists() and file_sha256(path) == entry.get("sha256")
+
+
+def _run_tasks(
+    stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, executor: str, workers: int
+) -> Iterator[tuple[ShardTask, dict[str, Any]]]:
+    if executor == "ray":
+        from fte_pipeline.runner.ray_executor import run_tasks_on_ray
+
+        yield from run_tasks_on_ray(stage_name, tasks, config, ctx, workers)
+    elif workers > 1 and len(tasks) > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(execute_task, stage_name, t, config, ctx): t for t in tasks}
+            for fut in as_completed(futures):
+                yield futures[fut], fut.result()
+    else:
+        for t in tasks:
+            yield t, execute_task(stage_name, t, config, ctx)
+
+
+def run_stage(
+    stage_name: str,
+    run_dir: str | Path,
+    options: dict[str, Any] | None = None,
+    config_file_options: dict[str, Any] | None = None,
+    *,
+    force: bool = False,
+    workers: int = 1,
+    executor: str = "local",
+    seed: int = 0,
+    device: str = "cpu",
+    show_progress: bool = True,
+) -> dict[str, Any]:
+    """Runs (or resumes) one stage of a run and returns its manifest.
+
+    Args:
+        stage_name: a registered stage ("ingest", "score", ...).
+        run_dir: the run folder, ``runs/<name>``.
+        options: stage options overriding ``stages/<stage>.yaml`` (after ``config_file_options``).
+        force: redo every task even if its inputs and config are unchanged.
+        workers: parallel worker processes (local) or the Ray CPU limit per task (ray).
+        executor: "local" or "ray".
+    """
+    stage_cls = load_stage(stage_name)
+    stage = stage_cls()
+    config = build_config(stage_cls.config_cls, stage_name, config_file_options, options)
+    cfg_hash = config_hash(config)
+    ctx = RunContext(Path(run_dir), stage_name, seed=seed, device=device, show_progress=show_progress)
+    ctx.stage_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+
+    tasks = stage.plan(config, ctx)
+    previous = None if force else load_manifest(ctx.stage_dir)
+    old_shards = (previous or {}).get("shards", {})
+    hash_cache: dict[Path, str] = {}
+    manifest: dict[str, Any] = {
+        "stage": stage_name,
+        "kind": stage.kind,
+        "package_version": __version__,
+        "config": config_to_dict(config),
+        "config_hash": cfg_hash,
+        "seed": seed,
+        "executor": executor,
+        "workers": workers,
+        "status": "running",
+        "started_at": _now(),
+        "num_tasks": len(tasks),
+        "shards": {},
+    }
+    pending: list[ShardTask] = []
+    keys: dict[int, str] = {}
+    for task in tasks:
+        hashes = _input_hashes(task, hash_cache)
+        key = keys[task.index] = _task_key(cfg_hash, hashes)
+        name = _entry_name(stage, task)
+        if _is_done(old_shards.get(name), key, ctx.stage_dir, name):
+            manifest["shards"][name] = {**old_shards[name], "skipped": True}
+        else:
+            manifest["shards"][name] = {"index": task.index, "status": "pending", "key": key, "input_hashes": hashes}
+            pending.append(task)
+    _remove_stale_outputs(ctx.stage_dir, {_entry_name(stage, t) for t in tasks}, stage)
+    atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+    log.info("%s: %d tasks, %d to run, %d already done", stage_name, len(tasks), len(pending), len(tasks) - len(pending))
+
+    bar = ctx.progress(range(len(pending)), desc=f"{stage_name}", total=len(pending), unit="shard")
+    bar_iter = iter(bar)
+    for task, entry in _run_tasks(stage_name, pending, config, ctx, executor, workers):
+        name = _entry_name(stage, task)
+        entry["key"] = keys[task.index]
+        entry["input_hashes"] = manifest["shards"][name]["input_hashes"]
+        manifest["shards"][name] = entry
+        atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+        if entry["status"] != "done":
+            log.error("%s: task %d failed: %s", stage_name, task.index, entry.get("error"))
+        next(bar_iter, None)
+    bar.close()
+
+    shards = manifest["shards"].values()
+    failed = [name for name, e in manifest["shards"].items() if e["status"] != "done"]
+    manifest["failures"] = [f for e in shards for f in e.get("failures", [])]
+    manifest["num_failures"] = len(manifest["failures"])
+    manifest["num_rows"] = int(sum(e.get("rows", 0) for e in shards))
+    manifest["status"] = "failed" if failed else "complete"
+    if not failed:
+        manifest.update(stage.finalize(config, ctx, manifest))
+    manifest["finished_at"] = _now()
+    manifest["seconds"] = round(time.perf_counter() - started, 3)
+    atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+    for failure in manifest["failures"]:
+        log.warning("%s: skipped %s", stage_name, _describe(failure))
+    return manifest
+
+
+def _describe(failure: dict[str, Any]) -> str:
+    parts = [failure.get("source", "?")]
+    if failure.get("scene"):
+        parts.append(f"scene={failure['scene']}")
+    if failure.get("field"):
+        parts.append(f"field={failure['field']}")
+    return " ".join(parts) + f": {failure.get('error')}"
+
+
+def _remove_stale_outputs(stage_dir: Path, expected: set[str], stage: Stage) -> None:
+    """Deletes leftover temporary files and shards of an earlier plan (e.g. a different shard count)."""
+    for p in stage_dir.glob(".*.tmp"):
+        p.unlink(missing_ok=True)
+    if stage.kind != "map":
+        return
+    prefix = (stage.output_prefix or stage.name) + "-"
+    for p in stage_dir.glob(f"{prefix}*.parquet"):
+        if p.name not in expected:
+            p.unlink()

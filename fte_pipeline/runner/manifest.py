@@ -1,0 +1,53 @@
+"""Stage manifests (``_manifest.json``): what a stage produced, from what, with which config.
+
+Schema (documented in manifests/run-manifest.schema.json):
+    stage, package_version, config, config_hash, status ("running" | "complete" | "failed"),
+    shards: {output name: {index, status, rows, sha256, key, input_hashes, seconds, failures, artifacts, stats}},
+    failures: every skipped item of every shard, num_rows, num_failures, started_at, finished_at, seconds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+MANIFEST_NAME = "_manifest.json"
+
+
+def manifest_path(stage_dir: Path) -> Path:
+    return Path(stage_dir) / MANIFEST_NAME
+
+
+def load_manifest(stage_dir: Path) -> dict[str, Any] | None:
+    path = manifest_path(stage_dir)
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: corrupt manifest ({exc}); delete it or re-run with --force") from exc
+
+
+def completed_outputs(stage_dir: Path) -> list[Path] | None:
+    """Output files of a completed stage in shard order (artifacts for reduce stages), else None.
+
+    Raises if the stage ran but some shards failed, naming them.
+    """
+    manifest = load_manifest(stage_dir)
+    if manifest is None:
+        return None
+    shards = sorted(manifest.get("shards", {}).items(), key=lambda kv: kv[1]["index"])
+    failed = [name for name, entry in shards if entry.get("status") != "done"]
+    if manifest.get("status") != "complete" or failed:
+        raise RuntimeError(
+            f"stage {manifest.get('stage')!r} in {stage_dir} is not complete (status={manifest.get('status')!r}, "
+            f"failed or missing shards: {failed[:5]}); re-run it first"
+        )
+    outputs: list[Path] = []
+    for name, entry in shards:
+        if entry.get("artifacts"):
+            outputs.extend(Path(stage_dir) / a for a in entry["artifacts"])
+        else:
+            outputs.append(Path(stage_dir) / name)
+    return outputs
