@@ -120,6 +120,8 @@ class EgoState:
         command_source: "log" (given by the source), "route" (from a map route), or "gt_future"
             (derived from the logged future, the way OpenScene derives it when no route exists).
         global_pose: (3,) x, y, heading of the ego rear axle at t0 in the source's map/city frame.
+        history_valid: (4,) bool, False where a history frame was not recorded (e.g. a window at the very
+            start of a log) and was filled by constant-velocity extrapolation instead.
         rear_axle_to_center: metres from the rear axle forward to the box centre.
     """
 
@@ -131,6 +133,7 @@ class EgoState:
     command: np.ndarray
     command_source: str
     global_pose: np.ndarray
+    history_valid: np.ndarray = field(default_factory=lambda: np.ones(NUM_HISTORY, dtype=bool))
     rear_axle_to_center: float = 1.461
 
     @property
