@@ -1,1 +1,1 @@
-"""visualization"""
+"""BEV pictures and plots."""
