@@ -78,7 +78,8 @@ def run_stage_cli(stage_name: str, argv: list[str]) -> int:
     from fte_pipeline.runner.executor import run_stage
 
     stage_cls = load_stage(stage_name)
-    parser = argparse.ArgumentParser(prog=f"fte {stage_name}", description=stage_cls.description or STAGES[stage_name][1])
+    description = stage_cls.description or STAGES.get(stage_name, ("", ""))[1]
+    parser = argparse.ArgumentParser(prog=f"fte {stage_name}", description=description)
     _common_flags(parser)
     names = _add_config_flags(parser, stage_cls.config_cls)
     args = parser.parse_args(argv)
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         print(__version__)
         return 0
     command, rest = argv[0], argv[1:]
-    if command in STAGES:
+    if command in STAGES or ":" in command:  # a registered stage or a plugin ``module:Class``
         return run_stage_cli(command, rest)
     if command in COMMANDS:
         return int(load_command(command)(rest) or 0)

@@ -106,7 +106,7 @@ def _run_tasks(
     if executor == "ray":
         from fte_pipeline.runner.ray_executor import run_tasks_on_ray
 
-        yield from run_tasks_on_ray(stage_name, tasks, config, ctx, workers)
+        yield from run_tasks_on_ray(stage_name, tasks, config, ctx)
     elif workers > 1 and len(tasks) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(execute_task, stage_name, t, config, ctx): t for t in tasks}
@@ -133,7 +133,7 @@ def run_stage(
     """Runs (or resumes) one stage of a run and returns its manifest.
 
     Args:
-        stage_name: a registered stage ("ingest", "score", ...).
+        stage_name: a registered stage ("ingest", "score", ...) or a ``module:Class`` spec.
         run_dir: the run folder, ``runs/<name>``.
         options: stage options overriding ``stages/<stage>.yaml`` (after ``config_file_options``).
         force: redo every task even if its inputs and config are unchanged.
@@ -142,9 +142,9 @@ def run_stage(
     """
     stage_cls = load_stage(stage_name)
     stage = stage_cls()
-    config = build_config(stage_cls.config_cls, stage_name, config_file_options, options)
+    config = build_config(stage_cls.config_cls, stage_cls.name, config_file_options, options)
     cfg_hash = config_hash(config)
-    ctx = RunContext(Path(run_dir), stage_name, seed=seed, device=device, show_progress=show_progress)
+    ctx = RunContext(Path(run_dir), stage_cls.name, seed=seed, device=device, show_progress=show_progress)
     ctx.stage_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
 
@@ -153,7 +153,7 @@ def run_stage(
     old_shards = (previous or {}).get("shards", {})
     hash_cache: dict[Path, str] = {}
     manifest: dict[str, Any] = {
-        "stage": stage_name,
+        "stage": stage_cls.name,
         "kind": stage.kind,
         "package_version": __version__,
         "config": config_to_dict(config),

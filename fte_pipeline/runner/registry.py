@@ -30,9 +30,12 @@ def _load(spec: str):
 
 
 def load_stage(name: str):
-    if name not in STAGES:
-        raise KeyError(f"unknown stage {name!r}; stages: {', '.join(STAGES)}")
-    return _load(STAGES[name][0])
+    """The stage class of a registered stage name, or of a ``module:Class`` spec (plugins, tests)."""
+    if name in STAGES:
+        return _load(STAGES[name][0])
+    if ":" in name:
+        return _load(name)
+    raise KeyError(f"unknown stage {name!r}; stages: {', '.join(STAGES)}")
 
 
 def load_command(name: str):
