@@ -129,3 +129,13 @@ def test_ray_executor_matches_local(tmp_path):
     m = run_stage(TOY, tmp_path / "ray", executor="ray", show_progress=False)
     assert m["status"] == "complete"
     assert _hashes(tmp_path / "local" / "toy") == _hashes(tmp_path / "ray" / "toy")
+
+
+def test_manifest_matches_published_schema(tmp_path):
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = json.loads((TESTS_DIR.parent / "manifests" / "run-manifest.schema.json").read_text())
+    run_stage(TOY, tmp_path / "run", {"bad_row": 1}, show_progress=False)
+    run_stage(TOY, tmp_path / "run", show_progress=False)  # a resumed manifest with skipped shards
+    jsonschema.validate(load_manifest(tmp_path / "run" / "toy"), schema)
+    run_stage(TOY, tmp_path / "bad", {"raise_on_shard": 0}, show_progress=False)
+    jsonschema.validate(load_manifest(tmp_path / "bad" / "toy"), schema)
