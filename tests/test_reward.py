@@ -2,20 +2,12 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pandas as pd
 import pytest
 
-from fte_pipeline.scoring.reward import (
-    denormalize,
-    focal,
-    load_normalization_stats,
-    parse_trajectory_after_tag,
-    spanning_driving_reward,
-    text_rewards,
-)
+from fte_pipeline.export.trajectory_text import TrajectoryStats, text_to_trajectory
+from fte_pipeline.scoring.reward import focal, spanning_driving_reward, text_rewards
 
 
 def _table(**cols) -> pd.DataFrame:
@@ -80,21 +72,8 @@ ANSWER = (
 )
 
 
-def test_parse_trajectory_after_tag():
-    z = parse_trajectory_after_tag(ANSWER)
-    assert z.shape == (8, 3)
-    assert z[0].tolist() == [1.0, 0.0, -0.5] and z[7].tolist() == [2.0, -1.25, 0.0]
-    assert parse_trajectory_after_tag(ANSWER.replace("(+2.00, -1.25, 0.00)", "")) is None  # only 7 tuples
-    assert parse_trajectory_after_tag("no trajectory at all") is None
-    assert parse_trajectory_after_tag(ANSWER.replace("+1.00, 0.00, -0.50", "1e-3, 0.00, 0.00")) is None  # no exponents
-
-
-def test_text_rewards_batched_by_token(tmp_path):
-    mean, std = np.full((8, 3), 2.0), np.full((8, 3), 0.5)
-    stats = tmp_path / "stats.json"
-    stats.write_text(json.dumps({"mean": mean.tolist(), "std": std.tolist(), "num_points": 3}))
-    loaded_mean, loaded_std = load_normalization_stats(stats)
-    np.testing.assert_array_equal(loaded_mean, mean)
+def test_text_rewards_batched_by_token():
+    stats = TrajectoryStats(np.full((8, 3), 2.0), np.full((8, 3), 0.5), 3)
     calls = []
 
     def scorer(token, poses):
@@ -108,18 +87,13 @@ def test_text_rewards_batched_by_token(tmp_path):
         {"response": "garbage", "ground_truth": {"token": "a"}},
         {"response": ANSWER, "ground_truth": {"token": "a"}},
         {"response": ANSWER, "ground_truth": {"token": "bad"}},
+        {"response": ANSWER.replace("(+2.00, -1.25, 0.00)", ""), "ground_truth": {"token": "a"}},  # 7 tuples
     ]
-    out = text_rewards(samples, scorer, loaded_mean, loaded_std)
-    x0 = denormalize(parse_trajectory_after_tag(ANSWER), mean, std)[0, 0]
-    assert x0 == pytest.approx(2.5)
+    out = text_rewards(samples, scorer, stats)
+    x0 = text_to_trajectory(ANSWER, stats)[0, 0]
+    assert x0 == pytest.approx(2.5)  # 1.00 * 0.5 + 2.0
     assert out[0] == {"overall": pytest.approx(x0 / 20), "format": 1.0, "accuracy": pytest.approx(x0 / 20), "pdms": pytest.approx(x0 / 10)}
-    assert out[1] == {"overall": 0.0, "format": 0.0, "accuracy": 0.0, "pdms": 0.0}
-    assert out[3]["overall"] == 0.0
+    assert out[2] == out[0]
+    zero = {"overall": 0.0, "format": 0.0, "accuracy": 0.0, "pdms": 0.0}
+    assert out[1] == zero and out[3] == zero and out[4] == zero
     assert sorted(calls) == [("a", (2, 8, 3)), ("bad", (1, 8, 3))]  # one call per token
-
-
-def test_bad_stats_file(tmp_path):
-    path = tmp_path / "stats.json"
-    path.write_text(json.dumps({"mean": [[0, 0, 0]], "std": [[1, 1, 1]]}))
-    with pytest.raises(ValueError, match="8x3"):
-        load_normalization_stats(path)

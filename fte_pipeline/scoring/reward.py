@@ -26,16 +26,15 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import urllib.request
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
-from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
+from fte_pipeline.export.trajectory_text import TrajectoryStats, text_to_trajectory
+from fte_pipeline.scene.datatypes import Scene
 
 log = logging.getLogger("fte.reward")
 
@@ -144,47 +143,6 @@ def score_with_sdr(
 # ----------------------------------------------------------------------------------------------
 # Text reward (released ``navsim_reward_text.compute_score_fast`` behaviour)
 
-_NUMBER = r"([+-]?\d+\.?\d*)"
-_TUPLE = re.compile(r"\(\s*" + _NUMBER + r"\s*,\s*" + _NUMBER + r"\s*,\s*" + _NUMBER + r"\s*\)")
-_LIST = re.compile(r"\[(.*?)\]", re.DOTALL)
-TRAJECTORY_TAG = '"future_trajectory"'
-
-
-def parse_trajectory_after_tag(text: str) -> np.ndarray | None:
-    """The first 8 ``(x, y, h)`` tuples of the first ``[...]`` after the last ``"future_trajectory"``.
-
-    The released RL parser: no valid JSON needed; numbers are signed decimals (no exponents, no
-    leading-dot values). Returns (8, 3) float64 (still normalized z-scores), or None when fewer
-    than 8 tuples are found.
-    """
-    tail = text.split(TRAJECTORY_TAG)[-1]
-    match = _LIST.search(tail)
-    if match is None:
-        return None
-    tuples = _TUPLE.findall(match.group(1))
-    if len(tuples) < NUM_FUTURE:
-        return None
-    return np.array(tuples[:NUM_FUTURE], dtype=np.float64)
-
-
-def load_normalization_stats(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, std), each (8, 3), from a ``{"mean", "std", "num_points"}`` step-wise stats JSON."""
-    data = json.loads(Path(path).read_text())
-    try:
-        mean = np.asarray(data["mean"], dtype=np.float64)
-        std = np.asarray(data["std"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: step-wise stats need numeric 'mean' and 'std' lists ({exc})") from exc
-    if mean.shape != (NUM_FUTURE, 3) or std.shape != (NUM_FUTURE, 3):
-        raise ValueError(f"{path}: 'mean' and 'std' must be 8x3, got {mean.shape} and {std.shape}")
-    return mean, std
-
-
-def denormalize(z: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """Step-wise de-normalization ``v = z * std + mean`` over (..., 8, 3)."""
-    return np.asarray(z, dtype=np.float64) * std + mean
-
-
 #: (token, poses (B, 8, 3) metres/radians) -> (B, 2) array of (pdms, sdr).
 GroupScorer = Callable[[str, np.ndarray], np.ndarray]
 
@@ -224,14 +182,15 @@ def http_group_scorer(base_url: str = "http://127.0.0.1:8901", timeout_s: float 
 
 
 def text_rewards(
-    samples: Sequence[Mapping[str, Any]], score_group: GroupScorer, mean: np.ndarray, std: np.ndarray
+    samples: Sequence[Mapping[str, Any]], score_group: GroupScorer, stats: TrajectoryStats
 ) -> list[dict[str, float]]:
     """Rewards for decoded model answers, the released ``compute_score_fast`` way, batched by token.
 
     Args:
         samples: dicts with ``response`` (answer text) and ``ground_truth`` (a dict with ``token``).
         score_group: a :data:`GroupScorer` (in-process or HTTP).
-        mean, std: (8, 3) step-wise normalization statistics of the trajectory text.
+        stats: the step-wise normalization statistics of the trajectory text (the parser and
+            de-normalization are :mod:`fte_pipeline.export.trajectory_text`, the released rules).
 
     Returns:
         One dict per sample: ``{"overall": sdr, "format": 1.0, "accuracy": sdr, "pdms": pdms}``;
@@ -240,12 +199,9 @@ def text_rewards(
     out = [{"overall": 0.0, "format": 0.0, "accuracy": 0.0, "pdms": 0.0} for _ in samples]
     by_token: dict[str, list[tuple[int, np.ndarray]]] = {}
     for i, sample in enumerate(samples):
-        z = parse_trajectory_after_tag(str(sample.get("response", "")))
+        poses = text_to_trajectory(str(sample.get("response", "")), stats)
         token = (sample.get("ground_truth") or {}).get("token")
-        if z is None or not isinstance(token, str):
-            continue
-        poses = denormalize(z, mean, std)
-        if np.isfinite(poses).all():
+        if poses is not None and isinstance(token, str) and np.isfinite(poses).all():
             by_token.setdefault(token, []).append((i, poses))
     for token in sorted(by_token):
         items = by_token[token]
