@@ -31,6 +31,8 @@ class VLMRequest:
         max_tokens: maximum new tokens to generate.
         temperature: sampling temperature; 0.0 means greedy decoding.
         few_shot: optional earlier (user text, assistant text) turns, text only, sent before the final turn.
+        seed: optional sampling seed (used when ``temperature > 0``: vLLM honours a per-request seed, the
+            transformers backend seeds torch); part of the cache key, so resampling with a new seed is a new request.
         key: optional caller id (e.g. the scene token) carried through for the heuristic backend and logs;
             not part of the cache key.
     """
@@ -41,12 +43,14 @@ class VLMRequest:
     max_tokens: int = 512
     temperature: float = 0.0
     few_shot: list[tuple[str, str]] | None = None
+    seed: int | None = None
     key: str | None = None
 
     def cache_key(self, model: str) -> str:
         """sha256 hex of (model, system, few-shot turns, prompt, sampling, image hashes): equal requests share it."""
         h = hashlib.sha256()
-        for part in (model, self.system or "", self.prompt, f"{self.max_tokens}|{self.temperature!r}"):
+        sampling = f"{self.max_tokens}|{self.temperature!r}|{self.seed!r}"
+        for part in (model, self.system or "", self.prompt, sampling):
             h.update(part.encode("utf-8"))
             h.update(b"\x00")
         for user, assistant in self.few_shot or []:
