@@ -1,0 +1,140 @@
+"""The ``select`` stage: safety threshold + greedy geometric diversity over each scene's scored candidates.
+
+Input: ``score`` shards (one row per candidate plus one ``kind="human"`` row per scene). Output
+``selected-0000i-of-0000N.parquet``: every input row, in input order, with the score columns unchanged plus
+``selected`` (bool) and ``drop_reason`` (string, "" when kept). Human GT rows are always kept (they are the GT
+samples). Drop reasons, first failed check wins: ``invalid`` (non-finite poses or score, or no human row for
+the scene), ``unsafe_pdms``, ``below_human``, ``near_human``, ``near_selected:<candidate_id>``, ``cap``.
+Greedy order within a scene: score descending, then ``candidate_id`` ascending.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
+from fte_pipeline.scene.codec import arrow_to_poses
+from fte_pipeline.selection.diversity import DISTANCES, greedy_diverse
+from fte_pipeline.selection.safety import safety_reasons
+
+HUMAN_KIND = "human"
+INVALID = "invalid"
+SCORE_COLUMNS = ("pdms", "epdms")
+REQUIRED_COLUMNS = ("token", "candidate_id", "kind", "poses")
+
+
+@dataclass
+class SelectConfig:
+    score: str = field(default="pdms", metadata={"help": "score column the safety filter uses: pdms (v1.1) or epdms (v2)"})
+    min_score: float = field(default=0.95, metadata={"help": "keep a candidate only if its score is > this (0-1 scale)"})
+    require_not_below_human: bool = field(
+        default=True, metadata={"help": "also require score >= the human GT's score in the same scene - human_tolerance"}
+    )
+    human_tolerance: float = field(default=0.0, metadata={"help": "slack below the human GT's score that still passes"})
+    distance: str = field(default="ade", metadata={"help": "trajectory distance for diversity: ade, fde or max (metres, xy)"})
+    margin: float = field(default=1.0, metadata={"help": "metres; candidates within this distance of the GT or a kept one are pruned"})
+    max_per_scene: int = field(default=0, metadata={"help": "keep at most this many candidates per scene (0 = no cap)"})
+
+    def __post_init__(self) -> None:
+        if self.score not in SCORE_COLUMNS:
+            raise ValueError(f"select.score must be one of {SCORE_COLUMNS}, got {self.score!r}")
+        if self.distance not in DISTANCES:
+            raise ValueError(f"select.distance must be one of {DISTANCES}, got {self.distance!r}")
+        if self.margin < 0 or self.max_per_scene < 0:
+            raise ValueError("select.margin and select.max_per_scene must be >= 0")
+
+
+def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tuple[pa.Table, list[Failure]]:
+    """Adds ``selected`` and ``drop_reason`` to a score table; returns it and the per-item failures."""
+    missing = [c for c in REQUIRED_COLUMNS + (config.score,) if c not in table.column_names]
+    if missing:
+        raise KeyError(f"{source}: score table lacks columns {missing}")
+    tokens = np.array(table.column("token").to_pylist(), dtype=object)
+    ids = table.column("candidate_id").to_pylist()
+    kinds = np.array(table.column("kind").to_pylist(), dtype=object)
+    poses = arrow_to_poses(table.column("poses"))
+    scores = table.column(config.score).to_numpy(zero_copy_only=False).astype(np.float64)
+    n = table.num_rows
+    failures: list[Failure] = []
+    reasons = np.full(n, "", dtype=object)
+    is_human = kinds == HUMAN_KIND
+    finite_poses = np.isfinite(poses).all(axis=(1, 2))
+
+    human_row: dict[str, int] = {}
+    for i in np.flatnonzero(is_human):
+        token = tokens[i]
+        if token in human_row:
+            reasons[i] = INVALID
+            failures.append(Failure(source, f"duplicate human row {ids[i]!r}", scene=token, field="kind"))
+        elif not finite_poses[i]:
+            reasons[i] = INVALID
+            failures.append(Failure(source, "human GT poses are not finite", scene=token, field="poses"))
+        else:
+            human_row[token] = int(i)
+
+    cand = ~is_human
+    bad_pose = cand & ~finite_poses
+    bad_score = cand & finite_poses & ~np.isfinite(scores)
+    no_human = cand & np.array([t not in human_row for t in tokens], dtype=bool)
+    for i in np.flatnonzero(bad_pose):
+        failures.append(Failure(source, f"candidate {ids[i]!r} has non-finite poses", scene=tokens[i], field="poses"))
+    for i in np.flatnonzero(bad_score):
+        failures.append(Failure(source, f"candidate {ids[i]!r} has no {config.score}", scene=tokens[i], field=config.score))
+    for token in sorted(set(tokens[no_human])):
+        failures.append(Failure(source, "no valid human GT row for this scene's candidates", scene=token, field="kind"))
+    invalid = bad_pose | bad_score | no_human
+    reasons[invalid] = INVALID
+
+    valid = cand & ~invalid
+    human_idx = np.array([human_row.get(t, -1) for t in tokens])
+    human_scores = np.where(human_idx >= 0, scores[np.maximum(human_idx, 0)], np.nan)
+    tolerance = config.human_tolerance if config.require_not_below_human else None
+    reasons[valid] = safety_reasons(scores[valid], human_scores[valid], config.min_score, tolerance)
+
+    safe = np.flatnonzero(valid & (reasons == ""))
+    # greedy order per scene: score descending, then candidate_id ascending
+    id_arr = np.array(ids, dtype=object)
+    order = safe[np.lexsort((id_arr[safe].astype(str), -scores[safe], tokens[safe].astype(str)))]
+    scene_of = tokens[order]
+    bounds = np.flatnonzero(np.r_[True, scene_of[1:] != scene_of[:-1], True]) if len(order) else np.zeros(1, int)
+    for start, stop in zip(bounds[:-1], bounds[1:]):
+        rows = order[start:stop]
+        human = poses[human_row[scene_of[start]]]
+        reasons[rows] = greedy_diverse(
+            poses[rows], [ids[i] for i in rows], human, config.margin, config.distance, config.max_per_scene
+        )
+
+    out = table.append_column("selected", pa.array(reasons == "", type=pa.bool_()))
+    out = out.append_column("drop_reason", pa.array(reasons.tolist(), type=pa.string()))
+    return out, failures
+
+
+def reason_counts(drop_reasons: list[str]) -> dict[str, int]:
+    """Counts per drop reason, ``near_selected:<id>`` folded into ``near_selected``; "" counted as ``kept``."""
+    return dict(sorted(Counter((r.split(":", 1)[0] if r else "kept") for r in drop_reasons).items()))
+
+
+class SelectStage(Stage):
+    name = "select"
+    config_cls = SelectConfig
+    inputs = ("score",)
+    output_prefix = "selected"
+    description = "safety threshold + greedy geometric diversity"
+
+    def run_shard(self, task: ShardTask, config: SelectConfig, ctx: RunContext) -> ShardResult:
+        path = task.input_path("score")
+        table, failures = select_rows(pq.read_table(path), config, source=str(path))
+        selected = table.column("selected").to_numpy(zero_copy_only=False)
+        human = np.array(table.column("kind").to_pylist(), dtype=object) == HUMAN_KIND
+        stats = {
+            "rows": table.num_rows,
+            "selected_candidates": int((selected & ~human).sum()),
+            "selected_human": int((selected & human).sum()),
+            "drop_reasons": reason_counts(table.column("drop_reason").to_pylist()),
+        }
+        return ShardResult(table=table, failures=failures, stats=stats)

@@ -1,0 +1,8 @@
+# select: safety threshold + greedy geometric diversity (values equal SelectConfig defaults)
+score: pdms                    # score column for the safety filter: pdms (v1.1) or epdms (v2)
+min_score: 0.95                # keep a candidate only if score > this (0-1 scale; the paper's "PDMS > 95")
+require_not_below_human: true  # also require score >= human GT score - human_tolerance
+human_tolerance: 0.0
+distance: ade                  # ade | fde | max, metres over the xy of the 8 poses
+margin: 1.0                    # metres; within-margin candidates of the GT or a kept one are pruned
+max_per_scene: 0               # 0 = no cap
