@@ -1,0 +1,215 @@
+"""``fte expand``: sample candidate trajectories per scene (Curious-VLA's exploratory data expansion).
+
+* **intra-intent**: ``k`` samples per scene with the scene's own command;
+* **inter-intent**: for challenging scenes (the ``filter`` stage's ``challenging`` column when that stage
+  ran, plus the tokens of ``challenging_tokens_file``), ``k_inter`` samples for each intent of
+  ``inter_intents`` other than the scene's own command (that one is already covered by intra, with the
+  same seeds it would repeat those samples);
+* for every noise scale of ``noise_scales``.
+
+One output row per candidate (schema ``candidates`` in docs/architecture.md). Sample ``i`` of (token,
+intent, noise scale) is drawn with seed :func:`~fte_pipeline.planner.interface.sample_seed` of (run seed,
+token, intent, noise scale, i), recorded in the ``seed`` column. The planner is ours
+(:class:`~fte_pipeline.planner.interface.DiffusionPlanner`, from the run's ``train-planner`` checkpoint
+by default) or any ``module:Class`` implementing the planner interface.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fte_pipeline.planner.interface import Planner, load_planner, sample_seeds
+from fte_pipeline.planner.train_stage import CHECKPOINT_NAME
+from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
+from fte_pipeline.scene.codec import poses_to_arrow
+from fte_pipeline.scene.datatypes import COMMANDS, Scene
+from fte_pipeline.scene.io import read_scenes
+
+CANDIDATE_SCHEMA = pa.schema(
+    [
+        ("token", pa.string()),
+        ("candidate_id", pa.string()),
+        ("intent", pa.string()),
+        ("kind", pa.string()),
+        ("noise_scale", pa.float64()),
+        ("sample_index", pa.int32()),
+        ("seed", pa.int64()),
+        ("poses", pa.list_(pa.float64(), 24)),
+    ]
+)
+
+
+@dataclass
+class ExpandConfig:
+    planner: str = field(default="", metadata={"help": "'module:Class' of another planner (see planner/interface.py); empty: our diffusion planner"})
+    checkpoint: str = field(default="", metadata={"help": f"planner checkpoint; empty: <run>/train-planner/{CHECKPOINT_NAME}"})
+    k: int = field(default=32, metadata={"help": "intra-intent samples per scene (scene's own command)"})
+    k_inter: int = field(default=32, metadata={"help": "inter-intent samples per alternative intent of a challenging scene"})
+    noise_scales: list[float] = field(default_factory=lambda: [1.0], metadata={"help": "noise-std multipliers; every scale is sampled"})
+    num_steps: int = field(default=5, metadata={"help": "DDIM steps (leading spacing over T=100)"})
+    eta: float = field(default=1.0, metadata={"help": "DDIM eta (1.0 as in ReCogDrive)"})
+    noise_clip: float = field(default=1.0, metadata={"help": "clamp each injected standard normal draw to +-this before scaling (0: no clamp)"})
+    min_std: float = field(default=1e-4, metadata={"help": "floor of the per-step noise std before the noise scale"})
+    scale_initial_noise: bool = field(default=True, metadata={"help": "also scale the initial latent (noise_scale 0 then gives one deterministic sample)"})
+    inter_intents: list[str] = field(default_factory=lambda: ["straight", "left", "right", "unknown"], metadata={"help": "intents tried in challenging scenes"})
+    challenging_tokens_file: str = field(default="", metadata={"help": "text file of challenging scene tokens (one a line), used with or instead of the filter stage"})
+    batch_groups: int = field(default=32, metadata={"help": "(scene, intent) groups per planner call"})
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_planner(spec: str, checkpoint: str, device: str, options: tuple[tuple[str, Any], ...]) -> Planner:
+    return load_planner(spec, checkpoint, device, **dict(options))
+
+
+def _read_tokens_file(path: str) -> set[str]:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"challenging_tokens_file {p} does not exist")
+    return {line.strip() for line in p.read_text().splitlines() if line.strip() and not line.startswith("#")}
+
+
+def _challenging_from_filter(path: Path) -> set[str]:
+    table = pq.read_table(str(path))
+    missing = [c for c in ("token", "challenging") if c not in table.column_names]
+    if missing:
+        raise ValueError(f"{path}: filter shard lacks column(s) {missing}")
+    tokens = table.column("token").to_pylist()
+    flags = table.column("challenging").to_pylist()
+    return {t for t, c in zip(tokens, flags) if c}
+
+
+class ExpandStage(Stage):
+    name = "expand"
+    config_cls = ExpandConfig
+    inputs = ("ingest",)
+    optional_inputs = ("filter",)
+    output_prefix = "candidates"
+    description = "sample intra-/inter-intent candidate trajectories with scaled DDIM noise"
+
+    @staticmethod
+    def checkpoint_path(config: ExpandConfig, ctx: RunContext) -> str:
+        if config.checkpoint:
+            return config.checkpoint
+        return str(ctx.stage_output_dir("train-planner") / CHECKPOINT_NAME) if not config.planner else ""
+
+    def plan(self, config: ExpandConfig, ctx: RunContext) -> list[ShardTask]:
+        for intent in config.inter_intents:
+            if intent not in COMMANDS:
+                raise ValueError(f"expand: inter_intents has {intent!r}; expected names from {COMMANDS}")
+        if config.k < 0 or config.k_inter < 0 or not config.noise_scales or any(s < 0 for s in config.noise_scales):
+            raise ValueError("expand: k and k_inter must be >= 0 and noise_scales a non-empty list of values >= 0")
+        tasks = super().plan(config, ctx)
+        extra = {}
+        ckpt = self.checkpoint_path(config, ctx)
+        if ckpt:
+            if not Path(ckpt).exists():
+                raise FileNotFoundError(f"expand: planner checkpoint {ckpt} does not exist; run `fte train-planner` first or pass --checkpoint")
+            extra["planner-checkpoint"] = [Path(ckpt)]
+        if config.challenging_tokens_file:
+            extra["challenging-tokens"] = [Path(config.challenging_tokens_file)]
+        for task in tasks:  # listed as inputs so a new checkpoint or token list re-runs the shards
+            task.inputs.update(extra)
+        return tasks
+
+    def _sampler_options(self, config: ExpandConfig) -> tuple[tuple[str, Any], ...]:
+        return (
+            ("num_steps", config.num_steps),
+            ("eta", config.eta),
+            ("noise_clip", config.noise_clip),
+            ("min_std", config.min_std),
+            ("scale_initial_noise", config.scale_initial_noise),
+        )
+
+    def run_shard(self, task: ShardTask, config: ExpandConfig, ctx: RunContext) -> ShardResult:
+        source = str(task.input_path("ingest"))
+        scenes = list(read_scenes(source))
+        challenging: set[str] = set()
+        if task.input_paths("filter"):
+            challenging |= _challenging_from_filter(task.input_path("filter"))
+        if config.challenging_tokens_file:
+            challenging |= _read_tokens_file(config.challenging_tokens_file)
+        jobs: list[tuple[Scene, str, str, int]] = []  # (scene, intent, kind, k)
+        for scene in scenes:
+            own = scene.ego.command_name
+            if config.k:
+                jobs.append((scene, own, "intra", config.k))
+            if scene.token in challenging and config.k_inter:
+                jobs += [(scene, intent, "inter", config.k_inter) for intent in config.inter_intents if intent != own]
+        planner = _cached_planner(config.planner, self.checkpoint_path(config, ctx), ctx.device, self._sampler_options(config))
+        failures: list[Failure] = []
+        failed_tokens: set[str] = set()
+        columns: dict[str, list] = {name: [] for name in CANDIDATE_SCHEMA.names if name != "poses"}
+        poses: list[np.ndarray] = []
+        start = time.perf_counter()
+        total = len(config.noise_scales) * len(jobs)
+        bar = ctx.progress(range(total), desc=f"expand shard {task.index}", total=total, unit="group")
+        for scale in config.noise_scales:
+            for b in range(0, len(jobs), config.batch_groups):
+                batch = [j for j in jobs[b : b + config.batch_groups] if j[0].token not in failed_tokens]
+                for (scene, intent, kind, k), out in self._sample_batch(planner, batch, scale, ctx.seed, source, failures, failed_tokens):
+                    seeds = sample_seeds(ctx.seed, scene.token, intent, scale, k)
+                    columns["token"] += [scene.token] * k
+                    columns["candidate_id"] += [f"{scene.token}:{intent}:{scale:g}:{i}" for i in range(k)]
+                    columns["intent"] += [intent] * k
+                    columns["kind"] += [kind] * k
+                    columns["noise_scale"] += [float(scale)] * k
+                    columns["sample_index"] += list(range(k))
+                    columns["seed"] += seeds.tolist()
+                    poses.append(out)
+                bar.update(len(jobs[b : b + config.batch_groups]))
+        bar.close()
+        seconds = time.perf_counter() - start
+        arrays = [pa.array(columns[name], type=CANDIDATE_SCHEMA.field(name).type) for name in CANDIDATE_SCHEMA.names if name != "poses"]
+        pose_arr = poses_to_arrow(np.concatenate(poses) if poses else np.zeros((0, 8, 3)))
+        table = pa.Table.from_arrays(arrays + [pose_arr], schema=CANDIDATE_SCHEMA)
+        rows = table.num_rows
+        return ShardResult(
+            table=table,
+            failures=failures,
+            stats={"rows": rows, "scenes": len(scenes), "challenging": len({s.token for s in scenes} & challenging),
+                   "samples_per_s": round(rows / seconds, 1) if seconds > 0 else None},
+        )
+
+    @staticmethod
+    def _sample_batch(
+        planner: Planner, batch: list[tuple[Scene, str, str, int]], scale: float, run_seed: int, source: str,
+        failures: list[Failure], failed_tokens: set[str],
+    ) -> list[tuple[tuple[Scene, str, str, int], np.ndarray]]:
+        """Samples a batch grouped by k; a failing call is retried job by job so only bad scenes are skipped."""
+        results = []
+        for k in sorted({j[3] for j in batch}):
+            group = [j for j in batch if j[3] == k]
+            try:
+                out = ExpandStage._call(planner, group, k, scale, run_seed)
+                results += list(zip(group, out))
+                continue
+            except Exception:  # isolate the bad scene(s) below
+                pass
+            for job in group:
+                if job[0].token in failed_tokens:
+                    continue
+                try:
+                    results.append((job, ExpandStage._call(planner, [job], k, scale, run_seed)[0]))
+                except Exception as exc:
+                    failed_tokens.add(job[0].token)
+                    failures.append(Failure(source=source, error=f"{type(exc).__name__}: {exc}", scene=job[0].token, field=getattr(exc, "field", None)))
+        order = {id(j): i for i, j in enumerate(batch)}
+        return sorted(results, key=lambda r: order[id(r[0])])
+
+    @staticmethod
+    def _call(planner: Planner, group: list[tuple[Scene, str, str, int]], k: int, scale: float, run_seed: int) -> np.ndarray:
+        seeds = np.stack([sample_seeds(run_seed, s.token, intent, scale, k) for s, intent, _, _ in group])
+        out = np.asarray(planner.sample([j[0] for j in group], [j[1] for j in group], k, scale, seeds), dtype=np.float64)
+        if out.shape != (len(group), k, 8, 3):
+            raise ValueError(f"planner returned shape {out.shape}, expected {(len(group), k, 8, 3)}")
+        if not np.all(np.isfinite(out)):
+            raise ValueError("planner returned non-finite poses")
+        return out

@@ -1,0 +1,129 @@
+"""The planner interface the expansion stage samples through, and our diffusion planner behind it.
+
+Any class with a ``load(checkpoint, device, **sampler_options)`` classmethod and a ``sample`` method as
+in :class:`Planner` can be plugged in with ``fte expand --planner my_module:MyPlanner`` (for example a
+wrapper around ReCogDrive's planner, for users who have it).
+
+Reproducibility: sample ``i`` of (scene token, intent, noise_scale) under run seed ``s`` is drawn from a
+generator seeded with :func:`sample_seed` ``(s, token, intent, noise_scale, i)``; the sampler's every
+Gaussian draw for that sample comes from that generator, so a sample does not depend on what else is
+in its batch (up to float rounding of batched matrix products).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+import torch
+
+from fte_pipeline.planner.checkpoint import load_checkpoint
+from fte_pipeline.planner.features import scene_features, stack_features
+from fte_pipeline.planner.model import TrajectoryDenoiser
+from fte_pipeline.planner.normalization import TrajectoryNormalizer
+from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod
+from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """A trajectory sampler conditioned on a scene and an intent."""
+
+    def sample(self, scenes: Sequence[Scene], intents: Sequence[str], k: int, noise_scale: float, seeds: np.ndarray) -> np.ndarray:
+        """k trajectories per (scene, intent) pair.
+
+        Args:
+            scenes: B scenes.
+            intents: B ``COMMANDS`` names ("left", "straight", "right", "unknown"), one per scene.
+            k: samples per scene.
+            noise_scale: multiplier of the sampler's noise standard deviation.
+            seeds: (B, k) int64, one generator seed per sample.
+        Returns:
+            (B, k, 8, 3) float64 x, y, heading at 0.5 ... 4.0 s in the ego rear-axle frame at t0.
+        """
+        ...
+
+
+def sample_seed(run_seed: int, token: str, intent: str, noise_scale: float, index: int) -> int:
+    """A non-negative int64 seed from sha256 of (run seed, token, intent, noise scale, sample index)."""
+    key = f"{int(run_seed)}|{token}|{intent}|{float(noise_scale):g}|{int(index)}".encode()
+    return int.from_bytes(hashlib.sha256(key).digest()[:8], "little") >> 1
+
+
+def sample_seeds(run_seed: int, token: str, intent: str, noise_scale: float, k: int) -> np.ndarray:
+    """(k,) int64 seeds of samples 0 .. k-1."""
+    return np.array([sample_seed(run_seed, token, intent, noise_scale, i) for i in range(k)], dtype=np.int64)
+
+
+def draw_noise(seeds: np.ndarray, num_draws: int, device: str | torch.device = "cpu") -> torch.Tensor:
+    """(B, k) seeds -> (B, k, num_draws, 8, 3) float32 standard normals, one CPU generator per sample."""
+    seeds = np.asarray(seeds, dtype=np.int64)
+    gen = torch.Generator()
+    out = torch.empty(seeds.size, num_draws, NUM_FUTURE, 3)
+    for i, s in enumerate(seeds.reshape(-1).tolist()):
+        gen.manual_seed(int(s))
+        torch.randn((num_draws, NUM_FUTURE, 3), generator=gen, out=out[i])
+    return out.view(*seeds.shape, num_draws, NUM_FUTURE, 3).to(device)
+
+
+class DiffusionPlanner:
+    """Our conditional DDIM trajectory planner (see :mod:`fte_pipeline.planner.model`)."""
+
+    def __init__(self, model: TrajectoryDenoiser, normalizer: TrajectoryNormalizer, sampler: DDIMSampler | None = None, device: str = "cpu"):
+        self.model = model.to(device).eval()
+        self.normalizer = normalizer
+        self.sampler = sampler or DDIMSampler()
+        self.device = device
+        self.alphas_cumprod = cosine_alphas_cumprod()
+
+    @classmethod
+    def load(cls, checkpoint: str, device: str = "cpu", **sampler_options: Any) -> "DiffusionPlanner":
+        """From a train-planner checkpoint; ``sampler_options`` are :class:`DDIMSampler` fields."""
+        model, normalizer, _ = load_checkpoint(checkpoint, device)
+        return cls(model, normalizer, DDIMSampler(**sampler_options), device)
+
+    def features(self, scenes: Sequence[Scene], intents: Sequence[str]) -> dict[str, torch.Tensor]:
+        """Batched model inputs for (scene, intent) pairs; raises FeatureError naming a bad scene."""
+        feats = stack_features([scene_features(s, self.model.feature_cfg, command=i) for s, i in zip(scenes, intents)])
+        return {key: torch.from_numpy(v).to(self.device) for key, v in feats.items() if key != "target"}
+
+    @torch.inference_mode()
+    def sample_features(self, feats: dict[str, torch.Tensor], noise: torch.Tensor, noise_scale: float) -> torch.Tensor:
+        """Features of B groups and (B, k, steps + 1, 8, 3) noise -> (B, k, 8, 3) metres/radians (float32)."""
+        ctx = self.model.encode_scene(feats["ego"], feats["agents"], feats["agent_mask"], feats["lanes"], feats["lane_mask"])
+        command = feats["command"]
+        b = command.shape[0]
+
+        def denoise(x: torch.Tensor, t: int) -> torch.Tensor:
+            return self.model(x, torch.full((b,), t, dtype=torch.long, device=x.device), command, ctx)
+
+        x = self.sampler.sample(denoise, noise, noise_scale, self.alphas_cumprod)
+        return self.normalizer.denormalize(x)
+
+    def sample(self, scenes: Sequence[Scene], intents: Sequence[str], k: int, noise_scale: float, seeds: np.ndarray) -> np.ndarray:
+        seeds = np.asarray(seeds, dtype=np.int64)
+        if seeds.shape != (len(scenes), k):
+            raise ValueError(f"seeds must have shape ({len(scenes)}, {k}), got {seeds.shape}")
+        if len(intents) != len(scenes):
+            raise ValueError(f"got {len(intents)} intents for {len(scenes)} scenes")
+        noise = draw_noise(seeds, self.sampler.num_steps + 1, self.device)
+        out = self.sample_features(self.features(scenes, intents), noise, noise_scale)
+        return out.double().cpu().numpy()
+
+
+def load_planner(spec: str, checkpoint: str, device: str = "cpu", **sampler_options: Any) -> Planner:
+    """``spec`` "" (our DiffusionPlanner) or "module:Class" whose ``load(checkpoint, device, **options)`` builds a Planner."""
+    if not spec:
+        return DiffusionPlanner.load(checkpoint, device, **sampler_options)
+    module, sep, attr = spec.partition(":")
+    if not sep or not module or not attr:
+        raise ValueError(f"planner {spec!r}: expected 'module:Class'")
+    cls = getattr(importlib.import_module(module), attr, None)
+    if cls is None or not hasattr(cls, "load"):
+        raise ValueError(f"planner {spec!r}: {module} has no class {attr} with a load(checkpoint, device, **options) classmethod")
+    planner = cls.load(checkpoint, device, **sampler_options)
+    if not isinstance(planner, Planner):
+        raise TypeError(f"planner {spec!r}: {type(planner).__name__} has no sample(scenes, intents, k, noise_scale, seeds) method")
+    return planner

@@ -1,0 +1,15 @@
+# expand: intra-/inter-intent candidate sampling (values equal ExpandConfig defaults).
+# navtrain scale: --noise-scales 1.0 1.5 2.0 --workers N (or --executor ray) and --device cuda
+planner: ''                         # 'module:Class' of another planner (see planner/interface.py); empty: our diffusion planner
+checkpoint: ''                      # planner checkpoint; empty: <run>/train-planner/planner.pt
+k: 32                               # intra-intent samples per scene (scene's own command)
+k_inter: 32                         # inter-intent samples per alternative intent of a challenging scene
+noise_scales: [1.0]                 # noise-std multipliers; every scale is sampled
+num_steps: 5                        # DDIM steps (leading spacing over T=100)
+eta: 1.0                            # DDIM eta (1.0 as in ReCogDrive)
+noise_clip: 1.0                     # clamp each injected standard normal draw to +-this before scaling (0: no clamp)
+min_std: 0.0001                     # floor of the per-step noise std before the noise scale
+scale_initial_noise: true           # also scale the initial latent (noise_scale 0 then gives one deterministic sample)
+inter_intents: [straight, left, right, unknown]  # intents tried in challenging scenes
+challenging_tokens_file: ''         # text file of challenging scene tokens (one a line), used with or instead of the filter stage
+batch_groups: 32                    # (scene, intent) groups per planner call

@@ -1,0 +1,24 @@
+# train-planner: diffusion planner training (values equal TrainPlannerConfig defaults).
+# Demo size: trains in about 2-3 minutes on 2 CPU cores. Scale up for navtrain on a GPU with e.g.
+#   fte train-planner --device cuda --epochs 200 --max-minutes 600 --batch-size 512 --d-model 256 --num-layers 6
+epochs: 60                          # training epochs over the (augmented) training scenes
+max_minutes: 4.0                    # wall-clock bound: stop at the first epoch end past this (then the result depends on machine speed)
+batch_size: 128                     # training batch size (scenes)
+lr: 0.001                           # AdamW peak learning rate (linear warmup, cosine decay)
+weight_decay: 0.0001                # AdamW weight decay
+warmup_steps: 100                   # linear learning-rate warmup steps
+val_fraction: 0.2                   # share of logs held out for validation (at least one log when there are two or more)
+mirror: true                        # add each training scene mirrored about the ego x axis (left <-> right command)
+agent_dropout: 0.1                  # probability of hiding each agent token in a training example
+normalization: navsim               # trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)
+d_model: 128                        # token width
+num_heads: 4                        # attention heads
+num_layers: 3                       # denoiser blocks (self-attention + cross-attention + MLP)
+scene_layers: 1                     # transformer layers over the scene tokens
+ffn_mult: 2                         # MLP hidden width / d_model
+num_agents: 16                      # nearest agents encoded as tokens
+num_lanes: 32                       # nearest lane-centerline pieces encoded as tokens
+lane_points: 10                     # points per lane piece
+lane_piece_length: 20.0             # arc length of a lane piece, metres
+radius: 60.0                        # agents and lanes farther than this from the ego are ignored, metres
+threads: 0                          # torch CPU threads (0: torch's default)
