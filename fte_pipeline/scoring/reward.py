@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
@@ -174,6 +175,10 @@ def http_group_scorer(base_url: str = "http://127.0.0.1:8901", timeout_s: float 
                 with urllib.request.urlopen(request, timeout=timeout_s) as response:
                     rows = json.loads(response.read())
                 return np.array([[r["pdms"], r["pdms_scaled"]] for r in rows], dtype=np.float64).reshape(-1, 2)
+            except urllib.error.HTTPError as exc:
+                if 400 <= exc.code < 500:  # unknown token, bad trajectory: retrying will not help
+                    raise ValueError(f"scoring server {base_url}: {exc.code} {exc.read().decode(errors='replace')}") from exc
+                last = exc
             except OSError as exc:
                 last = exc
         raise ConnectionError(f"scoring server {base_url}: /score_group failed for token {token!r}: {last}")

@@ -1,0 +1,186 @@
+"""The ``score`` stage: PDMS v1.1, EPDMS v2 and SDR for every expanded candidate and each scene's human GT.
+
+Inputs: shard ``i`` of ``ingest`` (scenes) and of ``expand`` (candidates, docs/architecture.md). For each
+scene the logged GT future (row 0) and all of the scene's candidates are scored in ONE vectorized call of
+:func:`fte_pipeline.scoring.reward.score_with_sdr` (the scorer API plus SDR). Output
+``scores-0000i-of-0000N.parquet``, rows in scene-shard order, per scene the human row first, then its
+candidates in expand order:
+
+* the expand columns ``token, candidate_id, intent, kind, noise_scale, sample_index, seed, poses``; the human
+  row has ``candidate_id = "{token}:human"``, ``kind = "human"``, ``intent`` = the scene command,
+  ``noise_scale = 0``, ``sample_index = -1``, ``seed = -1``;
+* ``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (NaN where not computable), ``pdms``, ``epdms``, ``sdr``;
+* ``ep_reference``: what EP was normalised against ("pdm_closed"; "none" on rows that were not scored);
+* ``valid`` (bool) and ``error`` ("" when valid): a bad trajectory (NaN / inf / absurd values) keeps its
+  row with the scorer's documented values and SDR 0, and is also reported as a ``Failure``.
+
+A scene the scorer rejects (no drivable area / route: ``ScoringInputError``) or that fails otherwise gets no
+rows and one ``Failure``; candidates whose token is not in the scene shard are reported the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
+from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
+from fte_pipeline.scene.datatypes import Scene
+from fte_pipeline.scene.io import read_scene_tokens, read_scenes
+from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
+
+METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms", "sdr")
+HUMAN_KIND = "human"
+
+SCORES_SCHEMA = pa.schema(
+    [
+        ("token", pa.string()),
+        ("candidate_id", pa.string()),
+        ("intent", pa.string()),
+        ("kind", pa.string()),
+        ("noise_scale", pa.float64()),
+        ("sample_index", pa.int32()),
+        ("seed", pa.int64()),
+        ("poses", pa.list_(pa.float64(), 24)),
+        *[(name, pa.float64()) for name in METRIC_COLUMNS],
+        ("ep_reference", pa.string()),
+        ("valid", pa.bool_()),
+        ("error", pa.string()),
+    ]
+)
+CANDIDATE_COLUMNS = ("token", "candidate_id", "intent", "kind", "noise_scale", "sample_index", "seed", "poses")
+
+
+@dataclass
+class ScoreConfig:
+    """Options of the ``score`` stage (defaults equal ``stages/score.yaml``)."""
+
+    sdr_variant: str = field(
+        default="pdms",
+        metadata={"help": "SDR definition: 'pdms' (released server: gate NC, DAC; EP, TTC, HC) or 'epdms' (paper)"},
+    )
+    human_penalty_filter: bool = field(
+        default=True, metadata={"help": "EPDMS human penalty filter of NAVSIM HEAD (ScorerConfig.human_penalty_filter)"}
+    )
+
+    def __post_init__(self) -> None:
+        if self.sdr_variant not in SDR_VARIANTS:
+            raise ValueError(f"score.sdr_variant must be one of {sorted(SDR_VARIANTS)}, got {self.sdr_variant!r}")
+
+    def scorer_config(self):
+        from fte_pipeline.scoring.config import ScorerConfig
+
+        return ScorerConfig(human_penalty_filter=self.human_penalty_filter)
+
+
+def _human_columns(scene: Scene) -> dict[str, Any]:
+    return {
+        "token": scene.token,
+        "candidate_id": f"{scene.token}:{HUMAN_KIND}",
+        "intent": scene.ego.command_name,
+        "kind": HUMAN_KIND,
+        "noise_scale": 0.0,
+        "sample_index": -1,
+        "seed": -1,
+    }
+
+
+def score_scene(
+    scene: Scene, candidates: pd.DataFrame, candidate_poses: np.ndarray, config: ScoreConfig, scorer_config: Any
+) -> pd.DataFrame:
+    """Scores one scene's human GT plus its (K, 8, 3) candidates in one call; returns the K + 1 output rows."""
+    poses = np.concatenate([scene.ego.future_poses[None].astype(np.float64), candidate_poses], axis=0)
+    scored = score_with_sdr(scene, poses, config=scorer_config, variant=config.sdr_variant)
+    ids = pd.concat([pd.DataFrame([_human_columns(scene)]), candidates.reset_index(drop=True)], ignore_index=True)
+    out = ids[list(CANDIDATE_COLUMNS[:-1])].copy()
+    for name in METRIC_COLUMNS:
+        out[name] = scored[name].to_numpy(np.float64)
+    out["ep_reference"] = "pdm_closed"
+    out["valid"] = scored["valid"].to_numpy(bool)
+    out["error"] = scored["error"].fillna("").astype(str).to_numpy()
+    out["poses"] = list(poses.reshape(len(poses), -1))
+    return out
+
+
+def _to_table(frames: list[pd.DataFrame]) -> pa.Table:
+    if not frames:
+        return SCORES_SCHEMA.empty_table()
+    frame = pd.concat(frames, ignore_index=True)
+    columns = []
+    for f in SCORES_SCHEMA:
+        if f.name == "poses":
+            columns.append(poses_to_arrow(np.stack(frame["poses"].to_list()).reshape(-1, 8, 3)))
+        else:
+            columns.append(pa.array(frame[f.name].to_numpy(), type=f.type))
+    return pa.Table.from_arrays(columns, schema=SCORES_SCHEMA)
+
+
+class ScoreStage(Stage):
+    name = "score"
+    config_cls = ScoreConfig
+    inputs = ("ingest", "expand")
+    output_prefix = "scores"
+    description = "PDMS v1.1 / EPDMS v2 / SDR for every candidate and the human GT"
+
+    def run_shard(self, task: ShardTask, config: ScoreConfig, ctx: RunContext) -> ShardResult:
+        scene_path, cand_path = task.input_path("ingest"), task.input_path("expand")
+        candidates = pq.read_table(cand_path)
+        missing = [c for c in CANDIDATE_COLUMNS if c not in candidates.column_names]
+        if missing:
+            raise KeyError(f"{cand_path}: candidates shard lacks columns {missing}")
+        cand_poses = arrow_to_poses(candidates.column("poses"))
+        cand_frame = candidates.select(list(CANDIDATE_COLUMNS[:-1])).to_pandas()
+        by_token = cand_frame.groupby("token", sort=False).indices
+        scorer_config = config.scorer_config()
+        tokens = read_scene_tokens(scene_path)
+        failures: list[Failure] = []
+        frames: list[pd.DataFrame] = []
+        for token in sorted(set(by_token) - set(tokens)):
+            failures.append(
+                Failure(str(cand_path), f"{len(by_token[token])} candidates for a scene not in {scene_path}", scene=token, field="token")
+            )
+        counts = {"scenes": len(tokens), "scored_scenes": 0, "candidates": 0, "invalid_rows": 0}
+        for scene in ctx.progress(read_scenes(scene_path), desc=f"score {task.index}", total=len(tokens), unit="scene"):
+            rows = by_token.get(scene.token, np.zeros(0, dtype=np.int64))
+            try:
+                out = score_scene(scene, cand_frame.iloc[rows], cand_poses[rows], config, scorer_config)
+            except Exception as exc:  # ScoringInputError or a scorer bug: report the scene, score the rest
+                failures.append(Failure(str(scene_path), f"{type(exc).__name__}: {exc}", scene=scene.token, field="scene"))
+                continue
+            for cid, error in zip(out["candidate_id"][~out["valid"]], out["error"][~out["valid"]]):
+                failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
+            counts["scored_scenes"] += 1
+            counts["candidates"] += len(rows)
+            counts["invalid_rows"] += int((~out["valid"]).sum())
+            frames.append(out)
+        table = _to_table(frames)
+        return ShardResult(table=table, failures=failures, stats={"rows": table.num_rows, **counts})
+
+    def finalize(self, config: ScoreConfig, ctx: RunContext, manifest: dict[str, Any]) -> dict[str, Any]:
+        """Summary: mean human PDMS / EPDMS / SDR and each sub-metric, candidate means, counts."""
+        names = sorted(n for n, e in manifest["shards"].items() if e.get("status") == "done")
+        cols = ["kind", "valid", *METRIC_COLUMNS]
+        frame = pd.concat([pq.read_table(ctx.stage_dir / n, columns=cols).to_pandas() for n in names], ignore_index=True)
+        human = frame[frame["kind"] == HUMAN_KIND]
+        cand = frame[frame["kind"] != HUMAN_KIND]
+
+        def means(part: pd.DataFrame) -> dict[str, float | None]:
+            return {m: (None if part[m].isna().all() else round(float(part[m].mean()), 6)) for m in METRIC_COLUMNS}
+
+        stats = [e.get("stats", {}) for e in manifest["shards"].values()]
+        summary = {
+            "human_mean": means(human),
+            "candidate_mean": means(cand),
+            "scenes": int(sum(s.get("scenes", 0) for s in stats)),
+            "scored_scenes": int(len(human)),
+            "candidates": int(len(cand)),
+            "invalid_rows": int((~frame["valid"]).sum()),
+            "failures": int(manifest.get("num_failures", 0)),
+            "sdr_variant": config.sdr_variant,
+        }
+        return {"summary": summary}
