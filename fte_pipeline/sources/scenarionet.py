@@ -1,0 +1,614 @@
+"""ScenarioNet scenario descriptions (nuScenes, Waymo, nuPlan, AV2 ... conversions) -> :class:`Recording`.
+
+ScenarioNet stores one scenario per pickle (``sd_<dataset>_<version>_<id>.pkl``)::
+
+    {id, version, length, metadata{dataset, map, sample_rate, ts, sdc_id, ...},
+     tracks{id: {type, state{position (T, 3), heading (T,), velocity (T, 2), length/width/height (T,) or (T, 1),
+                             valid (T,)}, metadata}},
+     map_features{id: {type, polyline, polygon?, width?, entry_lanes?, exit_lanes?, left/right_boundaries?, ...}},
+     dynamic_map_states{id: {type: TRAFFIC_LIGHT, lane, state{object_state: [T]}}}}
+
+in one frame for the whole scenario (global map coordinates for the nuScenes conversions). This
+module reads it with the restricted unpickler and builds the log's :class:`Recording`:
+
+* **Time**: ``metadata.sample_rate`` (seconds per step, else the spacing of ``metadata.ts``) is
+  checked; anything but exactly 0.1 s (e.g. 20 Hz nuPlan) is resampled onto a 10 Hz grid by
+  linear interpolation (headings along the shorter arc); a resampled step is valid only where
+  the steps it interpolates are.
+* **Ego** (the ``sdc_id`` track): ScenarioNet's nuScenes converter stores the ego ``length`` and
+  ``width`` swapped (1.73 m x 4.08 m); a vehicle is never wider than long, so they are swapped
+  back (Renault Zoe, 4.08 m x 1.73 m x 1.56 m). Position reference: the nuScenes ``ego_pose``
+  (and its CAN-bus pose) is the midpoint of the rear axle, like AV2's ``city_SE3_egovehicle``, so
+  those are used as is; Waymo and nuPlan store the box centre, which is moved back by
+  ``EgoState.rear_axle_to_center`` (1.461 m, nuPlan's Pacifica; an approximation for Waymo).
+  Velocities and accelerations are central differences of the rear-axle positions, rotated into
+  the ego body frame of each step.
+* **Objects**: box centres with ``valid`` masks (invalid steps hold zeros); types mapped to NAVSIM
+  classes (:data:`TRACK_TYPES`); size = first valid sighting. nuScenes velocities are recomputed
+  from positions (the converter fills forward differences and zeros at track ends); other datasets
+  keep their measured velocities.
+* **Map**: lanes (centerline; polygon if given, else built from ``width`` or from the scenario's
+  median lane width), lane mark types (from the lane's ``left/right_boundaries`` when given,
+  otherwise by associating road lines lying along each lane edge), topology from
+  ``entry_lanes`` / ``exit_lanes`` (or, when a conversion has none, from lane ends meeting lane
+  starts), neighbours, crosswalks, and the drivable area: the nuScenes drivable-area raster of the
+  map location when available (:mod:`fte_pipeline.sources.nuscenes_raster`), else the union of
+  the lane polygons.
+* **Traffic lights**: ``dynamic_map_states`` lane states; red = STOP / ARROW_STOP / RED.
+* **Camera**: nuScenes CAM_FRONT frames from an mmdetection3d info file are attached at the step
+  whose ego pose they match (:mod:`fte_pipeline.sources.nuscenes_camera`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+from scipy.spatial import cKDTree
+from shapely.geometry import MultiPolygon, Polygon
+
+from fte_pipeline.geometry.se2 import rotate, wrap_angle
+from fte_pipeline.scene.datatypes import AGENT_DT, EgoState, MapData, MapLayer
+from fte_pipeline.sources import nuscenes_camera, nuscenes_raster
+from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
+from fte_pipeline.sources.map_ops import build_map, polygon_rings
+from fte_pipeline.sources.safe_pickle import load_pickle
+
+#: ScenarioNet (MetaDrive) object type -> NAVSIM object class.
+TRACK_TYPES = {
+    "VEHICLE": "vehicle",
+    "PEDESTRIAN": "pedestrian",
+    "CYCLIST": "bicycle",
+    "TRAFFIC_CONE": "traffic_cone",
+    "TRAFFIC_BARRIER": "barrier",
+    "TRAFFIC_OBJECT": "generic_object",
+    "OTHER": "generic_object",
+    "UNSET": "generic_object",
+}
+#: ScenarioNet lane type -> MapData lane type.
+LANE_TYPES = {
+    "LANE_SURFACE_STREET": "VEHICLE",
+    "LANE_SURFACE_UNSTRUCTURE": "VEHICLE",
+    "LANE_FREEWAY": "VEHICLE",
+    "LANE_BIKE_LANE": "BIKE",
+    "LANE_UNKNOWN": "UNKNOWN",
+}
+#: ScenarioNet road line / edge type -> lane mark type (AV2 ``LaneMarkType`` names).
+LINE_MARKS = {
+    "ROAD_LINE_BROKEN_SINGLE_WHITE": "DASHED_WHITE",
+    "ROAD_LINE_SOLID_SINGLE_WHITE": "SOLID_WHITE",
+    "ROAD_LINE_SOLID_DOUBLE_WHITE": "DOUBLE_SOLID_WHITE",
+    "ROAD_LINE_BROKEN_SINGLE_YELLOW": "DASHED_YELLOW",
+    "ROAD_LINE_BROKEN_DOUBLE_YELLOW": "DOUBLE_DASH_YELLOW",
+    "ROAD_LINE_SOLID_SINGLE_YELLOW": "SOLID_YELLOW",
+    "ROAD_LINE_SOLID_DOUBLE_YELLOW": "DOUBLE_SOLID_YELLOW",
+    "ROAD_LINE_PASSING_DOUBLE_YELLOW": "SOLID_DASH_YELLOW",
+    "UNKNOWN_LINE": "UNKNOWN",
+    "ROAD_EDGE_BOUNDARY": "ROAD_EDGE",
+    "ROAD_EDGE_MEDIAN": "ROAD_EDGE",
+    "ROAD_EDGE_SIDEWALK": "ROAD_EDGE",
+}
+#: ScenarioNet polygon feature type -> area layer.
+AREA_LAYERS = {"CROSSWALK": MapLayer.CROSSWALK, "DRIVEWAY": MapLayer.CARPARK_AREA}
+#: traffic-light states that mean "stop".
+RED_STATES = frozenset({"LANE_STATE_STOP", "LANE_STATE_ARROW_STOP", "TRAFFIC_LIGHT_RED"})
+#: datasets whose ego position is the rear axle (others: box centre).
+REAR_AXLE_EGO_DATASETS = frozenset({"nuscenes", "av2"})
+#: datasets whose converter derives velocities from positions (recomputed here by central differences).
+DERIVED_VELOCITY_DATASETS = frozenset({"nuscenes"})
+LICENSES = {
+    "nuscenes": "CC BY-NC-SA 4.0 (nuScenes terms of use)",
+    "waymo": "Waymo Open Dataset License Agreement (non-commercial)",
+    "nuplan": "CC BY-NC-SA 4.0 (nuPlan terms of use)",
+    "av2": "CC BY-NC-SA 4.0 (Argoverse 2 terms of use)",
+}
+#: the nuScenes ego (Renault Zoe): length, width, height in metres.
+NUSCENES_EGO_SIZE = (4.08, 1.73, 1.56)
+
+DEFAULT_LANE_HALF_WIDTH = 1.75
+#: a lane edge sample belongs to a road line within this distance (metres).
+MARK_MATCH_DISTANCE = 1.0
+#: a lane side takes the majority line type if at least this fraction of its samples matched.
+MARK_MIN_FRACTION = 0.5
+#: lane end / start points closer than this (metres) are linked when no topology is given.
+TOPOLOGY_LINK_DISTANCE = 0.5
+TOPOLOGY_LINK_HEADING = np.pi / 4
+
+
+def _err(path: Path, message: str, scene: str | None = None, field: str | None = None) -> SourceError:
+    return SourceError(path, message, scene=scene, field=field)
+
+
+# ----------------------------------------------------------------------------------------------- time
+
+
+def _time_axis(data: dict, path: Path, scene: str, length: int) -> np.ndarray:
+    """(T,) seconds of each step from ``metadata.ts`` / ``metadata.sample_rate``; checked to be increasing."""
+    meta = data["metadata"]
+    ts = meta.get("ts")
+    rate = meta.get("sample_rate")
+    if ts is not None:
+        ts = np.asarray(ts, dtype=np.float64).reshape(-1)
+        if len(ts) != length:
+            raise _err(path, f"{len(ts)} timestamps for {length} steps", scene, "metadata.ts")
+    elif rate is not None:
+        ts = np.arange(length) * float(rate)
+    else:
+        raise _err(path, "neither metadata.ts nor metadata.sample_rate is given", scene, "metadata.sample_rate")
+    if length > 1 and not np.all(np.diff(ts) > 0):
+        raise _err(path, "timestamps are not strictly increasing", scene, "metadata.ts")
+    if rate is not None and length > 1:
+        spacing = float(np.median(np.diff(ts)))
+        if abs(spacing - float(rate)) > 1e-3:
+            raise _err(path, f"sample_rate {rate} s disagrees with the timestamp spacing {spacing:.4f} s", scene, "metadata.sample_rate")
+    return ts
+
+
+def _resample_plan(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """For a non-10 Hz axis: (T',) new times, (T',) left source index, (T',) weight of the right one; None if already 10 Hz."""
+    if len(ts) < 2 or np.all(np.abs(np.diff(ts) - AGENT_DT) < 1e-6):
+        return None
+    steps = int(np.floor((ts[-1] - ts[0]) / AGENT_DT + 1e-6)) + 1
+    new = ts[0] + np.arange(steps) * AGENT_DT
+    left = np.clip(np.searchsorted(ts, new + 1e-9, side="right") - 1, 0, len(ts) - 2)
+    w = np.clip((new - ts[left]) / (ts[left + 1] - ts[left]), 0.0, 1.0)
+    w[np.abs(w) < 1e-6] = 0.0
+    w[np.abs(w - 1.0) < 1e-6] = 1.0
+    return new, left, w
+
+
+def _interp(values: np.ndarray, left: np.ndarray, w: np.ndarray, angle: bool = False) -> np.ndarray:
+    """Linear interpolation along axis 1 of (N, T, ...) ``values``; angles along the shorter arc."""
+    a, b = values[:, left], values[:, left + 1]
+    shape = (1, len(w)) + (1,) * (values.ndim - 2)
+    wb = w.reshape(shape)
+    if angle:
+        return wrap_angle(a + wb * wrap_angle(b - a))
+    return a + wb * (b - a)
+
+
+def _interp_valid(valid: np.ndarray, left: np.ndarray, w: np.ndarray) -> np.ndarray:
+    a, b = valid[:, left], valid[:, left + 1]
+    return np.where(w == 0.0, a, np.where(w == 1.0, b, a & b))
+
+
+# --------------------------------------------------------------------------------------------- tracks
+
+
+def central_difference(values: np.ndarray, valid: np.ndarray, dt: float) -> np.ndarray:
+    """(N, T, D) time derivative of (N, T, D) ``values`` using only valid neighbours; 0 where none.
+
+    Each step averages the forward and backward differences that connect two valid steps.
+    """
+    seg = (values[:, 1:] - values[:, :-1]) / dt
+    ok = (valid[:, 1:] & valid[:, :-1]).astype(np.float64)[..., None]
+    total = np.zeros_like(values)
+    count = np.zeros(values.shape[:2] + (1,))
+    total[:, 1:] += seg * ok
+    count[:, 1:] += ok
+    total[:, :-1] += seg * ok
+    count[:, :-1] += ok
+    out = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+    return np.where(valid[..., None], out, 0.0)
+
+
+def _column(state: dict, key: str, length: int, width: int | None, path: Path, scene: str, track: str) -> np.ndarray:
+    value = state.get(key)
+    if value is None:
+        raise _err(path, f"track {track} has no state.{key}", scene, f"tracks.{track}.state.{key}")
+    arr = np.asarray(value, dtype=np.float64)
+    expected = length * (width or 1)
+    if arr.size != expected:
+        raise _err(path, f"track {track} state.{key} has shape {arr.shape}, expected {length} steps", scene, f"tracks.{track}.state.{key}")
+    return arr.reshape((length, width) if width else (length,))
+
+
+def _stack_tracks(tracks: dict, ids: list[str], length: int, path: Path, scene: str) -> dict[str, np.ndarray]:
+    """Per-field (N, T, ...) arrays of the tracks ``ids``."""
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("position", "heading", "velocity", "valid", "length", "width", "height")}
+    for tid in ids:
+        state = tracks[tid].get("state")
+        if not isinstance(state, dict):
+            raise _err(path, f"track {tid} has no state dict", scene, f"tracks.{tid}.state")
+        raw = np.asarray(state.get("position", np.zeros((0, 0))), dtype=np.float64)
+        if raw.ndim != 2 or raw.shape[0] != length or raw.shape[1] < 2:
+            raise _err(path, f"track {tid} state.position has shape {raw.shape}, expected ({length}, 2 or 3)", scene, f"tracks.{tid}.state.position")
+        pos = raw[:, :2]
+        cols["position"].append(pos)
+        cols["heading"].append(_column(state, "heading", length, None, path, scene, tid))
+        cols["velocity"].append(_column(state, "velocity", length, 2, path, scene, tid))
+        cols["valid"].append(_column(state, "valid", length, None, path, scene, tid) > 0.5)
+        for key in ("length", "width", "height"):
+            cols[key].append(_column(state, key, length, None, path, scene, tid))
+    if not ids:
+        return {
+            "position": np.zeros((0, length, 2)), "heading": np.zeros((0, length)), "velocity": np.zeros((0, length, 2)),
+            "valid": np.zeros((0, length), dtype=bool), "length": np.zeros((0, length)), "width": np.zeros((0, length)),
+            "height": np.zeros((0, length)),
+        }
+    return {k: np.stack(v) for k, v in cols.items()}
+
+
+def _first_valid(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(N,) value of each row at its first valid step (0 for never-valid rows)."""
+    first = np.argmax(valid, axis=1)
+    out = values[np.arange(len(values)), first]
+    return np.where(valid.any(axis=1), out, 0.0)
+
+
+# ------------------------------------------------------------------------------------------------ map
+
+
+def _as_points(value: Any) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] < 2 or len(arr) == 0:
+        return None
+    return arr[:, :2]
+
+
+def _open_ring(ring: np.ndarray) -> np.ndarray:
+    return ring[:-1] if len(ring) > 1 and np.allclose(ring[0], ring[-1]) else ring
+
+
+def _normals(line: np.ndarray) -> np.ndarray:
+    """(n, 2) unit left normals of an (n, 2) polyline."""
+    if len(line) < 2:
+        return np.tile([0.0, 1.0], (len(line), 1))
+    tangent = np.gradient(line, axis=0)
+    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
+    tangent = np.divide(tangent, norm, out=np.tile([1.0, 0.0], (len(line), 1)), where=norm > 1e-9)
+    return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+
+
+def _ring_area(ring: np.ndarray) -> float:
+    x, y = ring[:, 0], ring[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _polyline_length(line: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) if len(line) > 1 else 0.0
+
+
+def _feature_ids(value: Any) -> list[str]:
+    """Lane ids from ScenarioNet link lists (plain ids, or dicts with ``feature_id``)."""
+    if value is None:
+        return []
+    out = []
+    for item in np.asarray(value, dtype=object).reshape(-1) if not isinstance(value, list) else value:
+        out.append(str(item["feature_id"]) if isinstance(item, dict) else str(item))
+    return out
+
+
+def _boundary_mark(boundaries: Any) -> str | None:
+    """Mark type of the boundary covering most of a lane (Waymo-style ``left/right_boundaries``), or None."""
+    if not boundaries:
+        return None
+    best, best_len = None, -1
+    for b in boundaries:
+        span = int(b.get("lane_end_index", 0)) - int(b.get("lane_start_index", 0))
+        if span > best_len:
+            best, best_len = str(b.get("boundary_type", "UNKNOWN_LINE")), span
+    return LINE_MARKS.get(best, "UNKNOWN")
+
+
+def _densify(line: np.ndarray, step: float) -> np.ndarray:
+    if len(line) < 2:
+        return line
+    seg = np.diff(line, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / step).astype(int), 1)
+    t = np.concatenate([np.arange(k) / k for k in n])
+    start = np.repeat(line[:-1], n, axis=0)
+    return np.concatenate([start + np.repeat(seg, n, axis=0) * t[:, None], line[-1:]], axis=0)
+
+
+def _associate_marks(centerlines: list[np.ndarray], half_widths: np.ndarray, lines: list[tuple[np.ndarray, str]]) -> tuple[list[str], list[str]]:
+    """Left / right mark types of each lane from the road lines running along its edges.
+
+    Every interior centerline point is offset by the lane's half width to both sides; a side takes
+    the majority mark of the lines within ``MARK_MATCH_DISTANCE`` of its samples if at least
+    ``MARK_MIN_FRACTION`` of them matched, else "UNKNOWN".
+    """
+    num = len(centerlines)
+    left_marks, right_marks = ["UNKNOWN"] * num, ["UNKNOWN"] * num
+    if not lines or num == 0:
+        return left_marks, right_marks
+    marks = sorted({m for _, m in lines})
+    mark_code = {m: i for i, m in enumerate(marks)}
+    pts, codes = [], []
+    for line, mark in lines:
+        dense = _densify(line, 0.5)
+        pts.append(dense)
+        codes.append(np.full(len(dense), mark_code[mark]))
+    tree = cKDTree(np.concatenate(pts))
+    point_codes = np.concatenate(codes)
+    samples, owners = [], []
+    for i, line in enumerate(centerlines):
+        inner = line[1:-1] if len(line) > 2 else line
+        normals = _normals(line)[1:-1] if len(line) > 2 else _normals(line)
+        samples.append(np.concatenate([inner + normals * half_widths[i], inner - normals * half_widths[i]]))
+        owners.append(np.concatenate([np.full(len(inner), 2 * i), np.full(len(inner), 2 * i + 1)]))
+    samples_all, owner_all = np.concatenate(samples), np.concatenate(owners)
+    dist, idx = tree.query(samples_all, distance_upper_bound=MARK_MATCH_DISTANCE)
+    matched = np.isfinite(dist)
+    total = np.bincount(owner_all, minlength=2 * num)
+    votes = np.zeros((2 * num, len(marks)), dtype=np.int64)
+    np.add.at(votes, (owner_all[matched], point_codes[idx[matched]]), 1)
+    hits = votes.sum(axis=1)
+    for side in np.flatnonzero((hits > 0) & (hits >= MARK_MIN_FRACTION * np.maximum(total, 1))):
+        mark = marks[int(np.argmax(votes[side]))]
+        (left_marks if side % 2 == 0 else right_marks)[side // 2] = mark
+    return left_marks, right_marks
+
+
+def _geometric_topology(centerlines: list[np.ndarray]) -> tuple[list[list[int]], list[list[int]]]:
+    """Successors / predecessors of lanes whose end point meets another lane's start (same heading)."""
+    num = len(centerlines)
+    succ: list[list[int]] = [[] for _ in range(num)]
+    pred: list[list[int]] = [[] for _ in range(num)]
+    usable = [i for i, c in enumerate(centerlines) if len(c) >= 2]
+    if len(usable) < 2:
+        return succ, pred
+    starts = np.array([centerlines[i][0] for i in usable])
+    ends = np.array([centerlines[i][-1] for i in usable])
+    start_dir = np.array([np.arctan2(*(centerlines[i][1] - centerlines[i][0])[::-1]) for i in usable])
+    end_dir = np.array([np.arctan2(*(centerlines[i][-1] - centerlines[i][-2])[::-1]) for i in usable])
+    tree = cKDTree(starts)
+    for a, near in enumerate(tree.query_ball_point(ends, TOPOLOGY_LINK_DISTANCE)):
+        for b in sorted(near):
+            if a != b and abs(wrap_angle(start_dir[b] - end_dir[a])) < TOPOLOGY_LINK_HEADING:
+                succ[usable[a]].append(usable[b])
+                pred[usable[b]].append(usable[a])
+    return succ, pred
+
+
+def _union_areas(rings: list[np.ndarray], prefix: str, layer: MapLayer) -> list[tuple[str, MapLayer, np.ndarray, list[np.ndarray]]]:
+    """The union of polygon ``rings`` as (id, layer, shell, holes) areas (deterministic ring order)."""
+    rings = [r for r in rings if len(r) >= 3]
+    if not rings:
+        return []
+    union = shapely.normalize(shapely.union_all(shapely.make_valid([Polygon(r) for r in rings])))
+    if not isinstance(union, (Polygon, MultiPolygon)):
+        union = MultiPolygon([g for g in getattr(union, "geoms", []) if isinstance(g, Polygon)])
+    return [(f"{prefix}_{k}", layer, shell, holes) for k, (shell, holes) in enumerate(polygon_rings(union))]
+
+
+def _build_map(
+    features: dict, dataset: str, path: Path, scene: str, raster: nuscenes_raster.PackedRaster | None, extent: tuple[np.ndarray, np.ndarray],
+    raster_margin: float,
+) -> MapData:
+    """The scenario's map features as a global-frame :class:`MapData`."""
+    lane_ids, centerlines, polygons, is_int, lane_types, lane_raw = [], [], [], [], [], []
+    lines: list[tuple[np.ndarray, str]] = []
+    areas: list[tuple[str, MapLayer, np.ndarray, list[np.ndarray]]] = []
+    for fid, feat in features.items():
+        if not isinstance(feat, dict) or "type" not in feat:
+            raise _err(path, f"map feature {fid} has no type", scene, f"map_features.{fid}")
+        ftype = str(feat["type"])
+        if ftype in LANE_TYPES:
+            line = _as_points(feat.get("polyline"))
+            if line is None:
+                raise _err(path, f"lane {fid} has no (n, 2+) polyline", scene, f"map_features.{fid}.polyline")
+            lane_ids.append(str(fid))
+            centerlines.append(line)
+            ring = _as_points(feat.get("polygon"))
+            polygons.append(_open_ring(ring) if ring is not None and len(ring) >= 3 else None)
+            connector = dataset == "nuscenes" and ring is None  # nuScenes lane connectors carry no polygon
+            is_int.append(ftype == "LANE_SURFACE_UNSTRUCTURE" or connector or bool(feat.get("interpolating", False)))
+            lane_types.append(LANE_TYPES[ftype])
+            lane_raw.append(feat)
+        elif ftype in LINE_MARKS:
+            line = _as_points(feat.get("polyline"))
+            if line is not None:
+                lines.append((line, LINE_MARKS[ftype]))
+        elif ftype in AREA_LAYERS:
+            ring = _as_points(feat.get("polygon"))
+            if ring is not None and len(ring) >= 3:
+                areas.append((str(fid), AREA_LAYERS[ftype], _open_ring(ring), []))
+
+    # lane widths: polygon area / centerline length where a polygon exists
+    measured = [
+        _ring_area(p) / (2.0 * _polyline_length(c)) for p, c in zip(polygons, centerlines) if p is not None and _polyline_length(c) > 1.0
+    ]
+    default_half = float(np.clip(np.median(measured), 1.0, 3.0)) if measured else DEFAULT_LANE_HALF_WIDTH
+    half_widths = np.full(len(lane_ids), default_half)
+    for i, (feat, line) in enumerate(zip(lane_raw, centerlines)):
+        if polygons[i] is not None:
+            length = _polyline_length(line)
+            if length > 1.0:
+                half_widths[i] = float(np.clip(_ring_area(polygons[i]) / (2.0 * length), 0.5, 4.0))
+            continue
+        width = feat.get("width")
+        left_w = right_w = np.full(len(line), default_half)
+        if width is not None and np.size(width) == 2 * len(line):
+            w = np.asarray(width, dtype=np.float64).reshape(len(line), 2)
+            left_w = np.where(w[:, 0] > 0, w[:, 0], default_half)
+            right_w = np.where(w[:, 1] > 0, w[:, 1], default_half)
+            half_widths[i] = float(np.mean((left_w + right_w) / 2))
+        normals = _normals(line)
+        polygons[i] = np.concatenate([line + normals * left_w[:, None], (line - normals * right_w[:, None])[::-1]]) if len(line) >= 2 else np.zeros((0, 2))
+
+    # mark types: explicit boundaries first, geometry for the rest
+    geo_left, geo_right = _associate_marks(centerlines, half_widths, lines)
+    left_marks = [_boundary_mark(f.get("left_boundaries")) or geo_left[i] for i, f in enumerate(lane_raw)]
+    right_marks = [_boundary_mark(f.get("right_boundaries")) or geo_right[i] for i, f in enumerate(lane_raw)]
+
+    # topology
+    has_topology = any("exit_lanes" in f or "entry_lanes" in f for f in lane_raw)
+    if has_topology:
+        successors = [_feature_ids(f.get("exit_lanes")) for f in lane_raw]
+        predecessors = [_feature_ids(f.get("entry_lanes")) for f in lane_raw]
+    else:
+        succ_idx, pred_idx = _geometric_topology(centerlines)
+        successors = [[lane_ids[j] for j in s] for s in succ_idx]
+        predecessors = [[lane_ids[j] for j in p] for p in pred_idx]
+    left_neighbors = [next(iter(_feature_ids(f.get("left_neighbor"))), None) for f in lane_raw]
+    right_neighbors = [next(iter(_feature_ids(f.get("right_neighbor"))), None) for f in lane_raw]
+
+    # drivable area
+    if raster is not None:
+        polys = nuscenes_raster.drivable_polygons(raster, extent[0], extent[1], margin=raster_margin)
+        areas += [(f"drivable_area_{k}", MapLayer.DRIVABLE_AREA, shell, holes) for k, (shell, holes) in enumerate(polys)]
+    else:
+        areas += _union_areas(polygons, "drivable_area", MapLayer.DRIVABLE_AREA)
+    return build_map(
+        lane_ids, centerlines, polygons, is_int, lane_types, left_marks, right_marks,
+        successors, predecessors, left_neighbors, right_neighbors, areas,
+    )
+
+
+# --------------------------------------------------------------------------------------------- lights
+
+
+def _traffic_lights(states: Any, length: int, path: Path, scene: str) -> tuple[np.ndarray, np.ndarray]:
+    """(L,) controlled lane ids and (L, T) red flags from ``dynamic_map_states``."""
+    if not states:
+        return np.zeros(0, dtype=object), np.zeros((0, length), dtype=bool)
+    if not isinstance(states, dict):
+        raise _err(path, f"dynamic_map_states is a {type(states).__name__}, expected a dict", scene, "dynamic_map_states")
+    lanes, red = [], []
+    for sid, light in states.items():
+        status = (light.get("state") or {}).get("object_state") if isinstance(light, dict) else None
+        if status is None or len(status) != length:
+            raise _err(path, f"traffic light {sid} has no object_state of {length} steps", scene, f"dynamic_map_states.{sid}")
+        lane = light.get("lane")
+        lanes.append(str(lane if lane is not None else sid))
+        red.append([str(s) in RED_STATES for s in status])
+    ids = np.empty(len(lanes), dtype=object)
+    ids[:] = lanes
+    return ids, np.asarray(red, dtype=bool)
+
+
+# -------------------------------------------------------------------------------------------- adapter
+
+
+class ScenarioNetAdapter(SourceAdapter):
+    """Reads ScenarioNet ``sd_*.pkl`` scenario files (any converted dataset) into recordings.
+
+    Args:
+        raster_dir: folder of nuScenes drivable-area PNGs (``nuscenes_raster.MAP_RASTER_FILES``); without
+            it (or for other datasets / unknown maps) the drivable area is the union of the lane polygons.
+        camera_dir: folder of mmdetection3d info pickles and their CAM_FRONT JPEGs (nuScenes only).
+        raster_margin: metres of raster kept around the log's extent.
+    """
+
+    name = "scenarionet"
+
+    def __init__(self, raster_dir: str | Path | None = None, camera_dir: str | Path | None = None, raster_margin: float = 120.0):
+        self.raster_dir = Path(raster_dir) if raster_dir else None
+        self.camera_dir = Path(camera_dir) if camera_dir else None
+        self.raster_margin = float(raster_margin)
+        self._camera_frames: list[nuscenes_camera.CameraFrame] | None = None
+
+    def discover(self, root: Path) -> list[Path]:
+        """Every ``sd_*.pkl`` below ``root`` (ScenarioNet's scenario file naming), sorted."""
+        return sorted(p for p in Path(root).rglob("sd_*.pkl") if p.is_file())
+
+    def camera_frames(self) -> list[nuscenes_camera.CameraFrame]:
+        """The CAM_FRONT frames available in ``camera_dir`` (loaded once)."""
+        if self._camera_frames is None:
+            self._camera_frames = nuscenes_camera.load_camera_frames(self.camera_dir) if self.camera_dir else []
+        return self._camera_frames
+
+    def load(self, item: Path) -> Recording:
+        item = Path(item)
+        data = load_pickle(item)
+        if not isinstance(data, dict):
+            raise _err(item, f"top level is a {type(data).__name__}, expected a dict")
+        for key in ("tracks", "metadata", "map_features"):
+            if not isinstance(data.get(key), dict):
+                raise _err(item, f"missing or malformed '{key}'", None, key)
+        meta = data["metadata"]
+        scene = str(data.get("id", meta.get("scenario_id", item.stem)))
+        dataset = str(meta.get("dataset", "unknown")).lower()
+        tracks = data["tracks"]
+        sdc = str(meta.get("sdc_id", ""))
+        if sdc not in tracks:
+            raise _err(item, f"sdc_id {sdc!r} is not a track", scene, "metadata.sdc_id")
+        length = int(data.get("length", np.size(tracks[sdc]["state"].get("heading"))))
+        ts = _time_axis(data, item, scene, length)
+
+        agent_ids = [str(k) for k in tracks if str(k) != sdc]
+        arrays = _stack_tracks(tracks, [sdc] + agent_ids, length, item, scene)
+        light_ids, light_red = _traffic_lights(data.get("dynamic_map_states"), length, item, scene)
+        plan = _resample_plan(ts)
+        if plan is not None:
+            ts, left, w = plan
+            valid = _interp_valid(arrays["valid"], left, w)
+            arrays = {k: (_interp(v, left, w, angle=(k == "heading")) if k != "valid" else valid) for k, v in arrays.items()}
+            light_red = light_red[:, np.where(w >= 0.5, left + 1, left)]
+        valid = arrays["valid"]
+        for key in ("position", "heading", "velocity"):
+            mask = valid[..., None] if arrays[key].ndim == 3 else valid
+            arrays[key] = np.where(mask, arrays[key], 0.0)
+
+        # ego
+        if not valid[0].all():
+            raise _err(item, f"ego track {sdc} is invalid at {int((~valid[0]).sum())} steps", scene, f"tracks.{sdc}.state.valid")
+        heading = wrap_angle(arrays["heading"][0])
+        ego_len, ego_wid, ego_hgt = (float(arrays[k][0, 0]) for k in ("length", "width", "height"))
+        if ego_wid > ego_len:  # ScenarioNet's nuScenes ego box is stored width-first
+            ego_len, ego_wid = ego_wid, ego_len
+        position = arrays["position"][0]
+        if dataset not in REAR_AXLE_EGO_DATASETS:
+            position = position - EgoState.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        dt = AGENT_DT
+        vel_global = central_difference(position[None], valid[:1], dt)[0]
+        acc_global = central_difference(vel_global[None], valid[:1], dt)[0]
+        ego_vel = rotate(vel_global, -heading)
+        ego_acc = rotate(acc_global, -heading)
+
+        # objects
+        agent_valid = valid[1:]
+        raw_types = [str(tracks[t].get("type", "UNSET")) for t in agent_ids]
+        types = np.empty(len(agent_ids), dtype=object)
+        types[:] = [TRACK_TYPES.get(t, "generic_object") for t in raw_types]
+        sizes = np.stack([_first_valid(arrays[k][1:], agent_valid) for k in ("length", "width", "height")], axis=1) if agent_ids else np.zeros((0, 3))
+        poses = np.concatenate([arrays["position"][1:], arrays["heading"][1:, :, None]], axis=2)
+        poses[..., 2] = np.where(agent_valid, wrap_angle(poses[..., 2]), 0.0)
+        if dataset in DERIVED_VELOCITY_DATASETS:
+            velocities = central_difference(arrays["position"][1:], agent_valid, dt)
+        else:
+            velocities = arrays["velocity"][1:]
+        track_ids = np.empty(len(agent_ids), dtype=object)
+        track_ids[:] = agent_ids
+
+        # map
+        extent = (position.min(axis=0), position.max(axis=0))
+        map_location = str(meta.get("map", "unknown"))
+        raster = None
+        if self.raster_dir is not None and dataset == "nuscenes":
+            raster_file = nuscenes_raster.raster_path(self.raster_dir, map_location)
+            raster = nuscenes_raster.load_packed_raster(raster_file) if raster_file is not None else None
+        map_data = _build_map(data["map_features"], dataset, item, scene, raster, extent, self.raster_margin)
+
+        rec = Recording(
+            log_id=scene,
+            source=dataset,
+            map_location=map_location,
+            license=LICENSES.get(dataset, f"see the {dataset} dataset terms"),
+            origin_file=str(item),
+            timestamps_us=np.round(ts * 1e6).astype(np.int64),
+            ego_poses=np.concatenate([position, heading[:, None]], axis=1),
+            ego_velocities=ego_vel,
+            ego_accelerations=ego_acc,
+            ego_size=np.array([ego_len, ego_wid, ego_hgt]),
+            track_ids=track_ids,
+            track_types=types,
+            track_sizes=sizes,
+            track_poses=poses,
+            track_velocities=velocities,
+            track_valid=agent_valid,
+            map=map_data,
+            traffic_light_lane_ids=light_ids,
+            traffic_light_red=light_red,
+        )
+        if dataset == "nuscenes":
+            for frame in self.camera_frames():
+                step = nuscenes_camera.matching_step(frame, rec, str(meta.get("date", "")))
+                if step is not None:
+                    rec.cameras[step] = frame.camera
+        return rec
