@@ -1,0 +1,281 @@
+"""The ``export`` stage (reduce): SFT (LLaMA-Factory), RL (EasyR1, optional verl), stats and dataset card.
+
+Inputs: ``ingest`` scene shards (images, ego history, command, source, license), ``cot`` shards (one row per
+exported sample: ``token``, ``candidate_id``, ``kind``, ``poses``, ``answer``) and ``stats`` (``stats.json``).
+Writes under ``runs/<run>/export/``::
+
+    README.md  dataset_info.json  stats.json
+    sft/train-0000i-of-0000N.parquet          (one shard per cot shard)
+    rl/data/train-0000i-of-0000N.parquet      (one shard per cot shard, test tokens removed)
+    rl/data/test-00000-of-00001.parquet
+    rl/verl/{train,test}-*.parquet            (with verl: true)
+
+Every answer's ``future_trajectory`` is re-rendered from the sample's poses with ``stats.json``. Rows are
+ordered by (token, candidate_id); same inputs and config give byte-identical files, and a rerun rewrites the
+folders (stale shards of an earlier plan are deleted), so no row is ever duplicated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fte_pipeline.export.dataset_card import CardFacts, render_card
+from fte_pipeline.export.hf import image_cell, shard_name
+from fte_pipeline.export.prompt import scene_user_prompt
+from fte_pipeline.export.rl import easyr1_record, easyr1_table, verl_record, verl_table
+from fte_pipeline.export.sft import dataset_info_entry, render_answer, sft_record, sft_table
+from fte_pipeline.export.trajectory_text import TrajectoryStats
+from fte_pipeline.runner.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text
+from fte_pipeline.runner.manifest import load_manifest
+from fte_pipeline.runner.registry import STAGES
+from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
+from fte_pipeline.scene.codec import arrow_to_poses
+from fte_pipeline.scene.datatypes import Scene
+from fte_pipeline.scene.io import read_scene_tokens, read_scenes
+
+SFT_DIR = "sft"
+RL_DIR = "rl/data"
+VERL_DIR = "rl/verl"
+HUMAN_KIND = "human"
+
+
+@dataclass
+class ExportConfig:
+    test_fraction: float = field(
+        default=0.05, metadata={"help": "share of scene tokens in the RL test split (the smallest sha256(token) first)"}
+    )
+    test_tokens_file: str = field(
+        default="", metadata={"help": "file with one RL test token per line; overrides test_fraction when set"}
+    )
+    verl: bool = field(default=False, metadata={"help": "also write the verl variant under rl/verl/"})
+    bev_fallback: bool = field(
+        default=True, metadata={"help": "render a BEV image for scenes without a camera (else skip them as failures)"}
+    )
+    image_path_prefix: str = field(
+        default="", metadata={"help": "prefix of the provenance path stored beside each embedded image, e.g. navsim/"}
+    )
+    dataset_name: str = field(default="fte_sft", metadata={"help": "LLaMA-Factory dataset name in dataset_info.json"})
+    data_source: str = field(default="fte_navsim", metadata={"help": "verl data_source of every RL row"})
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.test_fraction < 1.0:
+            raise ValueError(f"export.test_fraction must be in [0, 1), got {self.test_fraction}")
+
+
+@dataclass
+class _SceneFacts:
+    """What the export needs of one scene."""
+
+    image: dict
+    view: str
+    prompt: str
+    gt: np.ndarray
+    source: str
+    license: str
+
+
+def scene_image(scene: Scene, config: ExportConfig) -> tuple[dict, str] | None:
+    """The scene's HF Image cell and its view ("camera" or "bev"); None if it has no camera and no fallback."""
+    base = f"{config.image_path_prefix}{scene.source}/{scene.log_id}"
+    if scene.camera is not None and scene.camera.jpeg:
+        return image_cell(scene.camera.jpeg, f"{base}/{scene.camera.name}/{scene.token}.jpg"), "camera"
+    if not config.bev_fallback:
+        return None
+    from fte_pipeline.visualization.bev import scene_png_bytes
+
+    png = scene_png_bytes(scene, show_gt=False, show_route=scene.has_route, title=f"BEV {scene.token}")
+    return image_cell(png, f"{base}/BEV/{scene.token}.png"), "bev"
+
+
+def choose_test_tokens(tokens: list[str], config: ExportConfig) -> set[str]:
+    """The RL test split: the tokens listed in ``test_tokens_file``, else the ``ceil(fraction * n)`` tokens with the
+    smallest sha256 (deterministic, independent of shard layout)."""
+    if config.test_tokens_file:
+        path = Path(config.test_tokens_file)
+        if not path.exists():
+            raise FileNotFoundError(f"export.test_tokens_file: {path} does not exist")
+        wanted = {line.split("\t")[0].strip() for line in path.read_text().splitlines() if line.strip()}
+        return wanted & set(tokens)
+    n = int(np.ceil(config.test_fraction * len(tokens)))
+    return set(sorted(set(tokens), key=lambda t: hashlib.sha256(t.encode()).hexdigest())[:n])
+
+
+def _stage_counts(run_dir: Path) -> tuple[dict[str, dict], dict[str, int], dict]:
+    """Per-stage counts from the run's manifests, the select drop-reason totals and the stats config."""
+    counts, reasons, stats_config = {}, defaultdict(int), {}
+    for name in STAGES:
+        if name == "export":
+            continue
+        manifest = load_manifest(run_dir / name)
+        if manifest is None:
+            continue
+        counts[name] = {
+            "status": manifest.get("status", "?"),
+            "rows": manifest.get("num_rows", 0),
+            "skipped_items": manifest.get("num_failures", 0),
+        }
+        if name == "select":
+            for shard in manifest.get("shards", {}).values():
+                for reason, n in shard.get("stats", {}).get("drop_reasons", {}).items():
+                    reasons[reason] += n
+        if name == "stats":
+            stats_config = manifest.get("config", {})
+    return counts, dict(sorted(reasons.items())), stats_config
+
+
+def _clean(folder: Path, keep: set[str]) -> None:
+    """Deletes Parquet shards of an earlier plan and leftover temporary files in ``folder``."""
+    if not folder.is_dir():
+        return
+    for p in folder.iterdir():
+        if p.is_file() and ((p.suffix == ".parquet" and p.name not in keep) or p.name.endswith(".tmp")):
+            p.unlink()
+
+
+class ExportStage(Stage):
+    name = "export"
+    config_cls = ExportConfig
+    inputs = ("ingest", "cot", "stats")
+    kind = "reduce"
+    description = "SFT (LLaMA-Factory) and RL (EasyR1/verl) Parquet shards"
+
+    def run_shard(self, task: ShardTask, config: ExportConfig, ctx: RunContext) -> ShardResult:
+        out = ctx.stage_dir
+        stats_path = next(p for p in task.input_paths("stats") if Path(p).name == "stats.json")
+        stats = TrajectoryStats.load(stats_path)
+        cot_paths = task.input_paths("cot")
+        scene_shard: dict[str, Path] = {}
+        for path in task.input_paths("ingest"):
+            for token in read_scene_tokens(path):
+                scene_shard.setdefault(token, Path(path))
+        all_tokens = [t for p in cot_paths for t in pq.read_table(p, columns=["token"]).column("token").to_pylist()]
+        test_tokens = choose_test_tokens(sorted(set(all_tokens)), config)
+
+        failures: list[Failure] = []
+        n = len(cot_paths)
+        sft_counts = {"human": 0, "expansion": 0}
+        views = {"camera": 0, "bev": 0}
+        sources: dict[str, dict] = {}
+        rl_train_counts, rl_test = 0, []
+        written: dict[str, set[str]] = {SFT_DIR: set(), RL_DIR: set(), VERL_DIR: set()}
+        for i, cot_path in enumerate(ctx.progress(cot_paths, desc="export", unit="shard")):
+            cot = pq.read_table(cot_path)
+            facts = self._scene_facts(cot.column("token").to_pylist(), scene_shard, config, str(cot_path), failures)
+            for f in facts.values():
+                views[f.view] += 1
+                entry = sources.setdefault(f.source, {"scenes": 0, "licenses": set()})
+                entry["scenes"] += 1
+                entry["licenses"].add(f.license)
+            records = self._sft_records(cot, facts, stats, str(cot_path), failures)
+            for r in records:
+                sft_counts["human" if r["kind"] == HUMAN_KIND else "expansion"] += 1
+            name = shard_name("train", i, n)
+            atomic_write_parquet(out / SFT_DIR / name, sft_table(records))
+            written[SFT_DIR].add(name)
+            rows = {t: easyr1_record(t, f.image, f.prompt, f.gt) for t, f in sorted(facts.items())}
+            train = [r for t, r in rows.items() if t not in test_tokens]
+            rl_test += [r for t, r in rows.items() if t in test_tokens]
+            rl_train_counts += len(train)
+            atomic_write_parquet(out / RL_DIR / name, easyr1_table(train))
+            written[RL_DIR].add(name)
+            if config.verl:
+                atomic_write_parquet(out / VERL_DIR / name, verl_table([verl_record(r, "train", j, config.data_source) for j, r in enumerate(train)]))
+                written[VERL_DIR].add(name)
+        rl_test.sort(key=lambda r: r["answer"]["token"])
+        test_name = shard_name("test", 0, 1)
+        atomic_write_parquet(out / RL_DIR / test_name, easyr1_table(rl_test))
+        written[RL_DIR].add(test_name)
+        if config.verl:
+            atomic_write_parquet(out / VERL_DIR / test_name, verl_table([verl_record(r, "test", j, config.data_source) for j, r in enumerate(rl_test)]))
+            written[VERL_DIR].add(test_name)
+        for folder, keep in written.items():
+            _clean(out / folder, keep)
+
+        atomic_write_bytes(out / "stats.json", Path(stats_path).read_bytes())
+        atomic_write_json(out / "dataset_info.json", {config.dataset_name: dataset_info_entry(SFT_DIR)})
+        counts, reasons, stats_config = _stage_counts(ctx.run_dir)
+        card = CardFacts(
+            run=ctx.run_dir.name,
+            sources={k: {"scenes": v["scenes"], "licenses": sorted(v["licenses"])} for k, v in sources.items()},
+            stage_counts=counts,
+            drop_reasons=reasons,
+            sft_rows=sft_counts,
+            rl_rows={"train": rl_train_counts, "test": len(rl_test)},
+            views=views,
+            stats=stats,
+            stats_config=stats_config,
+            verl=config.verl,
+            dataset_name=config.dataset_name,
+            failures=len(failures),
+        )
+        atomic_write_text(out / "README.md", render_card(card))
+        artifacts = ["README.md", "dataset_info.json", "stats.json", "sft", "rl"]
+        summary = {
+            "rows": sft_counts["human"] + sft_counts["expansion"],
+            "sft": sft_counts,
+            "rl": {"train": rl_train_counts, "test": len(rl_test)},
+            "views": views,
+        }
+        return ShardResult(failures=failures, artifacts=artifacts, stats=summary)
+
+    @staticmethod
+    def _scene_facts(
+        tokens: list[str], scene_shard: dict[str, Path], config: ExportConfig, source: str, failures: list[Failure]
+    ) -> dict[str, _SceneFacts]:
+        """Image, prompt and GT of every scene of ``tokens`` (missing / unusable scenes become failures)."""
+        wanted = sorted(set(tokens))
+        by_shard: dict[Path, list[str]] = defaultdict(list)
+        for token in wanted:
+            if token in scene_shard:
+                by_shard[scene_shard[token]].append(token)
+            else:
+                failures.append(Failure(source, "scene not found in the ingest shards", scene=token, field="token"))
+        facts: dict[str, _SceneFacts] = {}
+        for path, shard_tokens in sorted(by_shard.items()):
+            for scene in read_scenes(path, shard_tokens):
+                try:
+                    image = scene_image(scene, config)
+                    if image is None:
+                        failures.append(Failure(str(path), "no camera image and bev_fallback is off", scene=scene.token, field="camera"))
+                        continue
+                    prompt = scene_user_prompt(scene)
+                except ValueError as exc:
+                    failures.append(Failure(str(path), str(exc), scene=scene.token, field="ego.history_poses"))
+                    continue
+                facts[scene.token] = _SceneFacts(image[0], image[1], prompt, scene.ego.future_poses, scene.source, scene.license)
+        return facts
+
+    @staticmethod
+    def _sft_records(
+        cot: pa.Table, facts: dict[str, _SceneFacts], stats: TrajectoryStats, source: str, failures: list[Failure]
+    ) -> list[dict]:
+        """SFT records of one cot shard, ordered by (token, candidate_id); bad samples become failures."""
+        tokens = cot.column("token").to_pylist()
+        ids = cot.column("candidate_id").to_pylist()
+        kinds = cot.column("kind").to_pylist()
+        answers = cot.column("answer").to_pylist()
+        poses = arrow_to_poses(cot.column("poses"))
+        records, seen = [], set()
+        for i in sorted(range(len(tokens)), key=lambda j: (tokens[j], ids[j])):
+            token = tokens[i]
+            if token not in facts:
+                continue  # already recorded as a scene failure
+            if ids[i] in seen:
+                failures.append(Failure(source, f"duplicate sample {ids[i]!r}", scene=token, field="candidate_id"))
+                continue
+            seen.add(ids[i])
+            try:
+                answer = render_answer(answers[i] or "", poses[i], stats)
+            except ValueError as exc:
+                failures.append(Failure(source, f"sample {ids[i]!r}: {exc}", scene=token, field="answer"))
+                continue
+            f = facts[token]
+            records.append(sft_record(token, ids[i], kinds[i], f.image, f.prompt, answer))
+        return records
