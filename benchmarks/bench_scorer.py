@@ -1,0 +1,197 @@
+"""Scorer throughput on one CPU core: 64 candidates per scene for every bundled scene.
+
+Scenes: ``--run NAME`` reads ``<runs-root>/NAME/ingest``; ``--scenes PATH ...`` reads scene shards; by
+default the bundled sample (``stages/ingest.yaml``: data/sample) is ingested into a temporary run.
+Candidates per scene: the logged GT plus 63 realistic perturbations of it (speed scaling, smooth lateral
+offsets up to about a lane, braking, constant velocity), deterministic per scene token.
+
+Per scene, the end-to-end call ``score_trajectories(scene, candidates)`` is timed cold (it builds the
+scene's map indices and observation and plans the PDM-Closed reference, then scores all 64). The
+PDM-Closed share is timed separately on the same scene (``reference_trajectory``), and the scoring-only
+share with that reference given. Peak RSS is printed against the number of scenes processed.
+
+The LAST line is ``traj_per_s=<float> scenes=<int> human_pdms_mean=<float>`` where ``traj_per_s`` is
+end-to-end (PDM-Closed included) candidates per second over all scored scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS"):
+    os.environ[_var] = "1"
+
+import resource  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import zlib  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from fte_pipeline.geometry.se2 import wrap_angle  # noqa: E402
+from fte_pipeline.scene.datatypes import EGO_FUTURE_TIMES, Scene  # noqa: E402
+from fte_pipeline.scene.io import read_scene_tokens, read_scenes  # noqa: E402
+
+K = 64
+
+
+def pin_to_one_core(core: int | None) -> int:
+    """Restricts this process to one CPU core (default: the first allowed one); returns it."""
+    allowed = sorted(os.sched_getaffinity(0))
+    chosen = allowed[0] if core is None else core
+    os.sched_setaffinity(0, {chosen})
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    return chosen
+
+
+def _resample_along(gt: np.ndarray, arc: np.ndarray) -> np.ndarray:
+    """(8, 2) points at arc lengths ``arc`` along [origin + gt] (extrapolated straight past the end)."""
+    pts = np.vstack([[0.0, 0.0], gt[:, :2]])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    end_dir = np.array([np.cos(gt[-1, 2]), np.sin(gt[-1, 2])])
+    x = np.interp(arc, cum, pts[:, 0]) + np.maximum(arc - cum[-1], 0.0) * end_dir[0]
+    y = np.interp(arc, cum, pts[:, 1]) + np.maximum(arc - cum[-1], 0.0) * end_dir[1]
+    return np.stack([x, y], axis=-1)
+
+
+def _with_headings(xy: np.ndarray, fallback: float) -> np.ndarray:
+    """(8, 3) from (8, 2) positions, heading = direction of travel (``fallback`` when not moving)."""
+    d = np.diff(np.vstack([[0.0, 0.0], xy]), axis=0)
+    moving = np.linalg.norm(d, axis=1) > 0.05
+    heading = np.where(moving, np.arctan2(d[:, 1], d[:, 0]), np.nan)
+    last = fallback
+    for i in range(len(heading)):
+        last = heading[i] = last if np.isnan(heading[i]) else heading[i]
+    return np.concatenate([xy, wrap_angle(heading)[:, None]], axis=1)
+
+
+def perturbed_candidates(scene: Scene, k: int = K, seed: int = 0) -> np.ndarray:
+    """(k, 8, 3): the GT first, then k - 1 perturbations (deterministic per token and seed)."""
+    rng = np.random.default_rng([seed, zlib.crc32(scene.token.encode())])
+    gt = scene.ego.future_poses.astype(np.float64)
+    t = EGO_FUTURE_TIMES
+    pts = np.vstack([[0.0, 0.0], gt[:, :2]])
+    arc_gt = np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+    v0 = float(np.hypot(*scene.ego.velocity))
+    out = [gt]
+    for i in range(k - 1):
+        mode = i % 4
+        if mode == 0:  # faster / slower along the same path
+            arc = arc_gt * rng.uniform(0.6, 1.35)
+        elif mode == 1:  # constant acceleration from the current speed
+            arc = np.maximum(v0 * t + 0.5 * rng.uniform(-3.0, 2.0) * t**2, 0.0)
+            arc = np.maximum.accumulate(arc)
+        elif mode == 2:  # braking to a stop
+            decel = rng.uniform(1.0, 5.0)
+            stop = v0 / decel if decel > 0 else np.inf
+            tt = np.minimum(t, stop)
+            arc = v0 * tt - 0.5 * decel * tt**2
+        else:  # GT speed profile with noise
+            arc = np.maximum.accumulate(np.maximum(arc_gt * (1 + rng.normal(0, 0.05)) + rng.normal(0, 0.3, 8).cumsum() * 0.2, 0))
+        xy = _resample_along(gt, arc)
+        # a smooth lateral shift over the travelled distance (a lane change needs ~15 m of travel)
+        u = arc / max(float(arc[-1]), 1e-6)
+        amplitude = np.clip(rng.normal(0.0, 1.3), -4.0, 4.0) * min(1.0, float(arc[-1]) / 15.0)
+        lateral = amplitude * (3 * u**2 - 2 * u**3)
+        normal_heading = np.interp(arc, np.concatenate([[0.0], arc_gt]), np.concatenate([[0.0], gt[:, 2]])) + np.pi / 2
+        xy = xy + lateral[:, None] * np.stack([np.cos(normal_heading), np.sin(normal_heading)], axis=-1)
+        out.append(_with_headings(xy, float(gt[0, 2]) if arc[-1] < 0.05 else 0.0))
+    return np.stack(out)
+
+
+def scene_shard_paths(args) -> list[Path]:
+    from fte_pipeline.runner.executor import run_stage
+    from fte_pipeline.runner.manifest import completed_outputs
+
+    if args.scenes:
+        return [Path(p) for p in args.scenes]
+    if args.run:
+        outputs = completed_outputs(Path(args.runs_root) / args.run / "ingest")
+        if outputs is None:
+            sys.exit(f"bench_scorer: {Path(args.runs_root) / args.run / 'ingest'} has no completed ingest stage")
+        return outputs
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scorer_"))
+    manifest = run_stage("ingest", tmp / "run", show_progress=False)
+    return completed_outputs(tmp / "run" / "ingest") or sys.exit(f"bench_scorer: ingest failed: {manifest['status']}")
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", help="read scenes from <runs-root>/<run>/ingest instead of ingesting the sample")
+    parser.add_argument("--runs-root", default="runs")
+    parser.add_argument("--scenes", nargs="+", help="scene shard files")
+    parser.add_argument("--k", type=int, default=K, help="candidates per scene, GT included (default 64)")
+    parser.add_argument("--core", type=int, help="CPU core to pin to (default: the first allowed)")
+    parser.add_argument("--max-scenes", type=int, default=0, help="stop after this many scenes (0 = all)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    paths = scene_shard_paths(args)
+    core = pin_to_one_core(args.core)
+    from fte_pipeline.scoring.api import ScoringInputError, score_trajectories
+    from fte_pipeline.scoring.pdm_closed import reference_trajectory
+
+    total = sum(len(read_scene_tokens(p)) for p in paths)
+    print(f"bench_scorer: {total} scenes in {len(paths)} shards, K={args.k} candidates/scene, pinned to core {core}")
+    full_s, ref_s, score_s, human, rss = [], [], [], [], []
+    skipped: list[str] = []
+    done = 0
+    for path in paths:
+        for scene in read_scenes(path):
+            if args.max_scenes and done + len(skipped) >= args.max_scenes:
+                break
+            cands = perturbed_candidates(scene, args.k, args.seed)
+            try:
+                t0 = time.perf_counter()
+                table = score_trajectories(scene, cands)
+                t1 = time.perf_counter()
+            except ScoringInputError as exc:
+                skipped.append(f"{scene.token}: {exc}")
+                continue
+            ref = reference_trajectory(scene)
+            t2 = time.perf_counter()
+            score_trajectories(scene, cands, reference=ref)
+            t3 = time.perf_counter()
+            reference_trajectory(scene)
+            t4 = time.perf_counter()
+            full_s.append(t1 - t0)
+            score_s.append(t3 - t2)
+            ref_s.append(t4 - t3)
+            human.append(float(table["pdms"].iloc[0]))
+            done += 1
+            if done & (done - 1) == 0 or done == total:
+                rss.append((done, peak_rss_mb()))
+    if not full_s:
+        print("bench_scorer: no scene could be scored")
+        return 1
+    if rss[-1][0] != done:
+        rss.append((done, peak_rss_mb()))
+    ms = lambda xs: f"median {1e3 * statistics.median(xs):.1f} ms, mean {1e3 * statistics.fmean(xs):.1f} ms"  # noqa: E731
+    print(f"end-to-end per scene ({args.k} candidates, cold: indices + PDM-Closed + scoring): {ms(full_s)}")
+    print(f"PDM-Closed reference per scene: {ms(ref_s)}")
+    print(f"scoring only per scene (reference given): {ms(score_s)} -> {args.k * done / sum(score_s):.0f} traj/s")
+    for n, mb in rss:
+        print(f"peak RSS after {n:4d} scenes: {mb:.1f} MB")
+    for s in skipped:
+        print(f"skipped {s}")
+    traj_per_s = args.k * done / sum(full_s)
+    print(f"traj_per_s={traj_per_s:.1f} scenes={done} human_pdms_mean={float(np.mean(human)):.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
