@@ -81,6 +81,20 @@ class VLMResponse:
         return self.error is None
 
 
+def chat_messages(request: VLMRequest, image_part: Callable[[bytes], dict[str, Any]]) -> list[dict[str, Any]]:
+    """OpenAI-style chat messages: [system], few-shot (user, assistant) text turns, then the final user turn
+    holding one ``image_part(image)`` per image followed by the prompt text."""
+    messages: list[dict[str, Any]] = []
+    if request.system:
+        messages.append({"role": "system", "content": request.system})
+    for user, assistant in request.few_shot or []:
+        messages.append({"role": "user", "content": [{"type": "text", "text": user}]})
+        messages.append({"role": "assistant", "content": [{"type": "text", "text": assistant}]})
+    content = [image_part(image) for image in request.images] + [{"type": "text", "text": request.prompt}]
+    messages.append({"role": "user", "content": content})
+    return messages
+
+
 class VLMBackend(ABC):
     """A text generator conditioned on images. Subclasses implement :meth:`generate`."""
 

@@ -1,0 +1,19 @@
+# filter stage defaults (equal to fte_pipeline.filter.stage.FilterConfig); see docs/vlm.md.
+backend: heuristic
+model: ""
+base_url: http://127.0.0.1:8000/v1
+api_key_env: OPENAI_API_KEY
+concurrency: 32
+timeout_s: 120.0
+max_retries: 3
+batch_size: 8
+dtype: auto
+cache_dir: ""
+view: auto
+max_pixels: 262144
+max_tokens: 512
+temperature: 0.0
+parse_retries: 2
+retry_temperature: 0.7
+horizon_s: 4.0
+min_lookahead_m: 10.0
