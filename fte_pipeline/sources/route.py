@@ -174,7 +174,7 @@ def _slice(points: np.ndarray, s0: float, s1: float) -> np.ndarray:
 
 
 def _extend(m: MapData, chain: list[int], ahead_m: float, allowed: set[int] | None) -> list[int]:
-    """Appends successors of the last lane (the straightest one, preferring ``allowed``) until ``ahead_m``."""
+    """Appends successors of the last lane (the straightest one; only ``allowed`` lanes if given) until ``ahead_m``."""
     out = list(chain)
     seen = set(out)
     length = 0.0
@@ -182,7 +182,7 @@ def _extend(m: MapData, chain: list[int], ahead_m: float, allowed: set[int] | No
         if length >= ahead_m:
             break
         succ = [int(s) for s in m.lane_successors[out[-1]] if int(s) not in seen]
-        if allowed is not None and any(s in allowed for s in succ):
+        if allowed is not None:
             succ = [s for s in succ if s in allowed]
         if not succ:
             break

@@ -124,11 +124,15 @@ def _str_array(values) -> np.ndarray:
 
 
 def _ego(rec: Recording, t0: int, token: str) -> tuple[EgoState, np.ndarray]:
-    """The ego state of window t0 and its (51, 3) local path t0 ... t0 + 5 s (for route matching)."""
+    """The ego state of window t0 and its (51, 3) local path t0 ... t0 + 5 s (for route matching).
+
+    Raises SourceError when an ego pose / velocity / acceleration of any recorded window step is non-finite.
+    """
     origin = rec.ego_poses[t0]
     hist = t0 + HISTORY_STEPS
     hist_valid = hist >= 0
-    used = np.concatenate([hist[hist_valid], np.arange(t0, t0 + NUM_AHEAD + 1)])
+    window = t0 + AGENT_STEPS
+    used = window[window >= 0]  # the ego must be known at every recorded step of the window
     for name in ("ego_poses", "ego_velocities", "ego_accelerations"):
         arr = getattr(rec, name)[used]
         bad = ~np.isfinite(arr).all(axis=1)

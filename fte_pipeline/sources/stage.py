@@ -1,0 +1,177 @@
+"""The ``ingest`` stage: raw driving logs of every configured source -> canonical scene shards.
+
+Planning lists each source's raw items (``SourceAdapter.discover``, sorted) and groups
+``logs_per_shard`` consecutive items of one source into a task; task ``i`` of ``N`` writes
+``scenes-0000i-of-0000N.parquet`` (one row per scene, the codec of docs/data-model.md). A task
+loads each item into a :class:`~fte_pipeline.sources.base.Recording`, cuts its windows
+(:mod:`fte_pipeline.sources.windowing`) and validates every scene. Bad input never stops the run:
+an unreadable item, an unusable window or a scene failing validation is skipped and recorded as
+a ``Failure`` naming the file, scene and field; a bad agent is dropped and its scene kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from fte_pipeline.runner.config import PACKAGE_ROOT
+from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
+from fte_pipeline.scene.datatypes import NUM_FUTURE, NUM_HISTORY, Agents, EgoState, MapData, Ragged, Route, Scene
+from fte_pipeline.scene.io import scenes_to_table
+from fte_pipeline.scene.validate import validate_scene
+from fte_pipeline.sources.base import SourceError
+from fte_pipeline.sources.registry import get_adapter
+from fte_pipeline.sources.windowing import WindowConfig, cut_windows
+
+REPO_ROOT = PACKAGE_ROOT.parent
+DEFAULT_SOURCES = ({"type": "av2", "root": "data/sample/av2"},)
+
+
+@dataclass
+class IngestConfig:
+    """Options of ``fte ingest`` (defaults equal ``stages/ingest.yaml``)."""
+
+    sources: list[dict] = field(
+        default_factory=lambda: [dict(s) for s in DEFAULT_SOURCES],
+        metadata={
+            "help": "raw data to ingest: a list of {type, root} (type = an adapter of fte_pipeline.sources.registry; "
+            "a relative root is looked up in the working directory, then in the repository); on the command line "
+            "give TYPE:ROOT items, e.g. --sources av2:../shared/data/av2/sensor"
+        },
+    )
+    stride_s: float = field(default=0.5, metadata={"help": "seconds between consecutive scene t0 (multiple of 0.1)"})
+    map_radius: float = field(default=100.0, metadata={"help": "metres around the ego t0 within which map objects are kept"})
+    agent_radius: float = field(
+        default=60.0, metadata={"help": "metres; an object is kept if this close to the ego at any step of the window"}
+    )
+    camera_windows: bool = field(
+        default=True,
+        metadata={"help": "also cut a scene at every camera frame lacking the full 1.5 s history (history extrapolated)"},
+    )
+    logs_per_shard: int = field(default=1, metadata={"help": "raw logs (items) per output shard / task"})
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    type: str
+    root: str
+
+
+def parse_sources(items: list[Any]) -> list[SourceSpec]:
+    """``{type, root}`` dicts or ``"type:root"`` strings -> specs; raises ValueError naming a bad item."""
+    out = []
+    for item in items:
+        if isinstance(item, dict) and set(item) == {"type", "root"}:
+            out.append(SourceSpec(str(item["type"]), str(item["root"])))
+        elif isinstance(item, str) and ":" in item:
+            kind, _, root = item.partition(":")
+            out.append(SourceSpec(kind, root))
+        else:
+            raise ValueError(f"ingest.sources: {item!r} is neither {{type, root}} nor 'type:root'")
+    return out
+
+
+def resolve_root(root: str) -> Path:
+    """An absolute path, or a relative one under the working directory, else under the repository."""
+    path = Path(root).expanduser()
+    if path.is_absolute() or path.exists():
+        return path.resolve()
+    return (REPO_ROOT / path).resolve()
+
+
+def window_config(config: IngestConfig) -> WindowConfig:
+    return WindowConfig(
+        stride_s=config.stride_s, map_radius=config.map_radius, agent_radius=config.agent_radius, camera_windows=config.camera_windows
+    )
+
+
+def _empty_scene_table() -> pa.Table:
+    """A zero-row table with the column types of a real scene shard (for shards whose every item failed)."""
+    empty2 = Ragged.empty((2,))
+    empty_i = Ragged.empty((), np.int64)
+    strs = np.zeros(0, dtype=object)
+    no_lanes = MapData(
+        lane_ids=strs, lane_centerlines=empty2, lane_polygons=empty2, lane_is_intersection=np.zeros(0, bool),
+        lane_types=strs, lane_left_marks=strs, lane_right_marks=strs, lane_successors=empty_i, lane_predecessors=empty_i,
+        lane_left_neighbors=np.zeros(0, np.int64), lane_right_neighbors=np.zeros(0, np.int64), area_ids=strs,
+        area_layers=np.zeros(0, np.int8), area_polygons=empty2, area_holes=empty2, area_hole_owner=np.zeros(0, np.int64),
+    )
+    ego = EgoState(
+        history_poses=np.zeros((NUM_HISTORY, 3)), history_velocities=np.zeros((NUM_HISTORY, 2)),
+        history_accelerations=np.zeros((NUM_HISTORY, 2)), future_poses=np.zeros((NUM_FUTURE, 3)), size=np.ones(3),
+        command=np.zeros(4, np.int8), command_source="gt_future", global_pose=np.zeros(3),
+    )
+    prototype = Scene("0" * 16, "", "", "", 0, "", ego, Agents.empty(), no_lanes, Route(strs, np.zeros((0, 3)), "gt_future"))
+    return scenes_to_table([prototype]).slice(0, 0)
+
+
+class IngestStage(Stage):
+    name = "ingest"
+    config_cls = IngestConfig
+    output_prefix = "scenes"
+    description = "real driving logs (AV2, ScenarioNet, ...) -> canonical NAVSIM-style scene shards"
+
+    def plan(self, config: IngestConfig, ctx: RunContext) -> list[ShardTask]:
+        if config.logs_per_shard < 1:
+            raise ValueError(f"ingest.logs_per_shard must be >= 1, got {config.logs_per_shard}")
+        groups: list[tuple[str, list[Path]]] = []
+        for spec in parse_sources(config.sources):
+            adapter = get_adapter(spec.type)
+            root = resolve_root(spec.root)
+            if not root.exists():
+                raise FileNotFoundError(f"ingest source {spec.type!r}: root {spec.root!r} ({root}) does not exist")
+            items = adapter.discover(root)
+            if not items:
+                raise FileNotFoundError(f"ingest source {spec.type!r}: no raw logs found below {root}")
+            for k in range(0, len(items), config.logs_per_shard):
+                groups.append((spec.type, list(items[k : k + config.logs_per_shard])))
+        n = len(groups)
+        return [
+            ShardTask(i, n, {kind: items}, output=f"{self.output_prefix}-{i:05d}-of-{n:05d}.parquet")
+            for i, (kind, items) in enumerate(groups)
+        ]
+
+    def run_shard(self, task: ShardTask, config: IngestConfig, ctx: RunContext) -> ShardResult:
+        ((kind, items),) = task.inputs.items()
+        adapter = get_adapter(kind)
+        wcfg = window_config(config)
+        scenes: list[Scene] = []
+        failures: list[Failure] = []
+        for item in ctx.progress(items, desc=f"ingest {kind} [{task.index + 1}/{task.num_tasks}]", unit="log"):
+            try:
+                recording = adapter.load(Path(item))
+                built, dropped = cut_windows(recording, wcfg)
+            except SourceError as exc:
+                failures.append(Failure(exc.source, exc.detail, exc.scene, exc.field))
+                continue
+            except Exception as exc:  # any other defect of this item's data: record it, go on with the rest
+                failures.append(Failure(str(item), f"{type(exc).__name__}: {exc}"))
+                continue
+            failures.extend(dropped)
+            for scene in built:
+                problems = validate_scene(scene)
+                if problems:
+                    failures.extend(Failure(recording.origin_file, p.message, p.scene, p.field) for p in problems)
+                else:
+                    scenes.append(scene)
+        table = scenes_to_table(scenes) if scenes else _empty_scene_table()
+        return ShardResult(
+            table=table,
+            failures=failures,
+            stats={"scenes_per_source": {kind: len(scenes)}, "logs": len(items), "rows": len(scenes)},
+        )
+
+    def finalize(self, config: IngestConfig, ctx: RunContext, manifest: dict[str, Any]) -> dict[str, Any]:
+        counts: dict[str, int] = {}
+        for entry in manifest["shards"].values():
+            for kind, n in entry.get("stats", {}).get("scenes_per_source", {}).items():
+                counts[kind] = counts.get(kind, 0) + int(n)
+        counts = dict(sorted(counts.items()))
+        log = ctx.logger()
+        for kind, n in counts.items():
+            log.info("ingest: %d scenes from %s", n, kind)
+        return {"summary": {"scenes_per_source": counts, "num_scenes": sum(counts.values()), "num_failures": manifest["num_failures"]}}

@@ -1,0 +1,10 @@
+# ingest: raw driving logs -> canonical scene shards (runs/<run>/ingest/scenes-*.parquet).
+# These values equal the defaults of fte_pipeline.sources.stage.IngestConfig; `fte ingest --help` documents each.
+sources:
+  - type: av2
+    root: data/sample/av2
+stride_s: 0.5
+map_radius: 100.0
+agent_radius: 60.0
+camera_windows: true
+logs_per_shard: 1
