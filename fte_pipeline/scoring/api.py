@@ -1,0 +1,176 @@
+"""Public scoring API: NAVSIM PDMS (v1.1) and EPDMS (HEAD) for K candidates of one scene in one call.
+
+Columns of the returned DataFrame (one row per candidate, in order), float64 unless noted:
+``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (HEAD / EPDMS sub-scores, human-filtered when
+``ScorerConfig.human_penalty_filter``; ``c`` is v1.1 comfort), ``pdms`` (v1.1), ``epdms`` (HEAD),
+``nc_v1, ddc_v1, ep_v1, ttc_v1`` (the v1.1 sub-scores PDMS is built from, unfiltered),
+``valid`` bool, ``error`` str, ``ep_reference`` str ("pdm_closed" / "given").
+Rows with NaN/inf or absurd poses get ``valid=False``, every score 0 and the reason in ``error``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
+from fte_pipeline.scoring import aggregate
+from fte_pipeline.scoring.config import ScorerConfig
+from fte_pipeline.scoring.context import SceneContext, ScoringInputError, build_context
+from fte_pipeline.scoring.metrics.evaluate import raw_metrics
+from fte_pipeline.scoring.simulation import simulate, simulate_poses
+
+__all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_human", "simulate_candidates",
+           "scene_context", "SCORE_COLUMNS"]
+
+SCORE_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
+                 "nc_v1", "ddc_v1", "ep_v1", "ttc_v1")
+#: Largest |x| or |y| (m) accepted in a 4 s trajectory; beyond it a row is invalid.
+MAX_ABS_COORD = 1000.0
+
+
+@dataclass
+class _Reference:
+    """A simulated reference rollout's raw metrics (scalars)."""
+
+    metrics: dict[str, float]
+
+
+class _LRU(OrderedDict):
+    def get_or(self, key, size: int, make):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = make()
+        self[key] = value
+        while len(self) > max(size, 1):
+            self.popitem(last=False)
+        return value
+
+
+_CONTEXTS: _LRU = _LRU()
+_REFERENCES: _LRU = _LRU()
+_HUMAN: _LRU = _LRU()
+
+
+def scene_context(scene: Scene, config: ScorerConfig | None = None) -> SceneContext:
+    """The cached per-scene structures (raises ScoringInputError for unscorable scenes)."""
+    config = config or ScorerConfig()
+    return _CONTEXTS.get_or((scene.token, config), config.pdm_cache_size, lambda: build_context(scene, config))
+
+
+def simulate_candidates(scene: Scene, candidates: np.ndarray, config: ScorerConfig | None = None) -> np.ndarray:
+    """(K, 41, 11) LQR + bicycle rollouts of (K, 8, 3) ego-frame candidates (e.g. to pass as a later frame's
+    ``previous_states``)."""
+    ctx = scene_context(scene, config)
+    return simulate_poses(np.asarray(candidates, dtype=np.float64), ctx.start)
+
+
+def _reference_metrics(scene: Scene, ctx: SceneContext, config: ScorerConfig, reference: np.ndarray | None) -> _Reference:
+    if reference is not None:
+        states = simulate_poses(reference[None], ctx.start)
+    else:
+        from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+
+        def make() -> np.ndarray:
+            return simulate(pdm_closed_path(ctx, config)[None], ctx.start)
+
+        states = _REFERENCES.get_or((scene.token, config), config.pdm_cache_size, make)
+    m = raw_metrics(ctx, states, config, use_history=False)
+    return _Reference({k: float(v[0]) for k, v in m.items()})
+
+
+def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    finite = np.isfinite(candidates).all(axis=(1, 2))
+    absurd = np.abs(np.nan_to_num(candidates[..., :2], nan=0.0, posinf=0.0, neginf=0.0)).max(axis=(1, 2)) > MAX_ABS_COORD
+    errors = [
+        "" if f and not a else ("non-finite pose value (NaN/inf)" if not f else f"pose beyond {MAX_ABS_COORD:g} m")
+        for f, a in zip(finite, absurd)
+    ]
+    return finite & ~absurd, errors
+
+
+def _columns(raw: dict[str, np.ndarray], ref: _Reference, config: ScorerConfig, human: dict[str, float] | None) -> dict:
+    r = ref.metrics
+    mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
+    ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
+    cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
+    cols["ep"] = aggregate.ego_progress_v2(raw["progress"], mult_v2, r["progress"], ref_mult_v2, config)
+    cols["ep_v1"] = aggregate.ego_progress_v1(
+        raw["progress"], raw["nc_v1"] * raw["dac"], r["progress"], r["nc_v1"] * r["dac"], config
+    )
+    cols["pdms"] = aggregate.pdms_v1(cols["nc_v1"], cols["dac"], cols["ep_v1"], cols["ttc_v1"], cols["c"], config)
+    if human is not None:
+        cols = aggregate.apply_human_filter(cols, human)
+    cols["epdms"] = aggregate.epdms(cols, config)
+    return cols
+
+
+def _human_metrics(scene: Scene, ctx: SceneContext, config: ScorerConfig) -> dict[str, float]:
+    """The logged human future scored alone (no history => HC 1, EP self-normalised), HEAD columns."""
+
+    def make():
+        states = simulate_poses(np.asarray(scene.ego.future_poses, dtype=np.float64)[None], ctx.start)
+        raw = raw_metrics(ctx, states, config, use_history=False)
+        return {k: float(v[0]) for k, v in raw.items()}
+
+    return _HUMAN.get_or((scene.token, config), config.pdm_cache_size, make)
+
+
+def score_trajectories(
+    scene: Scene,
+    candidates: np.ndarray,
+    reference: np.ndarray | None = None,
+    config: ScorerConfig | None = None,
+    *,
+    previous_states: np.ndarray | None = None,
+    previous_dt: float = 0.5,
+) -> pd.DataFrame:
+    """Scores (K, 8, 3) ego-frame candidates (x, y, heading at 0.5..4.0 s, rear axle) of ``scene``.
+
+    Args:
+        reference: (8, 3) EP normalisation reference; None -> this module's PDM-Closed (cached per token).
+        previous_states: (K, 41, 11) simulated states of the same candidates' previous-frame rollouts
+            (e.g. ``simulate_candidates`` on the scene ``previous_dt`` s earlier) -> EC; else EC is NaN.
+    Raises:
+        ValueError: candidates not shaped (K, 8, 3) / reference not (8, 3).
+        ScoringInputError: the scene has no drivable area or no route centerline.
+    """
+    config = config or ScorerConfig()
+    cand = np.asarray(candidates, dtype=np.float64)
+    if cand.ndim != 3 or cand.shape[1:] != (NUM_FUTURE, 3):
+        raise ValueError(f"scene {scene.token}: candidates must be shaped (K, {NUM_FUTURE}, 3), got {cand.shape}")
+    if reference is not None:
+        reference = np.asarray(reference, dtype=np.float64)
+        if reference.shape != (NUM_FUTURE, 3) or not np.isfinite(reference).all():
+            raise ValueError(f"scene {scene.token}: reference must be a finite ({NUM_FUTURE}, 3) array, got {reference.shape}")
+    if previous_states is not None and np.shape(previous_states) != (len(cand), 41, 11):
+        raise ValueError(f"scene {scene.token}: previous_states must be ({len(cand)}, 41, 11), got {np.shape(previous_states)}")
+    ctx = scene_context(scene, config)
+    valid, errors = _validate_rows(cand)
+    k = len(cand)
+    frame = pd.DataFrame({c: np.zeros(k) for c in SCORE_COLUMNS})
+    good = np.flatnonzero(valid)
+    if len(good):
+        ref = _reference_metrics(scene, ctx, config, reference)
+        human = _human_metrics(scene, ctx, config) if config.human_penalty_filter else None
+        states = simulate_poses(cand[good], ctx.start)
+        prev = None if previous_states is None else (np.asarray(previous_states, dtype=np.float64)[good], previous_dt)
+        raw = raw_metrics(ctx, states, config, use_history=True, previous=prev)
+        cols = _columns(raw, ref, config, human)
+        for c in SCORE_COLUMNS:
+            frame.loc[good, c] = cols[c]
+    if len(good) < k:
+        frame.loc[~valid, "ec"] = np.nan if previous_states is None else 0.0
+    frame["valid"] = valid
+    frame["error"] = errors
+    frame["ep_reference"] = "pdm_closed" if reference is None else "given"
+    return frame
+
+
+def score_human(scene: Scene, config: ScorerConfig | None = None) -> pd.DataFrame:
+    """One-row DataFrame: the logged GT (``scene.ego.future_poses``) scored like a candidate."""
+    return score_trajectories(scene, np.asarray(scene.ego.future_poses)[None], None, config)

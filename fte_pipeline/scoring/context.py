@@ -1,0 +1,159 @@
+"""Per-scene structures the scorer precomputes once (map indices, observations, centerline, history)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fte_pipeline.geometry.se2 import wrap_angle
+from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, EGO_HISTORY_TIMES, MapLayer, Scene
+from fte_pipeline.scoring.config import ScorerConfig
+from fte_pipeline.scoring.map_index import PolygonIndex, PolylineIndex
+from fte_pipeline.scoring.observation import STEPS_V1, STEPS_V2, Observation, build_observation
+from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, initial_state
+from fte_pipeline.scene.datatypes import TRAFFIC_LIGHT_TIMES
+
+
+class ScoringInputError(ValueError):
+    """A scene cannot be scored (missing drivable area, route/centerline, ...); names the scene token."""
+
+    def __init__(self, token: str, what: str):
+        super().__init__(f"scene {token}: {what}")
+        self.token = token
+        self.what = what
+
+
+@dataclass
+class RedLights:
+    """Red lane-connector polygons on the route: ``rings[j]`` (n, 2), ``active`` (J, 41) per 0.1 s step."""
+
+    rings: list[np.ndarray]
+    indices: list[PolygonIndex]
+    bbox: np.ndarray
+    active: np.ndarray
+
+
+@dataclass
+class SceneContext:
+    """Everything per scene that does not depend on the candidates (ego t0 frame).
+
+    Attributes:
+        start: (11,) initial ego state.
+        drivable: index of ROADBLOCK / INTERSECTION / CARPARK_AREA / DRIVABLE_AREA polygons.
+        lanes: index of LANE and LANE_CONNECTOR polygons; ``lane_on_route`` (L,) bool per lane polygon.
+        intersections: index of INTERSECTION polygons.
+        centerline: route centerline with 0.5 m lane-keeping threshold.
+        obs_v1 / obs_v2: 5 s raw observation (v1.1) and 4 s LogReplay observation (HEAD).
+        red_lights: HEAD traffic-light polygons.
+        history: (14, 11) interpolated past ego states at -1.5 .. -0.2 s (HEAD history comfort).
+    """
+
+    token: str
+    start: np.ndarray
+    drivable: PolygonIndex
+    lanes: PolygonIndex
+    lane_on_route: np.ndarray
+    intersections: PolygonIndex
+    centerline: PolylineIndex
+    obs_v1: Observation
+    obs_v2: Observation
+    red_lights: RedLights
+    history: np.ndarray
+
+
+def _area_polygons(scene: Scene, indices: np.ndarray) -> list[list[np.ndarray]]:
+    m = scene.map
+    holes: dict[int, list[np.ndarray]] = {}
+    for j, owner in enumerate(np.asarray(m.area_hole_owner, dtype=np.int64)):
+        holes.setdefault(int(owner), []).append(m.area_holes[j])
+    return [[m.area_polygons[int(i)]] + holes.get(int(i), []) for i in indices]
+
+
+def history_states(scene: Scene, dt: float = 0.1) -> np.ndarray:
+    """(n, 11) past ego states at arange(-1.5, 0, dt) minus the last element (NAVSIM HC history)."""
+    ego = scene.ego
+    t_us = np.round(EGO_HISTORY_TIMES * 1e6).astype(np.int64)
+    times = np.arange(t_us[0], t_us[-1], int(round(dt * 1e6)))[:-1] / 1e6
+    knots = EGO_HISTORY_TIMES
+    out = np.zeros((len(times), NUM_STATE))
+    heading = np.unwrap(ego.history_poses[:, 2])
+    out[:, X] = np.interp(times, knots, ego.history_poses[:, 0])
+    out[:, Y] = np.interp(times, knots, ego.history_poses[:, 1])
+    out[:, HEADING] = wrap_angle(np.interp(times, knots, heading))
+    out[:, VX] = np.interp(times, knots, ego.history_velocities[:, 0])
+    out[:, VY] = np.interp(times, knots, ego.history_velocities[:, 1])
+    out[:, AX] = np.interp(times, knots, ego.history_accelerations[:, 0])
+    out[:, AY] = np.interp(times, knots, ego.history_accelerations[:, 1])
+    return out
+
+
+def _red_lights(scene: Scene, num_steps: int) -> RedLights:
+    m, tl = scene.map, scene.traffic_lights
+    lane_of = m.lane_index()
+    on_route = {str(x) for x in scene.route.lane_ids}
+    frame = np.minimum(np.arange(num_steps) // 5, len(TRAFFIC_LIGHT_TIMES) - 1)
+    rings, actives = [], []
+    for j, lane_id in enumerate(np.asarray(tl.lane_ids).astype(str)):
+        i = lane_of.get(lane_id)
+        if i is None or lane_id not in on_route:
+            continue
+        ring = np.asarray(m.lane_polygons[i], dtype=np.float64)
+        active = np.asarray(tl.is_red[j], dtype=bool)[frame]
+        if len(ring) < 3 or not active.any():
+            continue
+        rings.append(ring)
+        actives.append(active)
+    bbox = np.array([[*r.min(axis=0), *r.max(axis=0)] for r in rings]).reshape(-1, 4)
+    return RedLights(
+        rings=rings,
+        indices=[PolygonIndex.build([[r]], cell=0.5) for r in rings],
+        bbox=bbox,
+        active=np.array(actives, dtype=bool).reshape(-1, num_steps),
+    )
+
+
+def route_lane_set(scene: Scene) -> set[str]:
+    """Route lane ids closed under same-direction left/right neighbours (NAVSIM's route roadblocks hold
+    every lane of the roadblock, not only the followed one)."""
+    m = scene.map
+    index = m.lane_index()
+    todo = [index[str(x)] for x in scene.route.lane_ids if str(x) in index]
+    seen = set(todo)
+    while todo:
+        i = todo.pop()
+        for j in (int(m.lane_left_neighbors[i]), int(m.lane_right_neighbors[i])):
+            if j >= 0 and j not in seen:
+                seen.add(j)
+                todo.append(j)
+    return {str(x) for x in scene.route.lane_ids} | {str(m.lane_ids[i]) for i in seen}
+
+
+def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
+    """Validates the scene's map/route and precomputes the per-scene scorer structures."""
+    m = scene.map
+    drivable_idx = m.areas_of(*DRIVABLE_LAYERS)
+    drivable_idx = [i for i in drivable_idx if len(m.area_polygons[int(i)]) >= 3]
+    if not drivable_idx:
+        raise ScoringInputError(scene.token, "map has no drivable-area polygon (ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE)")
+    centerline = np.asarray(scene.route.centerline, dtype=np.float64).reshape(-1, 3)
+    if len(centerline) < 2 or not np.isfinite(centerline).all():
+        raise ScoringInputError(scene.token, "route has no centerline (need >= 2 finite points)")
+    lane_rings = [np.asarray(m.lane_polygons[i]) for i in range(m.num_lanes)]
+    lane_keep = [i for i, r in enumerate(lane_rings) if len(r) >= 3]
+    on_route = route_lane_set(scene)
+    lane_on_route = np.array([str(m.lane_ids[i]) in on_route for i in lane_keep], dtype=bool)
+    cell = config.map_cell_size
+    return SceneContext(
+        token=scene.token,
+        start=initial_state(scene),
+        drivable=PolygonIndex.build(_area_polygons(scene, np.array(drivable_idx)), cell=cell),
+        lanes=PolygonIndex.build([[lane_rings[i]] for i in lane_keep], cell=cell),
+        lane_on_route=lane_on_route,
+        intersections=PolygonIndex.build(_area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)), cell=cell),
+        centerline=PolylineIndex.build(centerline[:, :2], config.lane_keeping_deviation),
+        obs_v1=build_observation(scene, STEPS_V1, log_replay=False),
+        obs_v2=build_observation(scene, STEPS_V2, log_replay=True),
+        red_lights=_red_lights(scene, STEPS_V2),
+        history=history_states(scene, config.dt),
+    )

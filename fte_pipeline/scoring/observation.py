@@ -1,0 +1,120 @@
+"""Scene agents -> the PDM scorer's observation on the 0.1 s grid from t0 (NAVSIM metric-cache rules).
+
+NAVSIM builds the observation from the 2 Hz annotation frames: per track, the sightings at t0 + 0.5 j s
+(j = 0..10 for v1.1's 5 s, 0..8 for HEAD's 4 s) are linearly interpolated (heading unwrapped) to 0.1 s;
+a track is present only within [first, last] sighting, except that a track seen in exactly one frame is
+present, unchanged, at every step. We emulate this from the scene's 10 Hz agents by using only their
+valid samples at the 2 Hz keyframes. Static classes become static objects (NC 0.5, never "moving").
+HEAD's default LogReplay traffic policy additionally drops every track whose t0 box intersects the t0
+ego box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fte_pipeline.geometry.se2 import wrap_angle
+from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, AGENT_TYPES, Scene
+from fte_pipeline.scoring import ego_geometry
+from fte_pipeline.scoring.metrics.geometry import convex_intersects
+
+KEYFRAME_STRIDE = 5
+STEPS_V1 = 51  # t = 0.0 .. 5.0 s
+STEPS_V2 = 41  # t = 0.0 .. 4.0 s
+
+
+@dataclass
+class Observation:
+    """Object boxes per 0.1 s step from t0 (step s = t0 + 0.1 s * s), ego t0 frame.
+
+    Attributes:
+        ids: (N,) track ids.
+        corners: (N, S, 4, 2) FL, RL, RR, FR box corners (NaN where absent).
+        centroids: (N, S, 2) box centres.
+        present: (N, S) bool.
+        radius: (N,) half-diagonal of each box, m.
+        is_agent: (N,) bool, vehicle / pedestrian / bicycle (else a static object).
+        speed: (N,) speed of the first-occurrence record (0 for static objects), m/s.
+        velocity: (N, 2) vx, vy of the first-occurrence record (0 for static objects), m/s.
+    """
+
+    ids: np.ndarray
+    corners: np.ndarray
+    centroids: np.ndarray
+    present: np.ndarray
+    radius: np.ndarray
+    is_agent: np.ndarray
+    speed: np.ndarray
+    velocity: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        return self.present.shape[1]
+
+    def select(self, keep: np.ndarray) -> "Observation":
+        return Observation(*(getattr(self, f)[keep] for f in self.__dataclass_fields__))
+
+
+def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observation:
+    """The observation over ``num_steps`` 0.1 s steps from t0 (51: v1.1, 41: HEAD with ``log_replay``)."""
+    agents = scene.agents
+    n = len(agents)
+    last_frame = (num_steps - 1) // KEYFRAME_STRIDE
+    frames = AGENT_T0_INDEX + KEYFRAME_STRIDE * np.arange(last_frame + 1)
+    frame_times = KEYFRAME_STRIDE * np.arange(last_frame + 1)
+    steps = np.arange(num_steps)
+    x = np.full((n, num_steps), np.nan)
+    y = np.full((n, num_steps), np.nan)
+    h = np.full((n, num_steps), np.nan)
+    present = np.zeros((n, num_steps), dtype=bool)
+    speed = np.zeros(n)
+    velocity = np.zeros((n, 2))
+    seen_any = np.zeros(n, dtype=bool)
+    valid = agents.valid[:, frames] if n else np.zeros((0, len(frames)), bool)
+    poses = agents.poses[:, frames] if n else np.zeros((0, len(frames), 3))
+    for i in range(n):
+        sighted = np.flatnonzero(valid[i] & np.isfinite(poses[i]).all(axis=1))
+        if len(sighted) == 0:
+            continue
+        seen_any[i] = True
+        p = poses[i, sighted]
+        first = sighted[0]
+        velocity[i] = agents.velocities[i, frames[first], :2]
+        speed[i] = float(np.hypot(*velocity[i]))
+        if len(sighted) == 1:
+            x[i], y[i], h[i] = p[0]
+            present[i] = True
+            continue
+        t = frame_times[sighted]
+        mask = (steps >= t[0]) & (steps <= t[-1])
+        s = steps[mask]
+        x[i, mask] = np.interp(s, t, p[:, 0])
+        y[i, mask] = np.interp(s, t, p[:, 1])
+        h[i, mask] = wrap_angle(np.interp(s, t, np.unwrap(p[:, 2])))
+        present[i] = mask
+    is_agent = np.isin(agents.types.astype(str), AGENT_TYPES) if n else np.zeros(0, bool)
+    speed = np.where(is_agent, speed, 0.0)
+    velocity = np.where(is_agent[:, None], velocity, 0.0)
+    half_l = np.abs(agents.sizes[:, 0]) / 2 if n else np.zeros(0)
+    half_w = np.abs(agents.sizes[:, 1]) / 2 if n else np.zeros(0)
+    corners = ego_geometry.box_corners(x, y, h, half_l[:, None], half_w[:, None])
+    obs = Observation(
+        ids=np.asarray(agents.ids),
+        corners=corners,
+        centroids=np.stack([x, y], axis=-1),
+        present=present,
+        radius=np.hypot(half_l, half_w),
+        is_agent=is_agent,
+        speed=speed,
+        velocity=velocity,
+    ).select(seen_any)
+    if log_replay and len(obs.ids):
+        ego0 = ego_geometry.ego_coords(np.zeros(3))[:4]
+        at_t0 = obs.present[:, 0]
+        hit = np.zeros(len(obs.ids), dtype=bool)
+        idx = np.flatnonzero(at_t0)
+        hit[idx] = convex_intersects(np.broadcast_to(ego0, (len(idx), 4, 2)), obs.corners[idx, 0])
+        obs = obs.select(~hit)
+    return obs

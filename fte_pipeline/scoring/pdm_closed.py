@@ -1,0 +1,118 @@
+"""PDM-Closed reference planner (NAVSIM metric caching) for EP normalisation.
+
+15 proposals = 3 paths (route centerline shifted laterally by ``pdm_lateral_offsets``) x 5 IDM target
+speeds (``pdm_speed_fractions`` x the speed limit; our maps have none, so NAVSIM's fallback 15 m/s is
+used). Each proposal's longitudinal profile comes from IDM behind the nearest object ahead on the path,
+objects forecast at constant velocity from their t0 state. Proposals are LQR-simulated, scored with
+this scorer (HEAD metrics, no history => HC 1, EP normalised over all proposals, EC excluded), and the
+best proposal's simulated poses are the reference path.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fte_pipeline.geometry.se2 import wrap_angle
+from fte_pipeline.scoring import aggregate, ego_geometry
+from fte_pipeline.scoring.config import ScorerConfig
+from fte_pipeline.scoring.context import SceneContext
+from fte_pipeline.scoring.metrics.evaluate import raw_metrics
+from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, VY, simulate
+
+IDM_EXPONENT = 10.0
+FRONT_LENGTH = ego_geometry.HALF_LENGTH + ego_geometry.REAR_AXLE_TO_CENTER  # rear axle -> front bumper
+
+
+def _path_geometry(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex unwrapped heading (C,) and cumulative arc length (C,) of a (C, 2) polyline."""
+    d = np.diff(points, axis=0)
+    seg_h = np.arctan2(d[:, 1], d[:, 0])
+    heading = np.unwrap(np.r_[seg_h, seg_h[-1]])
+    return heading, np.r_[0.0, np.cumsum(np.hypot(d[:, 0], d[:, 1]))]
+
+
+def _sample(points: np.ndarray, heading: np.ndarray, progress: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(..., 3) poses at arc lengths ``s`` (clamped to the path)."""
+    s = np.clip(s, 0.0, progress[-1])
+    x = np.interp(s, progress, points[:, 0])
+    y = np.interp(s, progress, points[:, 1])
+    h = wrap_angle(np.interp(s, progress, heading))
+    return np.stack([x, y, h], axis=-1)
+
+
+def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, progress: np.ndarray):
+    """Along-path start position (M,), speed (M,) and half length (M,) of objects on the path at t0."""
+    obs = ctx.obs_v2
+    at0 = obs.present[:, 0]
+    if not at0.any():
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    c = obs.centroids[at0, 0]
+    d = points[None, :, :] - c[:, None, :]
+    nearest = np.argmin(np.hypot(d[..., 0], d[..., 1]), axis=1)
+    dist = np.hypot(*(points[nearest] - c).T)
+    on_path = dist <= ego_geometry.HALF_WIDTH + obs.radius[at0]
+    tangent = np.stack([np.cos(heading[nearest]), np.sin(heading[nearest])], axis=1)
+    v_along = np.einsum("mc,mc->m", obs.velocity[at0], tangent)
+    return progress[nearest][on_path], np.maximum(v_along[on_path], 0.0), obs.radius[at0][on_path]
+
+
+def _idm_profiles(s0: float, v0: float, targets: np.ndarray, lead_s, lead_v, lead_half, config: ScorerConfig) -> np.ndarray:
+    """(P, 41) IDM progress for P target speeds behind constant-velocity lead objects."""
+    s = np.full(len(targets), s0)
+    v = np.full(len(targets), v0)
+    out = [s.copy()]
+    root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
+    for i in range(NUM_STEPS):
+        t = i * DT
+        accel = config.pdm_accel_max * (1.0 - (v / targets) ** IDM_EXPONENT)
+        if len(lead_s):
+            obj_s = lead_s + lead_v * t - lead_half  # rear of each object
+            gap = obj_s[None, :] - (s[:, None] + FRONT_LENGTH)
+            ahead = obj_s[None, :] > s[:, None]
+            gap_m = np.where(ahead, gap, np.inf)
+            j = np.argmin(gap_m, axis=1)
+            g = np.maximum(gap_m[np.arange(len(s)), j], 1e-3)
+            has = np.isfinite(gap_m[np.arange(len(s)), j])
+            dv = v - lead_v[j]
+            s_star = config.pdm_min_gap + v * config.pdm_headway + v * dv / root
+            interact = np.where(has, (np.maximum(s_star, 0.0) / g) ** 2, 0.0)
+            accel = accel - config.pdm_accel_max * interact
+        accel = np.clip(accel, -config.pdm_decel_max, config.pdm_accel_max)
+        s = s + v * DT
+        v = np.maximum(v + accel * DT, 0.0)
+        out.append(s.copy())
+    return np.stack(out, axis=1)
+
+
+def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
+    """(15, 41, 3) proposal poses (lateral offset major, speed fraction minor)."""
+    base = ctx.centerline.points
+    heading, _ = _path_geometry(base)
+    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+    targets = config.pdm_fallback_target_speed * np.asarray(config.pdm_speed_fractions, dtype=np.float64)
+    v0 = float(np.hypot(ctx.start[VX], ctx.start[VY]))
+    proposals = []
+    for offset in config.pdm_lateral_offsets:
+        pts = base + offset * normal
+        h, prog = _path_geometry(pts)
+        d = pts - ctx.start[None, :2]
+        s0 = float(prog[np.argmin(np.hypot(d[:, 0], d[:, 1]))])
+        lead = _lead_objects(ctx, pts, h, prog)
+        profile = _idm_profiles(s0, v0, targets, *lead, config)
+        proposals.append(_sample(pts, h, prog, profile))
+    return np.concatenate(proposals, axis=0)
+
+
+def pdm_closed_path(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
+    """(41, 3) poses of the best simulated PDM-Closed proposal (the EP reference path)."""
+    proposals = pdm_closed_proposals(ctx, config)
+    states = simulate(proposals, ctx.start)
+    m = raw_metrics(ctx, states, config, use_history=False)
+    mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
+    z = float(np.max(m["progress"] * mult))
+    ep = np.clip(m["progress"] / z, 0.0, 1.0) if z > config.progress_distance_threshold else np.ones(len(mult))
+    cols = {k: m[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc")}
+    cols["ep"] = ep
+    cols["ec"] = np.full(len(mult), np.nan)
+    score = aggregate.epdms(cols, config)
+    return states[int(np.argmax(score)), :, :3].copy()
