@@ -6,8 +6,8 @@ metres, radians, seconds. The feasible maneuvers it considers:
 
 * **Lane keeping** along the ego lane (the lane whose centreline passes within ``lane_match_m`` of the
   rear axle with a heading within ``heading_tol`` of the ego's), described by where it leads.
-* **Lane changes** to the left/right neighbour (same direction, a vehicle lane), allowed only if the ego
-  lane's boundary on that side is not solid where it is marked (for mixed marks such as DASH_SOLID the
+* **Lane changes** to the left/right neighbour (same direction, a vehicle lane, not inside an
+  intersection; where the map has no neighbour link, a parallel same-direction lane 2-5.5 m to that side), allowed only if the ego lane's boundary on that side is not solid where it is marked (for mixed marks such as DASH_SOLID the
   component nearer to the ego decides: the second word for the left boundary, the first for the right),
   and only if the space beside the ego in that lane is free: no object whose box overlaps
   ``[rear - gap, front + gap]`` longitudinally within ``lane_half_width_m`` of the neighbour's centreline,
@@ -159,6 +159,35 @@ def _usable_lane(m: MapData, i: int) -> bool:
     return 0 <= i < m.num_lanes and not any(b in str(m.lane_types[i]).upper() for b in _BAD_LANE_TYPES)
 
 
+def _same_direction(geo: _LaneGeometry, a: int, b: int, params: HeuristicParams) -> bool:
+    """Lanes ``a`` and ``b`` run the same way where they pass the ego (headings within ``heading_tol``)."""
+    return bool(np.isfinite(geo.distance[b]) and abs(float(_wrap(geo.heading[a] - geo.heading[b]))) <= params.heading_tol)
+
+
+def neighbor_lane(m: MapData, geo: _LaneGeometry, lane: int, side: str, params: HeuristicParams) -> int:
+    """The same-direction lane on ``side`` of ``lane`` beside the ego, -1 if none.
+
+    The map's neighbour link when it has one (oncoming lanes, which some maps link too, are rejected);
+    otherwise a parallel same-direction lane whose nearest point to the rear axle lies beside it
+    (|x| < 3 m) 2..5.5 m to that side of ``lane``'s (for maps without neighbour links)."""
+    linked = int((m.lane_left_neighbors if side == "left" else m.lane_right_neighbors)[lane])
+    if linked >= 0:
+        return linked if _same_direction(geo, lane, linked, params) else -1
+    sign = 1.0 if side == "left" else -1.0
+    lateral = sign * (geo.nearest[:, 1] - geo.nearest[lane, 1])
+    ok = (
+        np.isfinite(geo.distance)
+        & (np.abs(geo.nearest[:, 0]) < 3.0)
+        & (lateral > 2.0)
+        & (lateral < 5.5)
+        & (np.abs(_wrap(geo.heading - geo.heading[lane])) < 0.3)
+        & ~m.lane_is_intersection
+    )
+    ok[lane] = False
+    found = np.flatnonzero(ok)
+    return int(found[np.argmin(lateral[found])]) if len(found) else -1
+
+
 def _check_indices(scene: Scene) -> None:
     m = scene.map
     for name, values in (
@@ -214,14 +243,16 @@ def analyze_scene(scene: Scene, params: HeuristicParams | None = None) -> SceneA
     ego = int(candidates[np.argmin(geo.distance[candidates])])
     out.ego_lane = ego
 
-    for side, neighbors, marks in (("left", m.lane_left_neighbors, m.lane_left_marks), ("right", m.lane_right_neighbors, m.lane_right_marks)):
-        nb = int(neighbors[ego])
+    for side, marks in (("left", m.lane_left_marks), ("right", m.lane_right_marks)):
+        nb = neighbor_lane(m, geo, ego, side, params)
         if nb < 0:
             continue
-        if not _usable_lane(m, nb):
+        if m.lane_is_intersection[ego]:
+            out.lane_changes[side], out.lane_change_reasons[side] = False, "lanes are not changed inside an intersection"
+        elif not _usable_lane(m, nb):
             out.lane_changes[side], out.lane_change_reasons[side] = False, f"the {side} lane is a {m.lane_types[nb]} lane"
         elif not mark_crossable(marks[ego], side):
-            out.lane_changes[side], out.lane_change_reasons[side] = False, f"the {side} boundary is {str(marks[ego]).lower()}"
+            out.lane_changes[side], out.lane_change_reasons[side] = False, f"the {side} boundary is {_mark_text(marks[ego])}"
         elif not np.isfinite(geo.distance[nb]) or not _side_is_free(scene, float(geo.nearest[nb, 1]), params, speed):
             out.lane_changes[side], out.lane_change_reasons[side] = False, f"the {side} lane is occupied beside the ego"
         else:
@@ -280,17 +311,17 @@ def _ordinal(k: int) -> str:
     return {1: "first", 2: "second", 3: "third", 4: "fourth", 5: "fifth"}.get(k, f"{k}th")
 
 
-def _lane_count(m: MapData, ego: int) -> tuple[int, int]:
+def _lane_count(m: MapData, geo: _LaneGeometry, ego: int, params: HeuristicParams) -> tuple[int, int]:
     """(number of same-direction lanes, 1-based position of the ego lane from the left) via neighbour links."""
-    left, lane, seen = 0, ego, {ego}
-    while (lane := int(m.lane_left_neighbors[lane])) >= 0 and lane not in seen:
-        seen.add(lane)
-        left += 1
-    right, lane = 0, ego
-    while (lane := int(m.lane_right_neighbors[lane])) >= 0 and lane not in seen:
-        seen.add(lane)
-        right += 1
-    return left + right + 1, left + 1
+    counts = []
+    seen = {ego}
+    for side in ("left", "right"):
+        k, lane = 0, ego
+        while (nxt := neighbor_lane(m, geo, lane, side, params)) >= 0 and nxt not in seen:
+            seen.add(nxt)
+            k, lane = k + 1, nxt
+        counts.append(k)
+    return counts[0] + counts[1] + 1, counts[0] + 1
 
 
 def _mark_text(mark: str) -> str:
@@ -307,7 +338,7 @@ def summarize(scene: Scene, a: SceneAnalysis, params: HeuristicParams | None = N
     if a.ego_lane is None:
         parts.append(f"The ego vehicle is {motion} and is not on a mapped lane in its direction of travel.")
     else:
-        n, pos = _lane_count(m, a.ego_lane)
+        n, pos = _lane_count(m, lane_geometry(m), a.ego_lane, params)
         where = "on a single-lane road" if n == 1 else f"in the {_ordinal(pos)} of {n} same-direction lanes (from the left)"
         parts.append(f"The ego vehicle is {motion} {where}.")
         parts.append(
@@ -322,6 +353,9 @@ def summarize(scene: Scene, a: SceneAnalysis, params: HeuristicParams | None = N
             parts.append(f"The lane splits {a.branch_distance_m:.0f} m ahead ({options}).")
         if a.red_light_ahead:
             parts.append("The traffic light ahead is red.")
+        turning = [k for k in a.intents if k.startswith("follow the lane ")]
+        if turning:
+            parts.append(f"The ego lane turns {turning[0].rsplit(' ', 1)[1]} ahead.")
         for side in ("left", "right"):
             if side in a.lane_changes:
                 parts.append(f"The {side} lane is free beside the ego." if a.lane_changes[side] else f"No change to the {side}: {a.lane_change_reasons[side]}.")
