@@ -95,23 +95,24 @@ def make_scene(token: str, ego_speed: float, future: np.ndarray, agents: list[di
     return Scene(token, "log-" + token, "handmade", "nowhere", 0, "test", ego, ag, two_lane_map(crosswalk_x), route, lights or TrafficLights.empty())
 
 
-def sample_scenes() -> list[Scene]:
-    """The real AV2 scenes of the bundled sample (data/sample, else /work/shared/data); [] when neither exists."""
+def ingest_sample(run_dir) -> list:
+    """Runs the ``ingest`` stage on the bundled sample (data/sample/av2) into ``run_dir``; its scene shard paths."""
     from pathlib import Path
 
-    from fte_pipeline.sources.registry import get_adapter
-    from fte_pipeline.sources.windowing import cut_windows
+    from fte_pipeline.runner.executor import run_stage
 
-    root = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
-    if not root.is_dir():
-        root = Path("/work/shared/data/av2")
-    if not root.is_dir():
+    if not (Path(__file__).resolve().parents[1] / "data" / "sample" / "av2").is_dir():
         return []
-    adapter = get_adapter("av2")
-    scenes: list[Scene] = []
-    for item in adapter.discover(root)[:2]:
-        scenes.extend(cut_windows(adapter.load(item))[0])
-    return scenes
+    manifest = run_stage("ingest", run_dir, show_progress=False)
+    assert manifest["status"] == "complete", manifest
+    return sorted((Path(run_dir) / "ingest").glob("scenes-*.parquet"))
+
+
+def sample_scenes(run_dir) -> list[Scene]:
+    """The real AV2 scenes of the bundled sample, through the ingest stage; [] without the sample."""
+    from fte_pipeline.scene.io import read_scenes
+
+    return [scene for path in ingest_sample(run_dir) for scene in read_scenes(path)]
 
 
 def resample_along(poses: np.ndarray, distances: np.ndarray) -> np.ndarray:

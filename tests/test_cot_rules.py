@@ -17,8 +17,8 @@ STATS = navtrain_stats()
 
 
 @pytest.fixture(scope="module")
-def scenes():
-    found = sample_scenes()
+def scenes(tmp_path_factory):
+    found = sample_scenes(tmp_path_factory.mktemp("ingest"))
     if not found:
         pytest.skip("no bundled AV2 sample")
     return found

@@ -36,7 +36,7 @@ import shapely
 from fte_pipeline.cot.path import LaneTrack, SweptPath, box_corners, match_lanes
 from fte_pipeline.cot.vocab import CRITICAL_OBJECT_CLASSES
 from fte_pipeline.geometry.se2 import wrap_angle
-from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, MapLayer, Scene
+from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, Agents, MapLayer, Scene
 
 #: Lateral margins (metres) added to the corridor half width when testing "enters the corridor".
 VEHICLE_MARGIN = 0.3
@@ -216,11 +216,29 @@ def analyse(scene: Scene, poses: np.ndarray) -> CriticalFacts:
     return CriticalFacts(flags, objects, map_facts, path)
 
 
-def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
+def _near_path(scene: Scene, path: SweptPath, steps: slice) -> Agents:
+    """The agents that come within reach of any rule (a cheap centre-to-path distance test), before the box tests."""
     agents = scene.agents
     if len(agents) == 0:
-        return []
+        return agents
+    xy, valid = agents.poses[:, steps, :2], agents.valid[:, steps]
+    static = np.isin(np.asarray(agents.types).astype(str), list(_STATIC_NOUNS))
+    valid = valid | (static[:, None] & valid.any(axis=1, keepdims=True))
+    d = np.linalg.norm(xy[:, :, None, :] - path.centers[None, None, :, :], axis=-1).min(axis=2)  # (N, T)
+    reach = max(path.half_length + NEARBY_AHEAD, path.half_width + NEARBY_GAP) + 0.5 * np.linalg.norm(agents.sizes[:, :2], axis=1) + 2.0
+    near = (np.where(valid, d, np.inf) <= reach[:, None]).any(axis=1)
+    if static.any():  # a held static box (observed late) is tested at its first observed position
+        first = np.argmax(agents.valid[:, steps], axis=1)
+        d0 = np.linalg.norm(xy[np.arange(len(agents)), first][:, None, :] - path.centers[None], axis=-1).min(axis=1)
+        near |= static & agents.valid[:, steps].any(axis=1) & (d0 <= reach)
+    return agents.select(np.flatnonzero(near))
+
+
+def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
     steps = slice(AGENT_T0_INDEX, AGENT_T0_INDEX + HORIZON_STEPS)
+    agents = _near_path(scene, path, steps)
+    if len(agents) == 0:
+        return []
     types = np.asarray(agents.types).astype(str)
     poses = agents.poses[:, steps].copy()
     valid = agents.valid[:, steps].copy()

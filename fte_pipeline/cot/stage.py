@@ -40,7 +40,7 @@ class CotConfig:
     backend_options: dict = field(
         default_factory=dict, metadata={"help": "keyword options of the VLM backend (YAML mapping or a JSON object string), e.g. model, base_url"}
     )
-    seed: int = field(default=0, metadata={"help": "seed of the explanation wording (combined with each sample id) and of teacher sampling"})
+    wording_seed: int = field(default=0, metadata={"help": "seed of the explanation wording (combined with each sample id) and of teacher sampling"})
     max_attempts: int = field(default=3, metadata={"help": "teacher requests per sample before it counts as failed"})
     max_tokens: int = field(default=1024, metadata={"help": "teacher answer length limit, tokens"})
     temperature: float = field(default=0.0, metadata={"help": "teacher sampling temperature (0 = greedy)"})
@@ -132,7 +132,7 @@ class CotStage(Stage):
                 continue
             poses = poses_all[i]
             try:
-                derived = derive(scene, poses, str(intent), str(cid), stats, seed=config.seed)
+                derived = derive(scene, poses, str(intent), str(cid), stats, seed=config.wording_seed)
             except (ValueError, AnswerError) as exc:
                 failures.append(Failure(source, f"sample {cid!r}: {exc}", scene=token, field="poses"))
                 continue
@@ -153,7 +153,7 @@ class CotStage(Stage):
         try:
             teacher = Teacher(backend, config.max_attempts, config.max_tokens, config.temperature)
             items = [
-                TeacherItem(scenes[base["token"]], poses, str(base["intent"]), str(base["candidate_id"]), d.facts, d.meta, seed=config.seed)
+                TeacherItem(scenes[base["token"]], poses, str(base["intent"]), str(base["candidate_id"]), d.facts, d.meta, seed=config.wording_seed)
                 for base, poses, d in work
             ]
             results = teacher.label(items)
