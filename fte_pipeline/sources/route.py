@@ -48,13 +48,17 @@ class _Segments:
     lane: np.ndarray
 
     @classmethod
-    def of(cls, m: MapData, lanes: np.ndarray) -> "_Segments":
+    def of(cls, m: MapData, lanes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> "_Segments":
+        """Segments of ``lanes`` whose bounding box meets the box [lo, hi] (2,), in lane order."""
         cl = m.lane_centerlines
         lengths = cl.lengths()
         owner = np.repeat(np.arange(len(cl)), lengths)
         is_last = np.zeros(len(cl.values), dtype=bool)
         is_last[cl.offsets[1:][lengths > 0] - 1] = True
         seg = np.flatnonzero(~is_last & np.isin(owner, lanes))
+        a, b = cl.values[seg], cl.values[seg + 1]
+        near = (np.minimum(a, b) <= hi).all(axis=1) & (np.maximum(a, b) >= lo).all(axis=1)
+        seg = seg[near]
         delta = cl.values[seg + 1] - cl.values[seg]
         length = np.linalg.norm(delta, axis=1)
         ok = length > 1e-6
@@ -64,7 +68,7 @@ class _Segments:
 
 def _lane_costs(m: MapData, path: np.ndarray, lanes: np.ndarray) -> np.ndarray:
     """(P, L) emission cost of path point p (x, y, heading) on lane ``lanes[l]``: lateral distance or off-lane."""
-    seg = _Segments.of(m, lanes)
+    seg = _Segments.of(m, lanes, path[:, :2].min(axis=0) - MATCH_DISTANCE_M, path[:, :2].max(axis=0) + MATCH_DISTANCE_M)
     costs = np.full((len(path), len(lanes)), _OFF_LANE_COST)
     if len(seg.lane) == 0:
         return costs
@@ -74,8 +78,8 @@ def _lane_costs(m: MapData, path: np.ndarray, lanes: np.ndarray) -> np.ndarray:
     seg_heading = np.arctan2(seg.direction[:, 1], seg.direction[:, 0])
     heading_ok = np.abs(wrap_angle(path[:, 2:3] - seg_heading[None])) <= MATCH_HEADING_RAD
     dist = np.where(heading_ok & (dist <= MATCH_DISTANCE_M), dist, _OFF_LANE_COST)
-    column = np.searchsorted(lanes, seg.lane)
-    np.minimum.at(costs, (slice(None), column), dist)
+    starts = np.flatnonzero(np.concatenate([[True], np.diff(seg.lane) != 0]))  # segments are grouped by lane
+    costs[:, np.searchsorted(lanes, seg.lane[starts])] = np.minimum.reduceat(dist, starts, axis=1)
     return costs
 
 
