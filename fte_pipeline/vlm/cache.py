@@ -34,5 +34,6 @@ class ResponseCache:
     def put(self, key: str, text: str, model: str) -> None:
         atomic_write_json(self._path(key), {"model": model, "text": text})
 
-    def __len__(self) -> int:
+    def count(self) -> int:
+        """Number of stored answers."""
         return sum(1 for _ in self.directory.glob("*/*.json")) if self.directory.exists() else 0

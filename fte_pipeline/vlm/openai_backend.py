@@ -78,7 +78,7 @@ class OpenAIBackend(VLMBackend):
         keys = [req.cache_key(self._model) for req in requests]
         pending = []
         for i, (req, key) in enumerate(zip(requests, keys)):
-            text = self.cache.get(key) if self.cache else None
+            text = self.cache.get(key) if self.cache is not None else None
             if text is not None:
                 results[i] = VLMResponse(text=text, cached=True, model=self._model)
             else:
@@ -87,7 +87,7 @@ class OpenAIBackend(VLMBackend):
             answers = _run_coroutine(self._generate_async([requests[i] for i in pending]))
             for i, response in zip(pending, answers):
                 results[i] = response
-                if self.cache and response.ok:
+                if self.cache is not None and response.ok:
                     self.cache.put(keys[i], response.text, self._model)
         return [r for r in results if r is not None]
 

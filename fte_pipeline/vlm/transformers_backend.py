@@ -85,7 +85,7 @@ class TransformersBackend(VLMBackend):
         keys = [req.cache_key(self._model_name) for req in requests]
         groups: dict[tuple, list[int]] = {}
         for i, (req, key) in enumerate(zip(requests, keys)):
-            text = self.cache.get(key) if self.cache else None
+            text = self.cache.get(key) if self.cache is not None else None
             if text is not None:
                 results[i] = VLMResponse(text=text, cached=True, model=self._model_name)
                 continue
@@ -96,7 +96,7 @@ class TransformersBackend(VLMBackend):
                 batch = indices[start : start + self.batch_size]
                 for i, response in zip(batch, self._generate_batch([requests[i] for i in batch], temperature, seed, max_tokens)):
                     results[i] = response
-                    if self.cache and response.ok:
+                    if self.cache is not None and response.ok:
                         self.cache.put(keys[i], response.text, self._model_name)
         return [r for r in results if r is not None]
 
