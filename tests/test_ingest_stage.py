@@ -175,3 +175,12 @@ def test_cli_prints_counts_per_source(tmp_path, capsys):
     out = capsys.readouterr().out
     summary = json.loads(out[out.index("{") :])
     assert summary["scenes_per_source"] == {"av2": 38}
+
+
+def test_data_model_doc_lists_every_shard_column():
+    from fte_pipeline.scene.codec import SHAPE_SUFFIX, column_names
+    from fte_pipeline.scene.datatypes import Scene
+
+    doc = (REPO / "docs" / "data-model.md").read_text()
+    missing = [c for c in column_names(Scene) if not c.endswith(SHAPE_SUFFIX) and f"`{c}`" not in doc]
+    assert missing == []
