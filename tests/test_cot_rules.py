@@ -137,3 +137,13 @@ def test_wording_is_deterministic_and_seeded_by_sample_id(scenes):
     variants = {derive(scene, scene.ego.future_poses, "straight", f"x:{i}", STATS).answer["explanation"] for i in range(8)}
     assert len(variants) >= 4
     assert all(v.split()[0] for v in variants)
+
+
+def test_lane_change_found_geometrically_without_neighbour_links():
+    fut = straight_poses(8.0)
+    scene = make_scene("8899aabbccddeeff", 8.0, fut, [])
+    scene.map.lane_left_neighbors[:] = -1
+    scene.map.lane_right_neighbors[:] = -1
+    d = derive(scene, straight_poses(8.0, 0.0, 3.5), "left", "8899aabbccddeeff:left:1:0", STATS)
+    assert d.answer["meta_behaviour"]["command"] == "lane_change_left"
+    assert derive(scene, fut, "straight", "8899aabbccddeeff:human", STATS).answer["meta_behaviour"]["command"] == "lane_follow"

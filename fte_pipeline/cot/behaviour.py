@@ -11,7 +11,8 @@ Command, first rule that applies:
 
 1. ``reverse``: the trajectory ends at least ``REVERSE_X`` metres behind t0.
 2. ``lane_change_left`` / ``lane_change_right``: the lanes matched along the path move into the left
-   (right) neighbour of the lane before (directly, or into a successor of that neighbour); without a
+   (right) neighbour of the lane before (directly, or into a successor of that neighbour), or, where the
+   map has no link, into a lane running parallel ``GEOMETRIC_NEIGHBOUR`` metres to that side; without a
    lane match, the end point is offset laterally by at least ``LANE_CHANGE_OFFSET`` from the route
    centreline compared with the start while the heading stays within ``LANE_CHANGE_HEADING`` of it.
 3. ``left_turn`` / ``right_turn``: the heading changes by at least ``TURN_HEADING`` radians, or by at
@@ -36,6 +37,7 @@ SPEED_DELTA = 1.0
 REVERSE_X = -1.0
 LANE_CHANGE_OFFSET = 2.0
 LANE_CHANGE_HEADING = 0.25
+GEOMETRIC_NEIGHBOUR = (2.0, 5.5)
 TURN_HEADING = 0.6
 INTERSECTION_TURN_HEADING = 0.3
 YIELD_SPEED = 2.0
@@ -96,16 +98,56 @@ def speed_label(kin: Kinematics) -> str:
     return "keep"
 
 
-def _lane_change(map_data: MapData, sequence: list[int]) -> tuple[str, tuple[int, int]] | None:
-    """("left" | "right", (from lane, to lane)) for the first lane change in a matched lane sequence."""
-    for a, b in zip(sequence[:-1], sequence[1:]):
+def _nearest_on(line: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, float]:
+    """The nearest point of a (P, 2) polyline to ``point`` (2,) and the polyline heading there."""
+    if len(line) == 1:
+        return line[0], 0.0
+    a, ab = line[:-1], np.diff(line, axis=0)
+    u = np.clip(((point - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
+    foot = a + u[:, None] * ab
+    k = int(np.argmin(np.linalg.norm(foot - point, axis=1)))
+    return foot[k], float(np.arctan2(ab[k, 1], ab[k, 0]))
+
+
+def _geometric_side(map_data: MapData, a: int, b: int, pose: np.ndarray) -> str | None:
+    """"left"/"right" when lane ``b`` runs parallel to ``a`` one lane (2 - 5.5 m) to that side at ``pose``."""
+    if map_data.lane_is_intersection[a] or map_data.lane_is_intersection[b]:
+        return None
+    fa, ha = _nearest_on(map_data.lane_centerlines[a], pose[:2])
+    fb, hb = _nearest_on(map_data.lane_centerlines[b], pose[:2])
+    if abs(float(wrap_angle(ha - hb))) > LANE_CHANGE_HEADING:
+        return None
+    offset = float(-np.sin(ha) * (fb - fa)[0] + np.cos(ha) * (fb - fa)[1])
+    if GEOMETRIC_NEIGHBOUR[0] <= abs(offset) <= GEOMETRIC_NEIGHBOUR[1]:
+        return "left" if offset > 0 else "right"
+    return None
+
+
+def _lane_change(map_data: MapData, lane_at_time: np.ndarray, poses: np.ndarray) -> tuple[str, tuple[int, int]] | None:
+    """("left" | "right", (from lane, to lane)) for the first lane change along the matched lanes.
+
+    A move from lane ``a`` into ``b`` is a change when ``b`` is ``a``'s neighbour on that side (or a
+    successor of it, or the neighbour of a successor of ``a``); when ``b`` is not reachable from ``a`` by
+    successors and the map has no such link, when ``b`` runs parallel one lane to that side.
+    """
+    steps = [k for k in range(1, len(lane_at_time)) if lane_at_time[k] >= 0]
+    prev = -1
+    for k in steps:
+        b = int(lane_at_time[k])
+        a = prev
+        prev = b
+        if a < 0 or a == b:
+            continue
+        successors = set(map_data.lane_successors[a].tolist())
         for side, neighbors in (("left", map_data.lane_left_neighbors), ("right", map_data.lane_right_neighbors)):
             n = int(neighbors[a])
-            if n < 0:
-                continue
-            if b == n or b in set(map_data.lane_successors[n].tolist()):
+            if n >= 0 and (b == n or b in set(map_data.lane_successors[n].tolist())):
                 return side, (a, b)
-            if any(int(neighbors[s]) == b for s in map_data.lane_successors[a].tolist()):
+            if any(int(neighbors[x]) == b for x in successors):
+                return side, (a, b)
+        if b not in successors:
+            side = _geometric_side(map_data, a, b, poses[k])
+            if side is not None:
                 return side, (a, b)
     return None
 
@@ -132,7 +174,7 @@ def meta_behaviour(scene: Scene, poses: np.ndarray, facts: CriticalFacts) -> Met
     speed = speed_label(kin)
     lanes = facts.map.lanes if facts.map is not None else None
     in_intersection = facts.map is not None and facts.map.intersection_distance is not None
-    change = _lane_change(scene.map, lanes.sequence) if lanes is not None else None
+    change = _lane_change(scene.map, lanes.lane_at_time, facts.path.poses) if lanes is not None and facts.path is not None else None
     if change is None and (lanes is None or len(lanes.sequence) == 0) and abs(kin.heading_change) < TURN_HEADING:
         route = _route_offset_change(scene, poses)
         if route is not None and abs(route[0]) >= LANE_CHANGE_OFFSET and abs(route[1]) <= LANE_CHANGE_HEADING:

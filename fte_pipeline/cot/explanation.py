@@ -38,11 +38,17 @@ def sample_rng(seed: int, sample_id: str) -> np.random.Generator:
 
 
 class _Writer:
+    """Seeded phrase choice that avoids repeating a phrase within one explanation while others remain."""
+
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
+        self.used: set[str] = set()
 
     def pick(self, *options: str) -> str:
-        return options[int(self.rng.integers(len(options)))]
+        fresh = [o for o in options if o not in self.used] or list(options)
+        choice = fresh[int(self.rng.integers(len(fresh)))]
+        self.used.add(choice)
+        return choice
 
 
 def _metres(d: float) -> str:
@@ -56,7 +62,7 @@ def _speed(v: float) -> str:
 def _maneuver(w: _Writer, command: str) -> str:
     options = {
         "lane_follow": ("follows its current lane", "stays in its lane", "keeps to the lane it is in", "continues along its lane"),
-        "straight": ("goes straight through the intersection", "continues straight across the junction", "drives straight on through the crossing"),
+        "straight": ("goes straight through the intersection", "continues straight across the junction", "drives straight on through the junction"),
         "left_turn": ("turns left", "makes a left turn", "takes the left turn"),
         "right_turn": ("turns right", "makes a right turn", "takes the right turn"),
         "lane_change_left": ("changes into the lane on its left", "moves over into the left lane", "shifts one lane to the left"),
@@ -71,7 +77,8 @@ def _maneuver(w: _Writer, command: str) -> str:
 def _speed_phrase(w: _Writer, meta: MetaBehaviour) -> str:
     k = meta.kinematics
     if meta.speed == "accelerate":
-        return w.pick(f"while speeding up from about {_speed(k.start_speed)} to about {_speed(k.end_speed)}",
+        start = "a standstill" if k.start_speed < 0.5 else f"about {_speed(k.start_speed)}"
+        return w.pick(f"while speeding up from {start} to about {_speed(k.end_speed)}",
                       f"and accelerates to roughly {_speed(k.end_speed)}", "while gaining speed")
     if meta.speed == "decelerate":
         if k.end_speed < 0.5:
@@ -122,7 +129,7 @@ def _object_sentence(w: _Writer, meta: MetaBehaviour, o: SceneObject, count: int
     be = "is" if count == 1 else "are"
     if o.agent_type == "vehicle":
         if o.motion == "parked":
-            text = f"{article} parked {noun} {be} standing beside the road {where}"
+            text = f"{article} parked {noun} {be} standing at the roadside {where}"
             if "door_opening_vehicle" in o.classes:
                 text += w.pick(", close enough that an opening door could reach the path", " and a door could swing open into the path")
             return f"{text}, {effect}."
@@ -165,7 +172,9 @@ def _map_sentences(w: _Writer, scene: Scene, facts: CriticalFacts, meta: MetaBeh
         else:
             out.append(w.pick(f"An intersection begins about {_metres(m.intersection_distance)} ahead.",
                               f"The path reaches an intersection after about {_metres(m.intersection_distance)}."))
-    if m.crosswalk_distance is not None:
+    if m.crosswalk_distance is not None and m.crosswalk_distance < 1.0:
+        out.append(w.pick("A marked crosswalk lies right in front of the ego on the path.", "The path runs over a crosswalk immediately ahead."))
+    elif m.crosswalk_distance is not None:
         out.append(w.pick(f"A marked crosswalk lies about {_metres(m.crosswalk_distance)} ahead on the path.",
                           f"The path crosses a crosswalk roughly {_metres(m.crosswalk_distance)} ahead."))
     if meta.lane_change_lanes is not None:

@@ -9,7 +9,8 @@ front at 4 s) and whether it enters the corridor ahead of the ego.
 Rules (each class is "yes" when at least one object or map fact supports it):
 
 * ``conflicting_vehicle``: a vehicle whose box enters the corridor (within ``VEHICLE_MARGIN``) ahead of
-  the ego box at the same time step, except a parked vehicle (it is scenery beside the path).
+  the ego box's rear at the same time step, except a parked vehicle (scenery beside the path) and a
+  vehicle following in the corridor behind the ego when first seen (a cut-in from behind does count).
 * ``nearby_vehicle``: any other vehicle within ``NEARBY_GAP`` laterally of the corridor over 0-4 s and
   longitudinally between ``NEARBY_BEHIND`` behind the ego and ``NEARBY_AHEAD`` beyond the path end;
   parked vehicles beside the path count here.
@@ -281,7 +282,9 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
         parked = kind == "vehicle" and bool(static[i]) and (scene.map.num_lanes == 0 or lane_dist[i] > PARKED_OFF_CENTER)
         if kind == "vehicle":
             enters = bool(np.any(v & (gap[i] <= VEHICLE_MARGIN) & within_s[i] & ahead[i]))
-            conflict = enters and not parked
+            f0 = int(np.argmax(v))
+            following = bool(s_hi[i, f0] < ego_s[0, f0] - hl and gap[i, f0] <= VEHICLE_MARGIN)
+            conflict = enters and not parked and not following
             near = bool(np.any((g_path <= NEARBY_GAP) & near_s[i]))
             if conflict:
                 classes.append("conflicting_vehicle")
