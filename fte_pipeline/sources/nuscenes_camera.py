@@ -114,10 +114,11 @@ def load_info_frames(info_path: str | Path, image_dir: str | Path | None = None)
 
 
 def load_camera_frames(camera_dir: str | Path) -> list[CameraFrame]:
-    """The frames of every info pickle in ``camera_dir`` (images looked up in the same folder), sorted by file."""
+    """The frames of every mmdetection3d info pickle in ``camera_dir`` (images in the same folder), sorted by file."""
     frames = []
     for path in sorted(Path(camera_dir).glob("*.pkl")):
-        frames += load_info_frames(path, camera_dir)
+        if not path.name.startswith(("sd_", "dataset_summary", "dataset_mapping")):  # ScenarioNet's own files
+            frames += load_info_frames(path, camera_dir)
     return frames
 
 

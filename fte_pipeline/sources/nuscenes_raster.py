@@ -11,6 +11,7 @@ shells and their holes), simplifies the rings slightly and returns them in globa
 
 from __future__ import annotations
 
+import hashlib
 import struct
 import threading
 import zlib
@@ -75,6 +76,10 @@ def _png_chunks(data: bytes, path: Path):
         pos += 12 + length
 
 
+class _NeedsFullDecode(Exception):
+    """The streaming decoder met a PNG feature it does not handle (Average / Paeth filters)."""
+
+
 def _unfilter_rows(rows: np.ndarray, prev: np.ndarray, path: Path) -> np.ndarray:
     """Reverses PNG filters None (0), Sub (1) and Up (2) for 8-bit grayscale scanlines.
 
@@ -87,8 +92,7 @@ def _unfilter_rows(rows: np.ndarray, prev: np.ndarray, path: Path) -> np.ndarray
     filters = rows[:, 0]
     out = rows[:, 1:].copy()
     if np.any(filters > 2):
-        bad = int(filters[filters > 2][0])
-        raise SourceError(path, f"unsupported PNG filter type {bad} (only None/Sub/Up are decoded)")
+        raise _NeedsFullDecode(f"PNG filter type {int(filters[filters > 2][0])}")
     sub = filters == 1
     if sub.any():
         out[sub] = np.cumsum(out[sub], axis=1, dtype=np.uint8)
@@ -97,19 +101,30 @@ def _unfilter_rows(rows: np.ndarray, prev: np.ndarray, path: Path) -> np.ndarray
     return out
 
 
-def _decode_packed(path: Path) -> PackedRaster:
-    """Streams an 8-bit grayscale, non-interlaced PNG into packed bits (pixel > 127 -> 1)."""
+def _decode_packed(data: bytes, path: Path) -> PackedRaster:
+    """Decodes PNG ``data`` into packed bits (pixel > 127 -> 1).
+
+    8-bit grayscale, non-interlaced PNGs using the None / Sub / Up filters (the nuScenes rasters use
+    Sub only) are streamed scanline by scanline; anything else is decoded whole by OpenCV.
+    """
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise SourceError(path, f"cannot read raster: {exc}") from None
+        return _stream_decode(data, path)
+    except _NeedsFullDecode as reason:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise SourceError(path, f"cannot decode PNG ({reason}; OpenCV could not read it either)") from None
+        return PackedRaster(bits=np.packbits(image > 127, axis=1), width=image.shape[1], height=image.shape[0], path=path)
+
+
+def _stream_decode(data: bytes, path: Path) -> PackedRaster:
+    """Inflates and unfilters the scanlines in chunks, packing each chunk right away (no full image)."""
     chunks = _png_chunks(data, path)
     kind, header = next(chunks, (b"", b""))
     if kind != b"IHDR" or len(header) != 13:
         raise SourceError(path, "PNG without IHDR header")
     width, height, depth, color, _, _, interlace = struct.unpack(">IIBBBBB", header)
     if depth != 8 or color != 0 or interlace != 0:
-        raise SourceError(path, f"expected an 8-bit grayscale non-interlaced PNG, got depth={depth} color={color} interlace={interlace}")
+        raise _NeedsFullDecode(f"depth={depth} color={color} interlace={interlace}")
     stride = width + 1
     bits = np.zeros((height, (width + 7) // 8), dtype=np.uint8)
     inflater = zlib.decompressobj()
@@ -144,21 +159,30 @@ def _decode_packed(path: Path) -> PackedRaster:
     return PackedRaster(bits=bits, width=width, height=height, path=path)
 
 
-_CACHE: OrderedDict[Path, PackedRaster] = OrderedDict()
+_CACHE: OrderedDict[str, PackedRaster] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 #: how many decoded maps stay in memory (packed: up to ~150 MB each).
 CACHE_SIZE = 2
 
 
 def load_packed_raster(path: str | Path) -> PackedRaster:
-    """The packed raster at ``path``, decoded at most once per process while it stays in the LRU cache."""
-    path = Path(path).resolve()
+    """The packed raster at ``path``, decoded at most once per process while it stays in the LRU cache.
+
+    The cache is keyed by the file's content hash, so copies of one map (e.g. the bundled sample and
+    the full data) share one decode.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SourceError(path, f"cannot read raster: {exc}") from None
+    key = hashlib.sha1(data).hexdigest()
     with _CACHE_LOCK:
-        if path in _CACHE:
-            _CACHE.move_to_end(path)
-            return _CACHE[path]
-        raster = _decode_packed(path)
-        _CACHE[path] = raster
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            return _CACHE[key]
+        raster = _decode_packed(data, path)
+        _CACHE[key] = raster
         while len(_CACHE) > CACHE_SIZE:
             _CACHE.popitem(last=False)
         return raster

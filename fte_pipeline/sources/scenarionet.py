@@ -23,8 +23,11 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
   ``EgoState.rear_axle_to_center`` (1.461 m, nuPlan's Pacifica; an approximation for Waymo).
   Velocities and accelerations are central differences of the rear-axle positions, rotated into
   the ego body frame of each step.
+  The last few steps of a nuScenes scenario, where the converter switches from the CAN-bus ego pose
+  to interpolated keyframe poses (a jump of 0.2-3 m), are cut (:func:`nuscenes_ego_end`).
 * **Objects**: box centres with ``valid`` masks (invalid steps hold zeros); types mapped to NAVSIM
-  classes (:data:`TRACK_TYPES`); size = first valid sighting. nuScenes velocities are recomputed
+  classes (:data:`TRACK_TYPES`); size = first valid sighting; tracks never valid within the kept
+  span are left out. nuScenes velocities are recomputed
   from positions (the converter fills forward differences and zeros at track ends); other datasets
   keep their measured velocities.
 * **Map**: lanes (centerline; polygon if given, else built from ``width`` or from the scenario's
@@ -106,6 +109,11 @@ LICENSES = {
 }
 #: the nuScenes ego (Renault Zoe): length, width, height in metres.
 NUSCENES_EGO_SIZE = (4.08, 1.73, 1.56)
+
+#: nuScenes ego tail check: the last this many steps are searched for a pose-source switch ...
+NUSCENES_TAIL_STEPS = 10
+#: ... detected as a second difference of the ego position above this (metres; 30 m/s^2 at 10 Hz).
+NUSCENES_TAIL_JUMP = 0.3
 
 DEFAULT_LANE_HALF_WIDTH = 1.75
 #: a lane edge sample belongs to a road line within this distance (metres).
@@ -229,6 +237,23 @@ def _stack_tracks(tracks: dict, ids: list[str], length: int, path: Path, scene: 
             "height": np.zeros((0, length)),
         }
     return {k: np.stack(v) for k, v in cols.items()}
+
+
+def nuscenes_ego_end(position: np.ndarray) -> int:
+    """Number of leading steps to keep of a nuScenes scenario with (T, 2) ego ``position``.
+
+    ScenarioNet's nuScenes converter overwrites the ego with the 10 Hz CAN-bus pose where it exists;
+    the CAN bus usually ends a few steps before the scene, and the remaining steps keep the
+    interpolated keyframe ``ego_pose``, which sits 0.2-3 m away from the CAN-bus track. That jump
+    (a second difference above ``NUSCENES_TAIL_JUMP`` within the last ``NUSCENES_TAIL_STEPS``) and
+    everything after it is cut.
+    """
+    if len(position) < 3:
+        return len(position)
+    second = np.linalg.norm(position[2:] - 2.0 * position[1:-1] + position[:-2], axis=1)
+    centre = np.arange(1, len(position) - 1)
+    jumps = np.flatnonzero((second > NUSCENES_TAIL_JUMP) & (centre >= len(position) - NUSCENES_TAIL_STEPS))
+    return int(centre[jumps[0]]) + 1 if len(jumps) else len(position)
 
 
 def _first_valid(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -488,10 +513,16 @@ def _traffic_lights(states: Any, length: int, path: Path, scene: str) -> tuple[n
 class ScenarioNetAdapter(SourceAdapter):
     """Reads ScenarioNet ``sd_*.pkl`` scenario files (any converted dataset) into recordings.
 
+    nuScenes extras are found in *companion folders*: the scenario file's own folder and its sibling
+    folders (e.g. ``nuscenes_mini_scenarionet/`` beside ``nuscenes_maps/`` and ``nuscenes_cam_front/``).
+    A folder holding a drivable-area PNG named as in ``nuscenes_raster.MAP_RASTER_FILES`` supplies
+    that map's raster; a folder holding ``*__CAM_FRONT__*.jpg`` images supplies the CAM_FRONT frames of
+    its mmdetection3d info pickles. Explicit ``raster_dir`` / ``camera_dir`` replace the search.
+    Without a raster (or for other datasets) the drivable area is the union of the lane polygons.
+
     Args:
-        raster_dir: folder of nuScenes drivable-area PNGs (``nuscenes_raster.MAP_RASTER_FILES``); without
-            it (or for other datasets / unknown maps) the drivable area is the union of the lane polygons.
-        camera_dir: folder of mmdetection3d info pickles and their CAM_FRONT JPEGs (nuScenes only).
+        raster_dir: folder of nuScenes drivable-area PNGs.
+        camera_dir: folder of mmdetection3d info pickles and their CAM_FRONT JPEGs.
         raster_margin: metres of raster kept around the log's extent.
     """
 
@@ -501,17 +532,39 @@ class ScenarioNetAdapter(SourceAdapter):
         self.raster_dir = Path(raster_dir) if raster_dir else None
         self.camera_dir = Path(camera_dir) if camera_dir else None
         self.raster_margin = float(raster_margin)
-        self._camera_frames: list[nuscenes_camera.CameraFrame] | None = None
+        self._frames: dict[Path, list[nuscenes_camera.CameraFrame]] = {}
 
     def discover(self, root: Path) -> list[Path]:
         """Every ``sd_*.pkl`` below ``root`` (ScenarioNet's scenario file naming), sorted."""
         return sorted(p for p in Path(root).rglob("sd_*.pkl") if p.is_file())
 
-    def camera_frames(self) -> list[nuscenes_camera.CameraFrame]:
-        """The CAM_FRONT frames available in ``camera_dir`` (loaded once)."""
-        if self._camera_frames is None:
-            self._camera_frames = nuscenes_camera.load_camera_frames(self.camera_dir) if self.camera_dir else []
-        return self._camera_frames
+    @staticmethod
+    def companion_dirs(item: Path) -> list[Path]:
+        """The scenario's folder, then its sibling folders (sorted)."""
+        folder = Path(item).parent
+        siblings = sorted(d for d in folder.parent.iterdir() if d.is_dir() and d != folder) if folder.parent != folder else []
+        return [folder] + siblings
+
+    def raster_file(self, item: Path, map_location: str) -> Path | None:
+        """The drivable-area PNG of ``map_location`` for scenario file ``item``, or None."""
+        for folder in [self.raster_dir] if self.raster_dir else self.companion_dirs(item):
+            path = nuscenes_raster.raster_path(folder, map_location)
+            if path is not None:
+                return path
+        return None
+
+    def camera_frames(self, item: Path) -> list[nuscenes_camera.CameraFrame]:
+        """The CAM_FRONT frames available to scenario file ``item`` (each folder loaded once)."""
+        if self.camera_dir:
+            folders = [self.camera_dir]
+        else:
+            folders = [d for d in self.companion_dirs(item) if next(d.glob(f"*__{nuscenes_camera.CAMERA_NAME}__*.jpg"), None)]
+        frames = []
+        for folder in folders:
+            if folder not in self._frames:
+                self._frames[folder] = nuscenes_camera.load_camera_frames(folder)
+            frames += self._frames[folder]
+        return frames
 
     def load(self, item: Path) -> Recording:
         item = Path(item)
@@ -540,6 +593,14 @@ class ScenarioNetAdapter(SourceAdapter):
             valid = _interp_valid(arrays["valid"], left, w)
             arrays = {k: (_interp(v, left, w, angle=(k == "heading")) if k != "valid" else valid) for k, v in arrays.items()}
             light_red = light_red[:, np.where(w >= 0.5, left + 1, left)]
+        if dataset == "nuscenes":
+            end = nuscenes_ego_end(arrays["position"][0])
+            arrays = {k: v[:, :end] for k, v in arrays.items()}
+            ts, light_red = ts[:end], light_red[:, :end]
+        observed = arrays["valid"].any(axis=1)
+        observed[0] = True  # tracks never valid in the (resampled / cut) span carry nothing: not kept
+        arrays = {k: v[observed] for k, v in arrays.items()}
+        agent_ids = [tid for tid, keep in zip(agent_ids, observed[1:]) if keep]
         valid = arrays["valid"]
         for key in ("position", "heading", "velocity"):
             mask = valid[..., None] if arrays[key].ndim == 3 else valid
@@ -580,8 +641,8 @@ class ScenarioNetAdapter(SourceAdapter):
         extent = (position.min(axis=0), position.max(axis=0))
         map_location = str(meta.get("map", "unknown"))
         raster = None
-        if self.raster_dir is not None and dataset == "nuscenes":
-            raster_file = nuscenes_raster.raster_path(self.raster_dir, map_location)
+        if dataset == "nuscenes":
+            raster_file = self.raster_file(item, map_location)
             raster = nuscenes_raster.load_packed_raster(raster_file) if raster_file is not None else None
         map_data = _build_map(data["map_features"], dataset, item, scene, raster, extent, self.raster_margin)
 
@@ -607,7 +668,7 @@ class ScenarioNetAdapter(SourceAdapter):
             traffic_light_red=light_red,
         )
         if dataset == "nuscenes":
-            for frame in self.camera_frames():
+            for frame in self.camera_frames(item):
                 step = nuscenes_camera.matching_step(frame, rec, str(meta.get("date", "")))
                 if step is not None:
                     rec.cameras[step] = frame.camera
