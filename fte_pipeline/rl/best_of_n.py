@@ -19,6 +19,8 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
+from fte_pipeline.scoring.reward import released_pdms
+
 REQUIRED_COLUMNS = (
     "valid",
     "token",
@@ -31,11 +33,19 @@ REQUIRED_COLUMNS = (
 AVERAGE_TOKEN = "average_best_of_n"
 
 
+#: NAVSIM result-CSV column -> our score column name.
+NAVSIM_TO_SHORT = {
+    "no_at_fault_collisions": "nc",
+    "drivable_area_compliance": "dac",
+    "ego_progress": "ep",
+    "time_to_collision_within_bound": "ttc",
+    "history_comfort": "hc",
+}
+
+
 def pdms_v1(frame: pd.DataFrame) -> np.ndarray:
     """(R,) ``NC * DAC * (5 EP + 5 TTC + 2 HC) / 12`` from NAVSIM column names."""
-    f = {c: frame[c].to_numpy(np.float64) for c in REQUIRED_COLUMNS[2:]}
-    weighted = 5 * f["ego_progress"] + 5 * f["time_to_collision_within_bound"] + 2 * f["history_comfort"]
-    return f["no_at_fault_collisions"] * f["drivable_area_compliance"] * weighted / 12.0
+    return released_pdms({short: frame[long] for long, short in NAVSIM_TO_SHORT.items()})
 
 
 def load_run_csv(path: str | Path) -> pd.DataFrame:

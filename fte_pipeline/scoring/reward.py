@@ -122,6 +122,19 @@ def spanning_driving_reward(scores: pd.DataFrame | Mapping[str, Any], variant: s
     return sdr
 
 
+def released_pdms(scores: pd.DataFrame | Mapping[str, Any]) -> np.ndarray:
+    """(K,) the released server's ``pdms``: ``NC * DAC * (5 EP + 5 TTC + 2 HC) / 12`` over the HEAD sub-scores.
+
+    This is the raw score the released ADAS and best-of-N scripts read; it differs from the PDMS v1.1
+    column ``pdms`` (v1.1 NC / EP / TTC and comfort C). Invalid rows (``valid == False``) give 0.
+    """
+    f = {c: np.asarray(scores[c], dtype=np.float64) for c in ("nc", "dac", "ep", "ttc", "hc")}
+    value = f["nc"] * f["dac"] * (5.0 * f["ep"] + 5.0 * f["ttc"] + 2.0 * f["hc"]) / 12.0
+    if "valid" in scores:
+        value = np.where(np.asarray(scores["valid"], dtype=bool), value, 0.0)
+    return value
+
+
 def score_with_sdr(
     scene: Scene,
     candidates: np.ndarray,
@@ -144,7 +157,8 @@ def score_with_sdr(
 # ----------------------------------------------------------------------------------------------
 # Text reward (released ``navsim_reward_text.compute_score_fast`` behaviour)
 
-#: (token, poses (B, 8, 3) metres/radians) -> (B, 2) array of (pdms, sdr).
+#: (token, poses (B, 8, 3) metres/radians) -> (B, 2) array of (released pdms, sdr), like the server's
+#: ``pdms`` / ``pdms_scaled``.
 GroupScorer = Callable[[str, np.ndarray], np.ndarray]
 
 
@@ -155,8 +169,7 @@ def local_group_scorer(scenes: Mapping[str, Scene], config: Any = None, variant:
         if token not in scenes:
             raise KeyError(f"unknown scene token {token!r}")
         table = score_with_sdr(scenes[token], poses, config=config, variant=variant)
-        pdms = np.where(table["valid"].to_numpy(bool), table["pdms"].to_numpy(np.float64), 0.0)
-        return np.stack([pdms, table["sdr"].to_numpy(np.float64)], axis=1)
+        return np.stack([released_pdms(table), table["sdr"].to_numpy(np.float64)], axis=1)
 
     return score
 
@@ -198,7 +211,8 @@ def text_rewards(
             de-normalization are :mod:`fte_pipeline.export.trajectory_text`, the released rules).
 
     Returns:
-        One dict per sample: ``{"overall": sdr, "format": 1.0, "accuracy": sdr, "pdms": pdms}``;
+        One dict per sample: ``{"overall": sdr, "format": 1.0, "accuracy": sdr, "pdms": pdms}`` (``pdms`` as
+        the released server defines it, :func:`released_pdms`);
         all four are 0 when the answer does not parse into 8 poses or its token cannot be scored.
     """
     out = [{"overall": 0.0, "format": 0.0, "accuracy": 0.0, "pdms": 0.0} for _ in samples]

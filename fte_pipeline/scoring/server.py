@@ -12,8 +12,9 @@ Score dict keys (released names): ``no_at_fault_collisions`` (NC), ``drivable_ar
 ``driving_direction_compliance`` (DDC), ``traffic_light_compliance`` (TLC), ``ego_progress`` (EP),
 ``time_to_collision_within_bound`` (TTC), ``lane_keeping`` (LK), ``history_comfort`` (HC),
 ``multiplicative_metrics_prod`` (NC * DAC * DDC * TLC), ``weighted_metrics`` ([EP, TTC, LK, HC, EC]),
-``weighted_metrics_array`` (their EPDMS weights), ``pdm_score`` (EPDMS), ``pdms`` (PDMS v1.1) and
-``pdms_scaled`` (SDR, the RL reward). ``verbose: true`` adds ``token`` and ``visual: ""``. Values that are not
+``weighted_metrics_array`` (their EPDMS weights), ``pdm_score`` (EPDMS), ``pdms`` (the released raw score
+``NC * DAC * (5 EP + 5 TTC + 2 HC) / 12`` over these HEAD sub-scores, NOT the v1.1 PDMS of the score stage)
+and ``pdms_scaled`` (SDR, the RL reward). ``verbose: true`` adds ``token`` and ``visual: ""``. Values that are not
 computable (NaN) are JSON ``null``.
 
 Errors are JSON ``{"detail": message}``: 400 malformed body / wrong shape / non-finite poses, 404 unknown
@@ -41,7 +42,7 @@ import pandas as pd
 from fte_pipeline.runner.manifest import completed_outputs
 from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
-from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
+from fte_pipeline.scoring.reward import SDR_VARIANTS, released_pdms, score_with_sdr
 
 log = logging.getLogger("fte.serve-scorer")
 
@@ -120,7 +121,7 @@ def _json_value(x: Any) -> Any:
 def response_rows(table: pd.DataFrame, weights: list[float], token: str, verbose: bool) -> list[dict[str, Any]]:
     """The released flat score dicts for a scored table (one per row)."""
     rows = []
-    for r in table.itertuples(index=False):
+    for r, pdms in zip(table.itertuples(index=False), released_pdms(table)):
         row = {
             "no_at_fault_collisions": _json_value(r.nc),
             "drivable_area_compliance": _json_value(r.dac),
@@ -134,7 +135,7 @@ def response_rows(table: pd.DataFrame, weights: list[float], token: str, verbose
             "weighted_metrics": [_json_value(v) for v in (r.ep, r.ttc, r.lk, r.hc, r.ec)],
             "weighted_metrics_array": list(weights),
             "pdm_score": _json_value(r.epdms),
-            "pdms": _json_value(r.pdms),
+            "pdms": _json_value(pdms),
             "pdms_scaled": _json_value(r.sdr),
         }
         if verbose:

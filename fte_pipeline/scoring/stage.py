@@ -10,9 +10,10 @@ candidates in expand order:
   row has ``candidate_id = "{token}:human"``, ``kind = "human"``, ``intent`` = the scene command,
   ``noise_scale = 0``, ``sample_index = -1``, ``seed = -1``;
 * ``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (NaN where not computable), ``pdms``, ``epdms``, ``sdr``;
-* ``ep_reference``: what EP was normalised against ("pdm_closed"; "none" on rows that were not scored);
-* ``valid`` (bool) and ``error`` ("" when valid): a bad trajectory (NaN / inf / absurd values) keeps its
-  row with the scorer's documented values and SDR 0, and is also reported as a ``Failure``.
+* ``ep_reference``: what EP was normalised against ("pdm_closed" here: the scorer's PDM-Closed reference);
+* ``valid`` (bool) and ``error`` ("" when valid): a bad trajectory (NaN / inf / coordinates beyond the
+  scorer's bound) keeps its row with the scorer's documented zero scores (SDR 0) and is also reported as a
+  ``Failure``.
 
 A scene the scorer rejects (no drivable area / route: ``ScoringInputError``) or that fails otherwise gets no
 rows and one ``Failure``; candidates whose token is not in the scene shard are reported the same way.
@@ -100,7 +101,7 @@ def score_scene(
     out = ids[list(CANDIDATE_COLUMNS[:-1])].copy()
     for name in METRIC_COLUMNS:
         out[name] = scored[name].to_numpy(np.float64)
-    out["ep_reference"] = "pdm_closed"
+    out["ep_reference"] = scored["ep_reference"].astype(str).to_numpy()
     out["valid"] = scored["valid"].to_numpy(bool)
     out["error"] = scored["error"].fillna("").astype(str).to_numpy()
     out["poses"] = list(poses.reshape(len(poses), -1))

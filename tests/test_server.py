@@ -1,0 +1,120 @@
+"""The HTTP scoring service: a real server on 127.0.0.1 (ephemeral port) in a thread, real requests."""
+
+from __future__ import annotations
+
+import json
+import threading
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+from export_fixtures import write_upstream
+from fte_pipeline.export.trajectory_text import navtrain_stats, trajectory_to_text
+from fte_pipeline.scene.io import scenes_to_table
+from fte_pipeline.scoring.api import score_trajectories
+from fte_pipeline.scoring.reward import http_group_scorer, released_pdms, spanning_driving_reward, text_rewards
+from fte_pipeline.scoring.server import SceneStore, ScoringService, main, make_server, scene_shards
+from score_stage_fixtures import road_scene, unscoreable_scene
+from scoring_fixtures import LANE_WIDTH, straight
+
+A, C = "a" * 16, "c" * 16
+RELEASED_KEYS = {
+    "no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance", "traffic_light_compliance",
+    "ego_progress", "time_to_collision_within_bound", "lane_keeping", "history_comfort", "multiplicative_metrics_prod",
+    "weighted_metrics", "weighted_metrics_array", "pdm_score", "pdms", "pdms_scaled",
+}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "served"
+    write_upstream(run_dir, "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A), unscoreable_scene(C)])})
+    store = SceneStore(scene_shards(run_dir), cache_size=1)
+    httpd = make_server(ScoringService(store), "127.0.0.1", 0)
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{httpd.server_address[1]}", run_dir
+    httpd.shutdown()
+    httpd.server_close()
+    thread.join(5)
+
+
+def _call(url: str, path: str, payload=None, raw: bytes | None = None):
+    data = raw if raw is not None else (None if payload is None else json.dumps(payload).encode())
+    request = urllib.request.Request(url + path, data=data, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(request, timeout=60) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+def test_ping(server):
+    assert _call(server[0], "/ping") == (200, {"status": "ok"})
+
+
+def test_score_matches_api(server):
+    url, _ = server
+    poses = straight(6.5, lateral=0.3)
+    status, row = _call(url, "/score", {"token": A, "poses": poses.tolist(), "verbose": False})
+    assert status == 200 and set(row) == RELEASED_KEYS
+    direct = score_trajectories(road_scene(A), poses[None])
+    assert row["pdms"] == pytest.approx(float(released_pdms(direct)[0]))  # the released raw score, HEAD sub-scores
+    assert row["pdms_scaled"] == pytest.approx(float(spanning_driving_reward(direct)[0]))
+    assert row["ego_progress"] == pytest.approx(float(direct["ep"][0]))
+    assert row["weighted_metrics_array"] == [5.0, 5.0, 2.0, 2.0, 2.0] and len(row["weighted_metrics"]) == 5
+    status, verbose = _call(url, "/score", {"token": A, "poses": poses.tolist(), "verbose": True})
+    assert verbose["token"] == A and verbose["visual"] == "" and set(verbose) == RELEASED_KEYS | {"token", "visual"}
+
+
+def test_score_group_equals_single_calls(server):
+    url, _ = server
+    group = np.stack([straight(6.0), straight(6.0, lateral=LANE_WIDTH), straight(6.0, lateral=-8.0)])
+    status, rows = _call(url, "/score_group", {"token": A, "poses": group.tolist()})
+    assert status == 200 and len(rows) == 3
+    singles = [_call(url, "/score", {"token": A, "poses": p.tolist()})[1] for p in group]
+    assert [r["pdms"] for r in rows] == pytest.approx([s["pdms"] for s in singles])
+    assert rows[1]["no_at_fault_collisions"] == 0.0 and rows[1]["pdms_scaled"] == 0.0
+    assert rows[2]["drivable_area_compliance"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "path, payload, raw, code, needle",
+    [
+        ("/score", {"token": "f" * 16, "poses": straight(5.0).tolist()}, None, 404, "unknown token"),
+        ("/score", {"token": A, "poses": straight(5.0)[:7].tolist()}, None, 400, "8 x 3"),
+        ("/score", {"token": A, "poses": [[1, 2]] * 8}, None, 400, "8 x 3"),
+        ("/score", {"token": A, "poses": "fast"}, None, 400, "poses"),
+        ("/score", None, b'{"token": "' + A.encode() + b'", "poses": [[NaN, 0, 0]' + b', [1, 0, 0]' * 7 + b"]}", 400, "NaN"),
+        ("/score", None, b"{not json", 400, "not valid JSON"),
+        ("/score", {"poses": straight(5.0).tolist()}, None, 400, "token"),
+        ("/score_group", {"token": A, "poses": straight(5.0).tolist()}, None, 400, "B x 8 x 3"),
+        ("/score_group", {"token": A, "poses": []}, None, 400, "B x 8 x 3"),
+        ("/score", {"token": C, "poses": straight(5.0).tolist()}, None, 422, "cannot be scored"),
+        ("/nope", {"token": A}, None, 404, "routes"),
+        ("/ping", {}, None, 405, "routes"),
+    ],
+)
+def test_errors_are_clear_4xx_json(server, path, payload, raw, code, needle):
+    status, body = _call(server[0], path, payload, raw)
+    assert status == code and needle in body["detail"]
+
+
+def test_get_on_post_route(server):
+    assert _call(server[0], "/score")[0] == 405
+
+
+def test_text_reward_through_http(server):
+    url, _ = server
+    stats = navtrain_stats()
+    answer = '{"future_trajectory": "' + trajectory_to_text(straight(6.0), stats) + '"}'
+    samples = [{"response": answer, "ground_truth": {"token": A}}, {"response": answer, "ground_truth": {"token": "f" * 16}}]
+    out = text_rewards(samples, http_group_scorer(url), stats)
+    assert out[0]["format"] == 1.0 and out[0]["overall"] > 0.5 and out[1]["overall"] == 0.0
+
+
+def test_main_without_scenes(tmp_path, capsys):
+    assert main(["--run", "missing", "--runs-root", str(tmp_path)]) == 2
+    assert "run `fte ingest` first" in capsys.readouterr().out
