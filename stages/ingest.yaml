@@ -3,6 +3,8 @@
 sources:
   - type: av2
     root: data/sample/av2
+  - type: scenarionet
+    root: data/sample/nuscenes
 stride_s: 0.5
 map_radius: 100.0
 agent_radius: 60.0

@@ -24,8 +24,12 @@ NAN_LOG = "3bffdcff-c3a7-38b6-a0f2-64196d130958"
 CORRUPT_LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 
 
+AV2_ONLY = {"sources": [{"type": "av2", "root": str(SAMPLE_AV2)}]}
+
+
 def _run(run_dir: Path, **kwargs):
-    options = kwargs.pop("options", None)
+    """Ingest of the bundled AV2 sample (the other sources' adapters are tested with their own data)."""
+    options = {**AV2_ONLY, **kwargs.pop("options", {})}
     return run_stage("ingest", run_dir, options, show_progress=False, **kwargs)
 
 
@@ -171,7 +175,8 @@ def test_sources_parsing_and_missing_root(tmp_path):
 
 
 def test_cli_prints_counts_per_source(tmp_path, capsys):
-    assert cli_main(["ingest", "--runs-root", str(tmp_path), "--run", "cli", "--no-progress", "--logs-per-shard", "2"]) == 0
+    argv = ["ingest", "--runs-root", str(tmp_path), "--run", "cli", "--no-progress", "--logs-per-shard", "2"]
+    assert cli_main(argv + ["--sources", f"av2:{SAMPLE_AV2}"]) == 0
     out = capsys.readouterr().out
     summary = json.loads(out[out.index("{") :])
     assert summary["scenes_per_source"] == {"av2": 38}

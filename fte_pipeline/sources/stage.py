@@ -28,7 +28,8 @@ from fte_pipeline.sources.registry import get_adapter
 from fte_pipeline.sources.windowing import WindowConfig, cut_windows
 
 REPO_ROOT = PACKAGE_ROOT.parent
-DEFAULT_SOURCES = ({"type": "av2", "root": "data/sample/av2"},)
+#: the bundled sample (data/sample/README.md).
+DEFAULT_SOURCES = ({"type": "av2", "root": "data/sample/av2"}, {"type": "scenarionet", "root": "data/sample/nuscenes"})
 
 
 @dataclass
