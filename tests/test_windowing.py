@@ -208,3 +208,19 @@ def test_parquet_round_trip_gives_identical_typed_arrays(sample_scenes, tmp_path
 
     for a, b in zip(scenes, back):
         same(a, b, "scene")
+
+
+def test_validate_names_scene_and_field_of_each_problem():
+    scene = cut_windows(_synthetic(), WindowConfig(agent_radius=30.0))[0][0]
+    scene.ego.future_poses[3, 1] = np.nan
+    scene.ego.history_poses[-1, 0] = 0.3
+    scene.ego.command = np.array([1, 1, 0, 0], dtype=np.int8)
+    scene.agents.sizes[0, 0] = 0.0
+    scene.map.lane_successors.values[0] = 7
+    scene.route.source = "guess"
+    problems = {p.field: p for p in validate_scene(scene)}
+    assert set(problems) == {
+        "ego.future_poses", "ego.history_poses", "ego.command", "agents.sizes", "map.lane_successors", "route.source"
+    }
+    assert all(p.scene == scene.token for p in problems.values())
+    assert "index [3, 1]" in problems["ego.future_poses"].message
