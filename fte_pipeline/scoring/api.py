@@ -21,7 +21,7 @@ from fte_pipeline.scoring import aggregate
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext, ScoringInputError, build_context
 from fte_pipeline.scoring.metrics.evaluate import raw_metrics
-from fte_pipeline.scoring.simulation import simulate, simulate_poses
+from fte_pipeline.scoring.simulation import interpolate_poses, simulate, simulate_poses
 
 __all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_human", "simulate_candidates",
            "scene_context", "SCORE_COLUMNS"]
@@ -70,17 +70,17 @@ def simulate_candidates(scene: Scene, candidates: np.ndarray, config: ScorerConf
 
 
 def _reference_metrics(scene: Scene, ctx: SceneContext, config: ScorerConfig, reference: np.ndarray | None) -> _Reference:
+    """Raw metrics of the simulated EP reference (PDM-Closed ones cached per scene token)."""
+
+    def evaluate(path: np.ndarray) -> _Reference:
+        m = raw_metrics(ctx, simulate(path[None], ctx.start), config, use_history=False)
+        return _Reference({k: float(v[0]) for k, v in m.items()})
+
     if reference is not None:
-        states = simulate_poses(reference[None], ctx.start)
-    else:
-        from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+        return evaluate(interpolate_poses(reference[None], ctx.start[:3])[0])
+    from fte_pipeline.scoring.pdm_closed import pdm_closed_path
 
-        def make() -> np.ndarray:
-            return simulate(pdm_closed_path(ctx, config)[None], ctx.start)
-
-        states = _REFERENCES.get_or((scene.token, config), config.pdm_cache_size, make)
-    m = raw_metrics(ctx, states, config, use_history=False)
-    return _Reference({k: float(v[0]) for k, v in m.items()})
+    return _REFERENCES.get_or((scene.token, config), config.pdm_cache_size, lambda: evaluate(pdm_closed_path(ctx, config)))
 
 
 def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
@@ -152,7 +152,8 @@ def score_trajectories(
     ctx = scene_context(scene, config)
     valid, errors = _validate_rows(cand)
     k = len(cand)
-    frame = pd.DataFrame({c: np.zeros(k) for c in SCORE_COLUMNS})
+    data = {c: np.zeros(k) for c in SCORE_COLUMNS}
+    data["ec"] = np.full(k, np.nan if previous_states is None else 0.0)
     good = np.flatnonzero(valid)
     if len(good):
         ref = _reference_metrics(scene, ctx, config, reference)
@@ -162,13 +163,11 @@ def score_trajectories(
         raw = raw_metrics(ctx, states, config, use_history=True, previous=prev)
         cols = _columns(raw, ref, config, human)
         for c in SCORE_COLUMNS:
-            frame.loc[good, c] = cols[c]
-    if len(good) < k:
-        frame.loc[~valid, "ec"] = np.nan if previous_states is None else 0.0
-    frame["valid"] = valid
-    frame["error"] = errors
-    frame["ep_reference"] = "pdm_closed" if reference is None else "given"
-    return frame
+            data[c][good] = cols[c]
+    data["valid"] = valid
+    data["error"] = np.array(errors, dtype=object)
+    data["ep_reference"] = np.array(["pdm_closed" if reference is None else "given"] * k, dtype=object)
+    return pd.DataFrame(data)
 
 
 def score_human(scene: Scene, config: ScorerConfig | None = None) -> pd.DataFrame:

@@ -37,10 +37,8 @@ def _candidate_pairs(centers: np.ndarray, obs: Observation, steps: int, margin: 
     ehi = centers.max(axis=1) + reach
     c = obs.centroids[:, :steps]
     pres = obs.present[:, :steps]
-    big = np.where(pres[..., None], c, np.nan)
-    with np.errstate(invalid="ignore"):
-        alo = np.nanmin(big, axis=1) - obs.radius[:, None]
-        ahi = np.nanmax(big, axis=1) + obs.radius[:, None]
+    alo = np.where(pres[..., None], c, np.inf).min(axis=1) - obs.radius[:, None]
+    ahi = np.where(pres[..., None], c, -np.inf).max(axis=1) + obs.radius[:, None]
     ok = pres.any(axis=1)
     hit = (
         (elo[:, None, 0] <= ahi[None, :, 0]) & (ehi[:, None, 0] >= alo[None, :, 0])
@@ -96,10 +94,6 @@ def time_to_collision(
         return ttc
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
     steps = np.arange(last_step + 1)
-    tt_all = np.repeat(steps, len(offsets))
-    ff_all = np.tile(offsets, len(steps))
-    ok = tt_all + ff_all < obs.num_steps
-    tt_all, ff_all = tt_all[ok], ff_all[ok]
     speed = np.hypot(states[..., VX], states[..., VY])  # (K, T)
     heading = states[..., HEADING]
     dist = speed * config.dt
@@ -108,21 +102,30 @@ def time_to_collision(
     pk, pn = _candidate_pairs(centers, obs, min(obs.num_steps, last_step + 1 + offsets.max()), margin)
     if len(pk) == 0:
         return ttc
-    c = len(tt_all)
-    pk_e, pn_e = np.repeat(pk, c), np.repeat(pn, c)
-    te, fe = np.tile(tt_all, len(pk)), np.tile(ff_all, len(pk))
-    shift = dist[pk_e, te] * fe
-    dx, dy = shift * np.cos(heading[pk_e, te]), shift * np.sin(heading[pk_e, te])
-    ctr = coords[pk_e, te, CENTER] + np.stack([dx, dy], axis=1)
-    step = te + fe
-    d = np.hypot(*(ctr - obs.centroids[pn_e, step]).T)
+    # Dense (pair, t, offset) distance prefilter, then exact SAT on the survivors.
+    t_idx = steps[:, None] + offsets[None, :]  # (T, F)
+    valid_tf = t_idx < obs.num_steps
+    t_idx = np.minimum(t_idx, obs.num_steps - 1)
+    shift = dist[pk][:, steps, None] * offsets[None, None, :]  # (P, T, F)
+    cos_h, sin_h = np.cos(heading[pk][:, steps]), np.sin(heading[pk][:, steps])
+    ctr = coords[pk][:, steps, CENTER]  # (P, T, 2)
+    ax_ = obs.centroids[pn][:, t_idx]  # (P, T, F, 2)
+    dxx = ctr[:, :, None, 0] + shift * cos_h[:, :, None] - ax_[..., 0]
+    dyy = ctr[:, :, None, 1] + shift * sin_h[:, :, None] - ax_[..., 1]
+    reach = (ego_geometry.CIRCUMRADIUS + obs.radius[pn])[:, None, None]
     keep = (
-        obs.present[pn_e, step]
-        & (speed[pk_e, te] >= config.stopped_speed_threshold)
-        & (d <= ego_geometry.CIRCUMRADIUS + obs.radius[pn_e])
+        (dxx * dxx + dyy * dyy <= reach * reach)
+        & obs.present[pn][:, t_idx]
+        & valid_tf[None]
+        & (speed[pk][:, steps] >= config.stopped_speed_threshold)[:, :, None]
     )
-    pk_e, pn_e, te, fe, step, dx, dy = (a[keep] for a in (pk_e, pn_e, te, fe, step, dx, dy))
-    box = coords[pk_e, te, :4] + np.stack([dx, dy], axis=1)[:, None, :]
+    pi, te, fi = np.nonzero(keep)  # C order = (pair, t, offset) = NAVSIM loop order per pair
+    pk_e, pn_e = pk[pi], pn[pi]
+    fe = offsets[fi]
+    step = te + fe
+    sh = shift[pi, te, fi]
+    off = np.stack([sh * cos_h[pi, te], sh * sin_h[pi, te]], axis=1)
+    box = coords[pk_e, te, :4] + off[:, None, :]
     hit = convex_intersects(box, obs.corners[pn_e, step])
     pk_e, pn_e, te, step = pk_e[hit], pn_e[hit], te[hit], step[hit]
     if len(pk_e) == 0:

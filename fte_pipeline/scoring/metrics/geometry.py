@@ -17,8 +17,9 @@ def convex_intersects(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Degenerate rings (a segment given as 2 points) are allowed: their edge normal is still tested.
     """
     axes = np.concatenate([_axes(a), _axes(b)], axis=-2)  # (..., n+m, 2)
-    pa = np.einsum("...pc,...ac->...ap", a, axes)
-    pb = np.einsum("...pc,...ac->...ap", b, axes)
+    ax, ay = axes[..., :, None, 0], axes[..., :, None, 1]
+    pa = a[..., None, :, 0] * ax + a[..., None, :, 1] * ay  # (..., n+m, n)
+    pb = b[..., None, :, 0] * ax + b[..., None, :, 1] * ay
     separated = (pa.max(axis=-1) < pb.min(axis=-1)) | (pb.max(axis=-1) < pa.min(axis=-1))
     return ~separated.any(axis=-1)
 

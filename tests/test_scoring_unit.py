@@ -1,0 +1,154 @@
+"""First-principles sub-score checks on hand-built straight-road scenes (tests/scoring_fixtures.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import savgol_filter
+
+from fte_pipeline.scene.datatypes import EGO_FUTURE_TIMES
+from fte_pipeline.scoring.api import ScorerConfig, ScoringInputError, scene_context, score_human, score_trajectories, simulate_candidates
+from fte_pipeline.scoring.ego_geometry import ego_coords
+from fte_pipeline.scoring.metrics import area, comfort
+from scoring_fixtures import agent_track, make_scene, straight
+
+NO_FILTER = ScorerConfig(human_penalty_filter=False)
+
+
+def _one(scene, traj, config=NO_FILTER, reference=None):
+    return score_trajectories(scene, traj[None], reference, config).iloc[0]
+
+
+def test_head_on_collision_is_at_fault():
+    scene = make_scene("1000000000000001", agents=[dict(type="vehicle", **agent_track(35.0, 0.0, -10.0, heading=np.pi))])
+    row = _one(scene, straight(10.0))
+    assert row.nc == 0.0 and row.nc_v1 == 0.0 and row.ttc == 0.0
+    assert row.pdms == 0.0 and row.epdms == 0.0
+
+
+def test_rear_end_by_other_is_not_at_fault():
+    scene = make_scene("1000000000000002", agents=[dict(type="vehicle", **agent_track(-7.0, 0.0, 15.0))])
+    row = _one(scene, straight(10.0))
+    assert row.nc == 1.0 and row.nc_v1 == 1.0
+    # NAVSIM's TTC compares the projected ego box at t with the object at t + f: the faster car, which
+    # will be ahead of the projected box, is a violation at t = 0 (f = 0.9 s), before it ever touches us.
+    assert row.ttc == 0.0
+
+
+def test_grazing_static_cone_scores_half():
+    cone = dict(type="traffic_cone", size=(0.5, 0.5, 0.8), **agent_track(20.0, 1.3, 0.0))
+    row = _one(make_scene("1000000000000003", agents=[cone]), straight(10.0))
+    assert row.nc == 0.5 and row.nc_v1 == 0.5
+    assert row.pdms == pytest.approx(0.5 * (5 * row.ep_v1 + 5 * row.ttc_v1 + 2 * row.c) / 12)
+
+
+def test_one_corner_off_road_fails_dac():
+    scene = make_scene("1000000000000004")
+    traj = straight(10.0, lateral=-0.75)
+    row = _one(scene, traj)
+    coords = ego_coords(simulate_candidates(scene, traj[None]))
+    assert coords[0, -1, :4, 1].min() < -1.75 < coords[0, -1, :4, 1].max()  # a corner beyond the road edge
+    assert row.dac == 0.0 and row.pdms == 0.0 and row.epdms == 0.0
+    assert _one(scene, straight(10.0, lateral=-0.3)).dac == 1.0
+
+
+def test_hard_brake_breaks_comfort():
+    scene = make_scene("1000000000000005")
+    x = np.minimum(10.0 * EGO_FUTURE_TIMES - 5.0 * EGO_FUTURE_TIMES**2, 5.0)  # -10 m/s^2 to a stop
+    traj = np.stack([x, np.zeros(8), np.zeros(8)], 1)
+    row = _one(scene, traj)
+    assert row.c == 0.0 and row.hc == 0.0
+    assert _one(scene, straight(10.0)).c == 1.0
+
+
+def test_stop_short_gets_fractional_progress():
+    scene = make_scene("1000000000000006", speed=5.0)
+    ref, cand = straight(5.0), straight(5.0) * np.array([0.5, 1.0, 1.0])
+    row = _one(scene, cand, reference=ref)
+    ctx = scene_context(scene, NO_FILTER)
+    prog = area.raw_progress(ctx, ego_coords(simulate_candidates(scene, np.stack([cand, ref]))))
+    assert 0.4 < row.ep < 0.7
+    assert row.ep == pytest.approx(prog[0] / prog[1], abs=1e-12)
+    assert row.ep_v1 == pytest.approx(prog[0] / prog[1], abs=1e-12)
+    assert row.ep_reference == "given"
+
+
+def test_lingering_between_lanes_fails_lane_keeping():
+    scene = make_scene("1000000000000007")
+    traj = straight(10.0, lateral=1.75)
+    row = _one(scene, traj)
+    states = simulate_candidates(scene, traj[None])
+    areas = area.ego_areas(scene_context(scene, NO_FILTER), ego_coords(states), states)
+    assert row.lk == 0.0 and areas.multiple_lanes[0, -10:].all()
+    assert _one(scene, straight(10.0)).lk == 1.0
+
+
+def test_ttc_violation_without_collision():
+    lead = dict(type="vehicle", **agent_track(21.7 + 2.25, 0.0, 0.0))  # stopped car, rear at x = 21.7
+    t = EGO_FUTURE_TIMES
+    x = np.where(t < 3.0, 10.0 * t - 10.0 / 6.0 * t**2, 15.0)  # the tracked rollout stops 0.17 m behind it
+    row = _one(make_scene("1000000000000008", agents=[lead]), np.stack([x, np.zeros(8), np.zeros(8)], 1))
+    assert row.nc == 1.0 and row.ttc == 0.0 and row.ttc_v1 == 0.0
+
+
+def test_oncoming_lane_fails_ddc():
+    row = _one(make_scene("1000000000000009"), straight(10.0, lateral=5.8))
+    assert row.ddc == 0.0 and row.ddc_v1 == 0.0 and row.epdms == 0.0
+    assert row.dac == 1.0
+
+
+def test_red_light_and_human_filter():
+    scene = make_scene("100000000000000a", red_light_lane=True)
+    assert _one(scene, straight(10.0)).tlc == 0.0
+    assert _one(scene, straight(1.0)).tlc == 1.0
+    human = score_human(scene, NO_FILTER).iloc[0]
+    assert human.tlc == 0.0  # the logged human also runs the light ...
+    assert _one(scene, straight(10.0), ScorerConfig()).tlc == 1.0  # ... so the filter forgives it
+
+
+def test_extended_comfort_two_frames():
+    scene = make_scene("100000000000000b")
+    cands = np.stack([straight(10.0), straight(10.0)])
+    cur = simulate_candidates(scene, cands)
+    prev = cur.copy()
+    prev[:, 5:] = cur[:, :-5]  # the previous frame's rollout, 0.5 s earlier, agrees exactly
+    prev[1, :, 2] += np.linspace(0, 1.0, 41) ** 2  # a previous plan that yawed a lot
+    df = score_trajectories(scene, cands, None, NO_FILTER, previous_states=prev, previous_dt=0.5)
+    assert df.ec.tolist() == [1.0, 0.0]
+    assert df.epdms[0] == pytest.approx(df.nc[0] * df.dac[0] * df.ddc[0] * df.tlc[0] * (5 * df.ep[0] + 5 * df.ttc[0] + 2 * df.lk[0] + 2 * df.hc[0] + 2) / 16)
+    assert score_trajectories(scene, cands).ec.isna().all()
+
+
+def test_bad_input_rows_and_shapes():
+    scene = make_scene("100000000000000c")
+    cands = np.stack([straight(10.0), straight(10.0), straight(10.0)])
+    cands[1, 3, 0] = np.nan
+    cands[2, 5, 1] = 1e7
+    df = score_trajectories(scene, cands)
+    assert df.valid.tolist() == [True, False, False]
+    assert "NaN" in df.error[1] and "beyond" in df.error[2]
+    assert (df.loc[1:, ["pdms", "epdms", "nc"]] == 0).all().all()
+    assert df.pdms[0] > 0.9
+    with pytest.raises(ValueError, match=r"\(2, 8\)"):
+        score_trajectories(scene, np.zeros((2, 8)))
+    with pytest.raises(ScoringInputError, match="100000000000000d.*drivable"):
+        score_trajectories(make_scene("100000000000000d", drivable=False), cands[:1])
+    with pytest.raises(ScoringInputError, match="centerline"):
+        score_trajectories(make_scene("100000000000000e", route=False), cands[:1])
+
+
+def test_savgol_operator_matches_scipy():
+    x = np.random.default_rng(0).normal(size=(3, 41))
+    for window, poly, deriv in ((41, 2, 0), (8, 2, 0), (41, 2, 1), (5, 3, 2), (15, 2, 1)):
+        want = savgol_filter(x, window, poly, deriv=deriv, delta=0.1, axis=-1)
+        np.testing.assert_allclose(comfort._sg(x, window, poly, deriv), want, atol=1e-10)
+
+
+def test_human_scores_perfect_on_empty_road_and_pdm_closed_reference():
+    scene = make_scene("100000000000000f")
+    human = score_human(scene).iloc[0]
+    assert human.ep_reference == "pdm_closed"
+    assert (human[["nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk"]] == 1.0).all()
+    assert 0.5 < human.ep < 1.0  # PDM-Closed accelerates towards 15 m/s, the 10 m/s human does not
+    slow = _one(scene, straight(3.0), ScorerConfig())
+    assert 0.0 < slow.ep < 0.6  # PDM-Closed keeps ~10-15 m/s, so crawling earns little progress
