@@ -11,7 +11,14 @@ import pytest
 
 from export_fixtures import answer_json, cot_table, make_scene, scene_table, score_table, straight, write_upstream
 from fte_pipeline.export.prompt import SYSTEM_PROMPT, scene_user_prompt
-from fte_pipeline.export.trajectory_text import TrajectoryStats, find_numeric_triples, rounding_tolerance, text_to_trajectory
+from fte_pipeline.export.trajectory_text import (
+    TrajectoryStats,
+    find_numeric_triples,
+    navtrain_stats,
+    rounding_tolerance,
+    text_to_trajectory,
+    trajectory_to_text,
+)
 from fte_pipeline.runner.atomic import file_sha256
 from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.scene.codec import arrow_to_poses
@@ -52,7 +59,7 @@ def run(tmp_path_factory):
         sel = sel.take(keep)
         poses = arrow_to_poses(sel.column("poses"))
         rows = [
-            {"token": t, "candidate_id": c, "kind": k, "poses": p, "answer": answer_json("[PT, (0.00, 0.00, 0.00)]")}
+            {"token": t, "candidate_id": c, "kind": k, "poses": p, "answer": answer_json(trajectory_to_text(p, navtrain_stats()))}
             for t, c, k, p in zip(sel.column("token").to_pylist(), sel.column("candidate_id").to_pylist(), sel.column("kind").to_pylist(), poses)
         ]
         if i == 1:  # one broken answer: recorded as a failure, not exported
@@ -160,3 +167,23 @@ def test_rerun_skips_force_is_identical_and_no_duplicates(run):
         (run / "cot" / "cot-00000-of-00001.parquet").unlink()
         for name, data in cot_backup.items():
             (run / "cot" / name).write_bytes(data)
+
+
+def test_empty_shards_are_not_written(tmp_path):
+    """A cot shard whose samples all fail gives no SFT shard (datasets cannot read a Parquet file without rows)."""
+    run = tmp_path / "run"
+    scenes = [make_scene(TOKENS[0], 4.0), make_scene(TOKENS[1], 6.0)]
+    write_upstream(run, "ingest", {"scenes-00000-of-00002.parquet": scene_table(scenes[:1]), "scenes-00001-of-00002.parquet": scene_table(scenes[1:])})
+    good = {"token": TOKENS[0], "candidate_id": f"{TOKENS[0]}:human", "kind": "human", "poses": straight(4.0)}
+    good["answer"] = answer_json(trajectory_to_text(good["poses"], navtrain_stats()))
+    bad = {"token": TOKENS[1], "candidate_id": f"{TOKENS[1]}:human", "kind": "human", "poses": straight(6.0), "answer": "[]"}
+    write_upstream(run, "cot", {"cot-00000-of-00002.parquet": cot_table([good]), "cot-00001-of-00002.parquet": cot_table([bad])})
+    write_upstream(run, "stats", {"stats.json": navtrain_stats().to_json()}, kind="reduce")
+    m = run_stage("export", run, {"test_fraction": 0.0}, show_progress=False)
+    exp = run / "export"
+    assert m["status"] == "complete" and m["num_failures"] == 1
+    assert [p.name for p in (exp / "sft").iterdir()] == ["train-00000-of-00001.parquet"]
+    assert sorted(p.name for p in (exp / "rl" / "data").iterdir()) == ["train-00000-of-00002.parquet", "train-00001-of-00002.parquet"]
+    assert not (exp / ".staging").exists()
+    ds = datasets.load_dataset("parquet", data_dir=str(exp / "sft"), split="train", cache_dir=str(tmp_path / "hf"))
+    assert ds.num_rows == 1 and ds[0]["id"] == TOKENS[0]

@@ -14,42 +14,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from fte_pipeline.scene.datatypes import NUM_HISTORY, Scene
+from fte_pipeline.cot.vocab import CRITICAL_OBJECT_CLASSES, INTENT_TEXT, META_COMMANDS, SPEEDS
+from fte_pipeline.scene.datatypes import COMMANDS, NUM_HISTORY, Scene
 
 SYSTEM_PROMPT = "You are an expert driver."
 IMAGE_PLACEHOLDER = "<image>"
 
-#: The 12 critical-object classes, in the released order.
-CRITICAL_OBJECT_CLASSES = (
-    "nearby_vehicle",
-    "conflicting_pedestrian",
-    "cyclist",
-    "construction",
-    "traffic_element",
-    "weather_condition",
-    "road_hazard",
-    "emergency_vehicle",
-    "animal",
-    "special_vehicle",
-    "conflicting_vehicle",
-    "door_opening_vehicle",
-)
-#: meta_behaviour vocabularies (the prompt offers "other" as a sparing fallback for both).
-SPEED_LABELS = ("keep", "accelerate", "decelerate")
-COMMAND_LABELS = (
-    "straight",
-    "yield",
-    "left_turn",
-    "right_turn",
-    "lane_follow",
-    "lane_change_left",
-    "lane_change_right",
-    "reverse",
-)
 OTHER_LABEL = "other"
-
+#: meta_behaviour labels the prompt's task 3 lists (its JSON schema adds the sparing fallback "other").
+SPEED_LABELS = tuple(label for label in SPEEDS if label != OTHER_LABEL)
+COMMAND_LABELS = tuple(label for label in META_COMMANDS if label != OTHER_LABEL)
 #: Intent strings indexed by the NAVSIM one-hot command (left, straight, right, unknown).
-INTENT_STRINGS = ("turn left", "go straight", "turn right", "unknown")
+INTENT_STRINGS = tuple(INTENT_TEXT[name] for name in COMMANDS)
 
 _Q1_INTRO = (
     "Suppose you are driving. Let's complete the following tasks step by step.\n"

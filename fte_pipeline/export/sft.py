@@ -20,23 +20,11 @@ import json
 import numpy as np
 import pyarrow as pa
 
+from fte_pipeline.cot.answer import dumps, validate_answer
 from fte_pipeline.export.hf import IMAGE_LIST_TYPE, with_hf_features
-from fte_pipeline.export.prompt import CRITICAL_OBJECT_CLASSES, SYSTEM_PROMPT
-from fte_pipeline.export.trajectory_text import (
-    TrajectoryStats,
-    find_numeric_triples,
-    rounding_tolerance,
-    text_to_trajectory,
-    trajectory_to_text,
-)
+from fte_pipeline.export.prompt import SYSTEM_PROMPT
+from fte_pipeline.export.trajectory_text import TrajectoryStats, rounding_tolerance, text_to_trajectory, trajectory_to_text
 
-#: The released answer fields and types (``EXPECTED_FIELDS`` of the released reward), in the released order.
-ANSWER_FIELDS: dict[str, type] = {
-    "critical_objects": dict,
-    "explanation": str,
-    "meta_behaviour": dict,
-    "future_trajectory": str,
-}
 TURN_TYPE = pa.struct([("from", pa.string()), ("value", pa.string())])
 SFT_SCHEMA = pa.schema(
     [
@@ -53,33 +41,20 @@ SFT_SCHEMA = pa.schema(
 def render_answer(answer: str, poses: np.ndarray, stats: TrajectoryStats) -> str:
     """The strict JSON answer with ``future_trajectory`` re-rendered from (8, 3) ``poses`` with ``stats``.
 
-    Keys are put in the released order with default ``json.dumps`` separators. Raises ValueError (naming the
-    field) if the answer is not a JSON object with exactly the released fields and types, if the 12 critical
-    objects are not all "yes"/"no", if any text outside the trajectory holds a numeric triple (the released eval
-    parser would read it as a pose), or if the rendered string does not parse back within rounding.
+    The cot answer must satisfy the released schema (:func:`fte_pipeline.cot.answer.validate_answer`: keys and
+    classes in order, vocabularies, no numeric triple in the explanation). Raises ValueError naming the field,
+    also if the rendered string does not parse back (released reward-parser rules) within rounding.
     """
     try:
         data = json.loads(answer)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"answer: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict) or set(data) != set(ANSWER_FIELDS):
-        got = sorted(data) if isinstance(data, dict) else type(data).__name__
-        raise ValueError(f"answer: fields must be {list(ANSWER_FIELDS)}, got {got}")
-    for key, tp in ANSWER_FIELDS.items():
-        if not isinstance(data[key], tp):
-            raise ValueError(f"answer.{key}: expected {tp.__name__}, got {type(data[key]).__name__}")
-    objects = data["critical_objects"]
-    if list(objects) != list(CRITICAL_OBJECT_CLASSES) or any(v not in ("yes", "no") for v in objects.values()):
-        raise ValueError("answer.critical_objects: must be the 12 released classes in order, each 'yes' or 'no'")
-    ordered = {key: data[key] for key in ANSWER_FIELDS}
-    ordered["future_trajectory"] = ""
-    if find_numeric_triples(json.dumps(ordered)):
-        raise ValueError("answer.explanation: contains a numeric triple the released eval parser would read as a pose")
-    ordered["future_trajectory"] = trajectory_to_text(poses, stats)
-    text = json.dumps(ordered)
+        raise ValueError(f"answer: not valid JSON ({exc.msg} at char {exc.pos})") from exc
+    validate_answer(data)
+    data["future_trajectory"] = trajectory_to_text(poses, stats)
+    text = dumps(validate_answer(data))
     back = text_to_trajectory(text, stats)
     if back is None or np.any(np.abs(back - poses) > rounding_tolerance(stats)):
-        raise ValueError("answer.future_trajectory: does not parse back to the sample's poses within rounding")
+        raise ValueError("future_trajectory: does not parse back to the sample's poses within rounding")
     return text
 
 

@@ -5,11 +5,12 @@ exported sample: ``token``, ``candidate_id``, ``kind``, ``poses``, ``answer``) a
 Writes under ``runs/<run>/export/``::
 
     README.md  dataset_info.json  stats.json
-    sft/train-0000i-of-0000N.parquet          (one shard per cot shard)
-    rl/data/train-0000i-of-0000N.parquet      (one shard per cot shard, test tokens removed)
-    rl/data/test-00000-of-00001.parquet
+    sft/train-0000j-of-0000M.parquet          (one shard per non-empty cot shard)
+    rl/data/train-0000j-of-0000M.parquet      (one shard per cot shard with train tokens)
+    rl/data/test-00000-of-00001.parquet       (if the test split is not empty)
     rl/verl/{train,test}-*.parquet            (with verl: true)
 
+Empty shards are never written (``datasets`` cannot read a Parquet file without rows).
 Every answer's ``future_trajectory`` is re-rendered from the sample's poses with ``stats.json``. Rows are
 ordered by (token, candidate_id); same inputs and config give byte-identical files, and a rerun rewrites the
 folders (stale shards of an earlier plan are deleted), so no row is ever duplicated.
@@ -18,6 +19,7 @@ folders (stale shards of an earlier plan are deleted), so no row is ever duplica
 from __future__ import annotations
 
 import hashlib
+import shutil
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,6 +132,32 @@ def _stage_counts(run_dir: Path) -> tuple[dict[str, dict], dict[str, int], dict]
     return counts, dict(sorted(reasons.items())), stats_config
 
 
+class _SplitWriter:
+    """Writes the non-empty shards of one split, then names them ``{split}-{j:05d}-of-{M:05d}.parquet``.
+
+    Shards are staged under ``<export>/.staging/`` while the task runs (an empty Parquet file breaks
+    ``datasets``, so empty shards are not written and the final count M is known only at the end).
+    """
+
+    def __init__(self, out: Path, folder: str, split: str) -> None:
+        self.staging = out / ".staging" / folder.replace("/", "_")
+        self.folder = out / folder
+        self.split = split
+        self.staged: list[Path] = []
+
+    def add(self, table: pa.Table) -> None:
+        if table.num_rows:
+            self.staged.append(atomic_write_parquet(self.staging / f"{self.split}-{len(self.staged):05d}.parquet", table))
+
+    def finish(self) -> set[str]:
+        """Moves the staged shards into place; returns their final names."""
+        names = [shard_name(self.split, j, len(self.staged)) for j in range(len(self.staged))]
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for path, name in zip(self.staged, names):
+            path.replace(self.folder / name)
+        return set(names)
+
+
 def _clean(folder: Path, keep: set[str]) -> None:
     """Deletes Parquet shards of an earlier plan and leftover temporary files in ``folder``."""
     if not folder.is_dir():
@@ -159,13 +187,16 @@ class ExportStage(Stage):
         test_tokens = choose_test_tokens(sorted(set(all_tokens)), config)
 
         failures: list[Failure] = []
-        n = len(cot_paths)
         sft_counts = {"human": 0, "expansion": 0}
         views = {"camera": 0, "bev": 0}
         sources: dict[str, dict] = {}
         rl_train_counts, rl_test = 0, []
-        written: dict[str, set[str]] = {SFT_DIR: set(), RL_DIR: set(), VERL_DIR: set()}
-        for i, cot_path in enumerate(ctx.progress(cot_paths, desc="export", unit="shard")):
+        shutil.rmtree(out / ".staging", ignore_errors=True)
+        writers = [_SplitWriter(out, SFT_DIR, "train"), _SplitWriter(out, RL_DIR, "train"), _SplitWriter(out, RL_DIR, "test")]
+        if config.verl:
+            writers += [_SplitWriter(out, VERL_DIR, "train"), _SplitWriter(out, VERL_DIR, "test")]
+        sft_w, rl_w, rl_test_w = writers[:3]
+        for cot_path in ctx.progress(cot_paths, desc="export", unit="shard"):
             cot = pq.read_table(cot_path)
             facts = self._scene_facts(cot.column("token").to_pylist(), scene_shard, config, str(cot_path), failures)
             for f in facts.values():
@@ -176,27 +207,24 @@ class ExportStage(Stage):
             records = self._sft_records(cot, facts, stats, str(cot_path), failures)
             for r in records:
                 sft_counts["human" if r["kind"] == HUMAN_KIND else "expansion"] += 1
-            name = shard_name("train", i, n)
-            atomic_write_parquet(out / SFT_DIR / name, sft_table(records))
-            written[SFT_DIR].add(name)
+            sft_w.add(sft_table(records))
             rows = {t: easyr1_record(t, f.image, f.prompt, f.gt) for t, f in sorted(facts.items())}
             train = [r for t, r in rows.items() if t not in test_tokens]
             rl_test += [r for t, r in rows.items() if t in test_tokens]
-            rl_train_counts += len(train)
-            atomic_write_parquet(out / RL_DIR / name, easyr1_table(train))
-            written[RL_DIR].add(name)
+            rl_w.add(easyr1_table(train))
             if config.verl:
-                atomic_write_parquet(out / VERL_DIR / name, verl_table([verl_record(r, "train", j, config.data_source) for j, r in enumerate(train)]))
-                written[VERL_DIR].add(name)
+                writers[3].add(verl_table([verl_record(r, "train", j, config.data_source) for j, r in enumerate(train, rl_train_counts)]))
+            rl_train_counts += len(train)
         rl_test.sort(key=lambda r: r["answer"]["token"])
-        test_name = shard_name("test", 0, 1)
-        atomic_write_parquet(out / RL_DIR / test_name, easyr1_table(rl_test))
-        written[RL_DIR].add(test_name)
+        rl_test_w.add(easyr1_table(rl_test))
         if config.verl:
-            atomic_write_parquet(out / VERL_DIR / test_name, verl_table([verl_record(r, "test", j, config.data_source) for j, r in enumerate(rl_test)]))
-            written[VERL_DIR].add(test_name)
-        for folder, keep in written.items():
-            _clean(out / folder, keep)
+            writers[4].add(verl_table([verl_record(r, "test", j, config.data_source) for j, r in enumerate(rl_test)]))
+        keep: dict[str, set[str]] = defaultdict(set)
+        for w in writers:
+            keep[str(w.folder)] |= w.finish()
+        for folder in (SFT_DIR, RL_DIR, VERL_DIR):
+            _clean(out / folder, keep.get(str(out / folder), set()))
+        shutil.rmtree(out / ".staging", ignore_errors=True)
 
         atomic_write_bytes(out / "stats.json", Path(stats_path).read_bytes())
         atomic_write_json(out / "dataset_info.json", {config.dataset_name: dataset_info_entry(SFT_DIR)})
