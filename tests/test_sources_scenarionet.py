@@ -29,6 +29,16 @@ STATIONARY = {"scene-0553", "scene-1100"}
 pytestmark = pytest.mark.skipif(not SAMPLE.exists(), reason="bundled nuScenes sample missing")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def keep_all_rasters():
+    """Every map decoded in this module stays cached (4 maps, ~370 MB packed), then the cache is freed."""
+    size = nuscenes_raster.CACHE_SIZE
+    nuscenes_raster.CACHE_SIZE = len(nuscenes_raster.MAP_RASTER_FILES)
+    yield
+    nuscenes_raster.CACHE_SIZE = size
+    nuscenes_raster.clear_cache()
+
+
 def _cut(rec) -> list[Scene]:
     scenes, failures = cut_windows(rec, WindowConfig())
     assert failures == []
@@ -306,3 +316,24 @@ def test_central_difference_uses_valid_neighbours_only():
     valid = np.array([[True, True, True, False, True, True]])
     v = central_difference(x, valid, 0.1)[0, :, 0]
     np.testing.assert_allclose(v, [10.0, 10.0, 10.0, 0.0, 10.0, 10.0])
+
+
+# ------------------------------------------------------------------------------ ingest stage
+
+
+def test_ingest_stage_end_to_end_is_deterministic(tmp_path):
+    from fte_pipeline.runner.executor import run_stage
+    from fte_pipeline.scene.io import read_scenes
+
+    options = {"sources": [{"type": "scenarionet", "root": str(SAMPLE)}]}
+    manifests = [run_stage("ingest", tmp_path / name, options, show_progress=False) for name in ("a", "b")]
+    assert manifests[0]["num_failures"] == 0
+    shards = sorted((tmp_path / "a" / "ingest").glob("scenes-*.parquet"))
+    assert len(shards) == 2
+    for shard in shards:
+        assert shard.read_bytes() == (tmp_path / "b" / "ingest" / shard.name).read_bytes()
+    scenes = [s for shard in shards for s in read_scenes(shard)]
+    assert len(scenes) == 26 + 27 and {s.source for s in scenes} == {"nuscenes"}
+    (camera_scene,) = [s for s in scenes if s.camera is not None]
+    original = (SAMPLE / "cam_front/n015-2018-07-24-11-22-45+0800__CAM_FRONT__1532402927612460.jpg").read_bytes()
+    assert camera_scene.camera.jpeg == original and camera_scene.log_id == "scene-0061"

@@ -188,6 +188,12 @@ def load_packed_raster(path: str | Path) -> PackedRaster:
         return raster
 
 
+def clear_cache() -> None:
+    """Drops every cached raster."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
+
+
 def raster_path(raster_dir: str | Path, map_location: str) -> Path | None:
     """The raster file of ``map_location`` under ``raster_dir``, or None if unknown / absent."""
     name = MAP_RASTER_FILES.get(map_location)
