@@ -6,9 +6,10 @@ Candidates per scene: the logged GT plus 63 realistic perturbations of it (speed
 offsets up to about a lane, braking, constant velocity), deterministic per scene token.
 
 Per scene, the end-to-end call ``score_trajectories(scene, candidates)`` is timed cold (it builds the
-scene's map indices and observation and plans the PDM-Closed reference, then scores all 64). The
-PDM-Closed share is timed separately on the same scene (``reference_trajectory``), and the scoring-only
-share with that reference given. Peak RSS is printed against the number of scenes processed.
+scene's map indices and observation, plans the PDM-Closed reference and scores the human GT for the
+penalty filter, then scores all 64). The same call is timed again warm (the scorer caches those per-scene
+structures: scoring only), and the PDM-Closed planner (``pdm_closed_path``) alone. Peak RSS is printed
+against the number of scenes processed.
 
 The LAST line is ``traj_per_s=<float> scenes=<int> human_pdms_mean=<float>`` where ``traj_per_s`` is
 end-to-end (PDM-Closed included) candidates per second over all scored scenes.
@@ -44,12 +45,8 @@ def pin_to_one_core(core: int | None) -> int:
     allowed = sorted(os.sched_getaffinity(0))
     chosen = allowed[0] if core is None else core
     os.sched_setaffinity(0, {chosen})
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
     return chosen
 
 
@@ -138,16 +135,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--core", type=int, help="CPU core to pin to (default: the first allowed)")
     parser.add_argument("--max-scenes", type=int, default=0, help="stop after this many scenes (0 = all)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cache-size", type=int, help="ScorerConfig.pdm_cache_size (scenes whose structures are cached)")
     args = parser.parse_args(argv)
 
     paths = scene_shard_paths(args)
     core = pin_to_one_core(args.core)
-    from fte_pipeline.scoring.api import ScoringInputError, score_trajectories
-    from fte_pipeline.scoring.pdm_closed import reference_trajectory
+    from fte_pipeline.scoring.api import ScorerConfig, ScoringInputError, scene_context, score_trajectories
+    from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+
+    config = ScorerConfig() if args.cache_size is None else ScorerConfig(pdm_cache_size=args.cache_size)
 
     total = sum(len(read_scene_tokens(p)) for p in paths)
     print(f"bench_scorer: {total} scenes in {len(paths)} shards, K={args.k} candidates/scene, pinned to core {core}")
     full_s, ref_s, score_s, human, rss = [], [], [], [], []
+    full_cpu = 0.0
     skipped: list[str] = []
     done = 0
     for path in paths:
@@ -156,21 +157,20 @@ def main(argv: list[str] | None = None) -> int:
                 break
             cands = perturbed_candidates(scene, args.k, args.seed)
             try:
-                t0 = time.perf_counter()
-                table = score_trajectories(scene, cands)
+                t0, c0 = time.perf_counter(), time.process_time()
+                table = score_trajectories(scene, cands, config=config)  # cold: context + PDM-Closed + scoring
                 t1 = time.perf_counter()
+                full_cpu += time.process_time() - c0
             except ScoringInputError as exc:
                 skipped.append(f"{scene.token}: {exc}")
                 continue
-            ref = reference_trajectory(scene)
+            score_trajectories(scene, cands, config=config)  # warm: per-scene structures cached
             t2 = time.perf_counter()
-            score_trajectories(scene, cands, reference=ref)
+            pdm_closed_path(scene_context(scene, config), config)  # the PDM-Closed planner alone
             t3 = time.perf_counter()
-            reference_trajectory(scene)
-            t4 = time.perf_counter()
             full_s.append(t1 - t0)
-            score_s.append(t3 - t2)
-            ref_s.append(t4 - t3)
+            score_s.append(t2 - t1)
+            ref_s.append(t3 - t2)
             human.append(float(table["pdms"].iloc[0]))
             done += 1
             if done & (done - 1) == 0 or done == total:
@@ -182,13 +182,16 @@ def main(argv: list[str] | None = None) -> int:
         rss.append((done, peak_rss_mb()))
     ms = lambda xs: f"median {1e3 * statistics.median(xs):.1f} ms, mean {1e3 * statistics.fmean(xs):.1f} ms"  # noqa: E731
     print(f"end-to-end per scene ({args.k} candidates, cold: indices + PDM-Closed + scoring): {ms(full_s)}")
-    print(f"PDM-Closed reference per scene: {ms(ref_s)}")
-    print(f"scoring only per scene (reference given): {ms(score_s)} -> {args.k * done / sum(score_s):.0f} traj/s")
+    print(f"PDM-Closed planner per scene: {ms(ref_s)}")
+    print(f"scoring only per scene (per-scene structures and reference cached): {ms(score_s)} -> {args.k * done / sum(score_s):.0f} traj/s")
     for n, mb in rss:
         print(f"peak RSS after {n:4d} scenes: {mb:.1f} MB")
     for s in skipped:
         print(f"skipped {s}")
     traj_per_s = args.k * done / sum(full_s)
+    print(f"end-to-end CPU time: {1e3 * full_cpu / done:.1f} ms per scene -> {args.k * done / full_cpu:.1f} traj per CPU-second "
+          f"(wall-clock rate below; they differ when the core is shared)")
+    print(f"pdm_cache_size={config.pdm_cache_size}")
     print(f"traj_per_s={traj_per_s:.1f} scenes={done} human_pdms_mean={float(np.mean(human)):.4f}")
     return 0
 
