@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -135,3 +136,13 @@ def test_stage_writes_every_row_and_resumes(tmp_path):
     assert m["shards"]["selected-00000-of-00002.parquet"]["stats"]["drop_reasons"] == {"kept": 2, "near_selected": 1}
     again = run_stage("select", run, show_progress=False)
     assert all(s.get("skipped") for s in again["shards"].values()) and again["num_rows"] == 5
+
+
+def test_scorer_flagged_rows_are_invalid():
+    rows = _rows(TOK, 0.9, [("ok", straight(8.0), 0.99), ("flagged", straight(2.0), 0.99)])
+    table = score_table(rows).append_column("valid", pa.array([True, True, False]))
+    out, _ = select_rows(table, SelectConfig())
+    assert _reasons(out) == {f"{TOK}:human": "", f"{TOK}:ok": "", f"{TOK}:flagged": "invalid"}
+    human_bad = score_table(rows).append_column("valid", pa.array([False, True, True]))
+    out, failures = select_rows(human_bad, SelectConfig())
+    assert set(_reasons(out).values()) == {"invalid"} and {f.field for f in failures} == {"poses", "kind"}

@@ -3,8 +3,8 @@
 Input: ``score`` shards (one row per candidate plus one ``kind="human"`` row per scene). Output
 ``selected-0000i-of-0000N.parquet``: every input row, in input order, with the score columns unchanged plus
 ``selected`` (bool) and ``drop_reason`` (string, "" when kept). Human GT rows are always kept (they are the GT
-samples). Drop reasons, first failed check wins: ``invalid`` (non-finite poses or score, or no human row for
-the scene), ``unsafe_pdms``, ``below_human``, ``near_human``, ``near_selected:<candidate_id>``, ``cap``.
+samples). Drop reasons, first failed check wins: ``invalid`` (non-finite poses or score, ``valid`` False from
+the scorer, or no valid human row for the scene), ``unsafe_pdms``, ``below_human``, ``near_human``, ``near_selected:<candidate_id>``, ``cap``.
 Greedy order within a scene: score descending, then ``candidate_id`` ascending.
 """
 
@@ -64,6 +64,8 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
     reasons = np.full(n, "", dtype=object)
     is_human = kinds == HUMAN_KIND
     finite_poses = np.isfinite(poses).all(axis=(1, 2))
+    # rows the scorer flagged (``valid`` False) keep its zero scores; the score stage reported them already
+    scorer_ok = np.array(table.column("valid").to_pylist(), dtype=bool) if "valid" in table.column_names else np.ones(n, bool)
 
     human_row: dict[str, int] = {}
     for i in np.flatnonzero(is_human):
@@ -71,9 +73,9 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
         if token in human_row:
             reasons[i] = INVALID
             failures.append(Failure(source, f"duplicate human row {ids[i]!r}", scene=token, field="kind"))
-        elif not finite_poses[i]:
+        elif not (finite_poses[i] and scorer_ok[i]):
             reasons[i] = INVALID
-            failures.append(Failure(source, "human GT poses are not finite", scene=token, field="poses"))
+            failures.append(Failure(source, "human GT poses are not finite or were rejected by the scorer", scene=token, field="poses"))
         else:
             human_row[token] = int(i)
 
@@ -87,7 +89,7 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
         failures.append(Failure(source, f"candidate {ids[i]!r} has no {config.score}", scene=tokens[i], field=config.score))
     for token in sorted(set(tokens[no_human])):
         failures.append(Failure(source, "no valid human GT row for this scene's candidates", scene=token, field="kind"))
-    invalid = bad_pose | bad_score | no_human
+    invalid = bad_pose | bad_score | no_human | (cand & ~scorer_ok)
     reasons[invalid] = INVALID
 
     valid = cand & ~invalid
