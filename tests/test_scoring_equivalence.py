@@ -1,0 +1,111 @@
+"""Vectorised scorer vs the slow reference path (reference_scorer.py) on random candidates.
+
+Budget-limited: the shapely reference costs ~0.2 s per rollout, so metrics are compared on a few
+hundred rollouts (real AV2 scenes when data/sample is present, plus a busy synthetic scene); the LQR
+simulation and the map index are compared on thousands.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+
+from fte_pipeline.scoring import simulation as sim
+from fte_pipeline.scoring.api import ScorerConfig, scene_context
+from fte_pipeline.scoring.map_index import PolygonIndex
+from fte_pipeline.scoring.metrics.evaluate import raw_metrics
+from fte_pipeline.scoring.reference_scorer import reference_raw_metrics, simulate_one
+from scoring_fixtures import agent_track, make_scene
+
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
+BINARY = ("dac", "ddc", "ddc_v1", "nc", "nc_v1", "ttc", "ttc_v1", "tlc", "lk", "c", "hc")
+
+
+def _real_scenes(count: int):
+    if not SAMPLE.exists():
+        return []
+    from fte_pipeline.sources.registry import get_adapter
+    from fte_pipeline.sources.windowing import cut_windows
+
+    adapter = get_adapter("av2")
+    scenes = []
+    for item in adapter.discover(SAMPLE):
+        got = cut_windows(adapter.load(item))[0]
+        scenes += got[:: max(1, len(got) // count)][: count // 2 + 1]
+    return scenes[:count]
+
+
+def _busy_scene():
+    agents = [
+        dict(type="vehicle", **agent_track(25.0, 0.0, 4.0)),
+        dict(type="vehicle", **agent_track(10.0, 3.5, 9.0)),
+        dict(type="vehicle", **agent_track(60.0, 7.0, -8.0, heading=np.pi)),
+        dict(type="pedestrian", size=(0.6, 0.6, 1.7), **agent_track(30.0, -3.0, 0.0, 1.2)),
+        dict(type="traffic_cone", size=(0.5, 0.5, 0.8), **agent_track(18.0, 1.6, 0.0)),
+        dict(type="vehicle", **agent_track(-9.0, 0.0, 13.0)),
+    ]
+    square = np.array([[40.0, -1.75], [60.0, -1.75], [60.0, 8.75], [40.0, 8.75]])
+    return make_scene("e000000000000001", agents=agents, intersection=square, red_light_lane=True)
+
+
+def _random_candidates(scene, k: int, rng: np.random.Generator) -> np.ndarray:
+    gt = np.asarray(scene.ego.future_poses)
+    ramp = (np.arange(1, 9) / 8)[None, :, None]
+    noise = rng.normal(0, 1, (k, 1, 3)) * np.array([6.0, 3.0, 0.2]) * ramp
+    wiggle = rng.normal(0, 1, (k, 8, 3)) * np.array([0.5, 0.3, 0.03])
+    return gt[None] + noise + wiggle
+
+
+def test_simulation_matches_matrix_reference():
+    rng = np.random.default_rng(0)
+    scene = _busy_scene()
+    ctx = scene_context(scene)
+    cands = _random_candidates(scene, 40, rng)
+    ref = sim.interpolate_poses(cands, ctx.start[:3])
+    fast = sim.simulate(ref, ctx.start)
+    slow = np.array([simulate_one(r, ctx.start) for r in ref])
+    np.testing.assert_allclose(fast, slow, atol=1e-6, rtol=0)
+
+
+def test_map_index_matches_shapely_on_many_points():
+    rng = np.random.default_rng(1)
+    polys, shp = [], []
+    for _ in range(40):
+        c, n = rng.uniform(-60, 60, 2), int(rng.integers(3, 25))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        ring = c + rng.uniform(2, 12, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+        hole = c + 0.5 * np.stack([np.cos(ang[:3]), np.sin(ang[:3])], 1)
+        polys.append([ring, hole])
+        shp.append(shapely.Polygon(ring, [hole]))
+    index = PolygonIndex.build(polys, cell=0.5)
+    pts = np.concatenate([rng.uniform(-250, 250, (3000, 2)), rng.uniform(-70, 70, (20000, 2)),
+                          np.concatenate([p[0] for p in polys])])  # vertices: boundary points
+    got = np.zeros((len(pts), len(polys)), bool)
+    pt, pl = index.contains_pairs(pts)
+    got[pt, pl] = True
+    want = np.stack([shapely.contains_xy(s, pts[:, 0], pts[:, 1]) for s in shp], 1)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(index.contains_any(pts), want.any(axis=1))
+
+
+@pytest.mark.parametrize("which", ["busy", "real"])
+def test_metrics_match_reference(which):
+    rng = np.random.default_rng(2)
+    config = ScorerConfig()
+    scenes = [_busy_scene()] if which == "busy" else _real_scenes(3)
+    if not scenes:
+        pytest.skip("data/sample/av2 not present")
+    per_scene = 40 if which == "busy" else 20
+    for scene in scenes:
+        ctx = scene_context(scene, config)
+        states = sim.simulate_poses(_random_candidates(scene, per_scene, rng), ctx.start)
+        fast = raw_metrics(ctx, states, config)
+        slow = [reference_raw_metrics(scene, ctx, s, config) for s in states]
+        for name in BINARY:
+            np.testing.assert_array_equal(fast[name], [r[name] for r in slow], err_msg=f"{scene.token} {name}")
+        np.testing.assert_allclose(fast["progress"], [r["progress"] for r in slow], atol=1e-6, rtol=0)
+    if which == "busy":  # the random set must exercise the interesting branches
+        assert {0.0, 1.0} <= set(fast["nc"]) and 0.0 in fast["ttc"] and 0.0 in fast["dac"]
