@@ -163,10 +163,10 @@ def parse_request(body: bytes, group: bool) -> tuple[str, np.ndarray, bool]:
         array = np.asarray(poses, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise RequestError(HTTPStatus.BAD_REQUEST, f"'poses' must be {expected} numbers ([x, y, heading] per pose): {exc}") from exc
+    shape = tuple(array.shape)
     if not group:
-        array = array[None] if array.ndim == 2 else array[None, None]
-    if array.ndim != 3 or array.shape[1:] != (NUM_FUTURE, 3) or (group and len(array) == 0):
-        shape = tuple(array.shape[1:]) if not group else tuple(array.shape)
+        array = array[None]
+    if array.ndim != 3 or array.shape[1:] != (NUM_FUTURE, 3) or len(array) == 0:
         raise RequestError(HTTPStatus.BAD_REQUEST, f"'poses' must be {expected} (8 poses at 0.5 s of [x, y, heading]), got shape {shape}")
     if len(array) > MAX_GROUP:
         raise RequestError(HTTPStatus.BAD_REQUEST, f"at most {MAX_GROUP} trajectories per request, got {len(array)}")
