@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, MapLayer, Scene
+from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, MapData, MapLayer, Ragged, Scene
 
 # BGR colours.
 _BACKGROUND = (20, 20, 20)
@@ -64,34 +64,51 @@ def _boxes(centres: np.ndarray, headings: np.ndarray, lengths: np.ndarray, width
     return np.stack([x, y], axis=-1) + centres[:, None, :]
 
 
-def _offset(line: np.ndarray, distance: float) -> np.ndarray:
-    """(n, 2) polyline shifted ``distance`` metres to its left (negative: right)."""
-    d = np.gradient(line, axis=0) if len(line) > 1 else np.array([[1.0, 0.0]])
-    norm = np.linalg.norm(d, axis=1, keepdims=True)
-    normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(norm, 1e-9)
-    return line + distance * normal
+def _ragged_next_prev(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For V ragged values: (item index, next index, previous index), next/previous clamped inside each item."""
+    lengths = np.diff(offsets)
+    item = np.repeat(np.arange(len(lengths)), lengths)
+    idx = np.arange(int(offsets[-1]))
+    return item, np.minimum(idx + 1, offsets[1:][item] - 1), np.maximum(idx - 1, offsets[:-1][item])
 
 
-def _half_width(ring: np.ndarray, centerline: np.ndarray) -> float:
-    """Lane half width from its polygon area / centreline length (1.75 m when unknown), clamped to 1..2.5 m."""
-    length = float(np.linalg.norm(np.diff(centerline, axis=0), axis=1).sum()) if len(centerline) > 1 else 0.0
-    if len(ring) < 3 or length < 1.0:
-        return 1.75
-    x, y = ring[:, 0], ring[:, 1]
-    area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-    return float(np.clip(area / length / 2.0, 1.0, 2.5))
+def lane_boundaries(m: MapData) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 2) left and right boundary points of every lane centreline point, vectorised over all lanes.
+
+    Each lane's half width is its polygon area / centreline length / 2 (1.75 m when the polygon or the
+    centreline is degenerate), clamped to 1..2.5 m; boundaries are the centreline shifted along its normal.
+    """
+    pts, off = m.lane_centerlines.values, m.lane_centerlines.offsets
+    num = len(off) - 1
+    half = np.full(num, 1.75)
+    if len(pts) == 0:
+        return pts.copy(), pts.copy()
+    item, nxt, prv = _ragged_next_prev(off)
+    seg = np.linalg.norm(pts[nxt] - pts, axis=1)  # 0 at each lane's last point
+    length = np.bincount(item, weights=seg, minlength=num)
+    ring, roff = m.lane_polygons.values, m.lane_polygons.offsets
+    if len(ring):
+        ring_item, _, _ = _ragged_next_prev(roff)
+        lengths = np.diff(roff)
+        after = np.arange(len(ring)) + 1
+        after[roff[1:][lengths > 0] - 1] = roff[:-1][lengths > 0]  # wrap to the ring's first point
+        cross = ring[:, 0] * ring[after, 1] - ring[:, 1] * ring[after, 0]
+        area = 0.5 * np.abs(np.bincount(ring_item, weights=cross, minlength=num))
+        ok = (lengths >= 3) & (length >= 1.0)
+        half[ok] = np.clip(area[ok] / length[ok] / 2.0, 1.0, 2.5)
+    d = pts[nxt] - pts[prv]
+    normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    shift = half[item][:, None] * normal
+    return pts + shift, pts - shift
 
 
-def _dashes(line: np.ndarray, dash_m: float = 3.0) -> list[np.ndarray]:
-    """Pieces of ``line`` for a dashed stroke: alternately ``dash_m`` on and off along its arc length."""
-    if len(line) < 2:
-        return []
+def _dashes(line: np.ndarray, dash_m: float = 3.0) -> np.ndarray:
+    """(k, 2, 2) pieces of ``line`` for a dashed stroke: alternately ``dash_m`` on and off along its arc length."""
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
-    if s[-1] <= 0:
-        return []
     marks = np.arange(0.0, s[-1], dash_m)
-    pts = np.stack([np.interp(marks, s, line[:, 0]), np.interp(marks, s, line[:, 1])], axis=1)
-    return [pts[i : i + 2] for i in range(0, len(pts) - 1, 2)]
+    k = len(marks) // 2
+    pts = np.stack([np.interp(marks[: 2 * k], s, line[:, 0]), np.interp(marks[: 2 * k], s, line[:, 1])], axis=1)
+    return pts.reshape(k, 2, 2)
 
 
 def _draw_mark(img: np.ndarray, line: np.ndarray, mark: str, p: BevParams) -> None:
@@ -103,9 +120,9 @@ def _draw_mark(img: np.ndarray, line: np.ndarray, mark: str, p: BevParams) -> No
     if "SOLID" in words:
         cv2.polylines(img, [_to_px(line, p)], False, colour, thickness, cv2.LINE_AA)
     else:
-        pieces = [_to_px(piece, p) for piece in _dashes(line)]
-        if pieces:
-            cv2.polylines(img, pieces, False, colour, thickness, cv2.LINE_AA)
+        pieces = _dashes(line)
+        if len(pieces):
+            cv2.polylines(img, list(_to_px(pieces.reshape(-1, 2), p).reshape(-1, 2, 2)), False, colour, thickness, cv2.LINE_AA)
 
 
 def render_bev(scene: Scene, params: BevParams | None = None) -> np.ndarray:
@@ -114,28 +131,35 @@ def render_bev(scene: Scene, params: BevParams | None = None) -> np.ndarray:
     img = np.full((p.size, p.size, 3), _BACKGROUND, dtype=np.uint8)
     m = scene.map
 
+    def pixels(r: Ragged) -> list[np.ndarray]:
+        """Every item of a ragged (n_i, 2) array in pixels, converted in one call."""
+        px = _to_px(r.values, p) if len(r.values) else np.zeros((0, 2), np.int32)
+        return [px[r.offsets[i] : r.offsets[i + 1]] for i in range(len(r))]
+
     def fill(rings: list[np.ndarray], colour) -> None:
         for ring in rings:  # one call per polygon: overlapping polygons must not cancel out (even-odd fill)
             if len(ring) >= 3:
-                cv2.fillPoly(img, [_to_px(ring, p)], colour, cv2.LINE_AA)
+                cv2.fillPoly(img, [ring], colour, cv2.LINE_AA)
 
+    areas, holes, lane_rings = pixels(m.area_polygons), pixels(m.area_holes), pixels(m.lane_polygons)
     drivable = m.areas_of(MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_AREA, MapLayer.DRIVABLE_AREA)
-    fill([m.area_polygons[int(i)] for i in drivable], _DRIVABLE)
-    holes = [m.area_holes[j] for j in range(len(m.area_holes)) if np.isin(m.area_hole_owner[j], drivable)]
-    fill(holes, _BACKGROUND)
+    fill([areas[int(i)] for i in drivable], _DRIVABLE)
+    fill([holes[j] for j in np.flatnonzero(np.isin(m.area_hole_owner, drivable))], _BACKGROUND)
     lanes = range(m.num_lanes)
-    fill([m.lane_polygons[i] for i in lanes if not m.lane_is_intersection[i]], _LANE)
-    fill([m.lane_polygons[i] for i in lanes if m.lane_is_intersection[i]], _INTERSECTION_LANE)
-    fill([m.area_polygons[int(i)] for i in m.areas_of(MapLayer.CROSSWALK)], _CROSSWALK)
+    fill([lane_rings[i] for i in lanes if not m.lane_is_intersection[i]], _LANE)
+    fill([lane_rings[i] for i in lanes if m.lane_is_intersection[i]], _INTERSECTION_LANE)
+    fill([areas[int(i)] for i in m.areas_of(MapLayer.CROSSWALK)], _CROSSWALK)
 
-    centerlines = [m.lane_centerlines[i] for i in lanes]
-    for i, line in enumerate(centerlines):
-        if len(line) < 2:
-            continue
-        half = _half_width(m.lane_polygons[i], line)
-        _draw_mark(img, _offset(line, half), m.lane_left_marks[i], p)
-        _draw_mark(img, _offset(line, -half), m.lane_right_marks[i], p)
-    cv2.polylines(img, [_to_px(c, p) for c in centerlines if len(c) >= 2], False, _CENTERLINE, 1, cv2.LINE_AA)
+    centerlines = pixels(m.lane_centerlines)
+    left, right = lane_boundaries(m)
+    off = m.lane_centerlines.offsets
+    half = p.size // 2
+    reach = p.size * 2  # lanes wholly beyond about one raster size from its centre are skipped
+    visible = [i for i in lanes if len(centerlines[i]) >= 2 and np.abs(centerlines[i] - half).min(axis=0).max() < reach]
+    for i in visible:
+        _draw_mark(img, left[off[i] : off[i + 1]], m.lane_left_marks[i], p)
+        _draw_mark(img, right[off[i] : off[i + 1]], m.lane_right_marks[i], p)
+    cv2.polylines(img, [centerlines[i] for i in visible], False, _CENTERLINE, 1, cv2.LINE_AA)
 
     tl = scene.traffic_lights
     if len(tl.lane_ids):
@@ -143,15 +167,16 @@ def render_bev(scene: Scene, params: BevParams | None = None) -> np.ndarray:
         for lane_id, red in zip(tl.lane_ids, tl.is_red[:, 0]):
             i = index.get(str(lane_id))
             if i is not None and len(centerlines[i]) >= 2:
-                cv2.polylines(img, [_to_px(centerlines[i], p)], False, _RED if red else _GREEN, 3, cv2.LINE_AA)
+                cv2.polylines(img, [centerlines[i]], False, _RED if red else _GREEN, 3, cv2.LINE_AA)
 
     agents = scene.agents
     if len(agents):
         valid = agents.valid[:, AGENT_T0_INDEX]
         pose = agents.poses[valid, AGENT_T0_INDEX]
         corners = _boxes(pose[:, :2], pose[:, 2], agents.sizes[valid, 0], agents.sizes[valid, 1])
-        for box, kind in zip(corners, agents.types[valid]):
-            cv2.fillPoly(img, [_to_px(box, p)], _OBJECT_COLOURS.get(str(kind), _STATIC), cv2.LINE_AA)
+        px = _to_px(corners.reshape(-1, 2), p).reshape(-1, 4, 2)
+        for box, kind in zip(px, agents.types[valid]):
+            cv2.fillPoly(img, [box], _OBJECT_COLOURS.get(str(kind), _STATIC), cv2.LINE_AA)
 
     ego = scene.ego
     centre = np.array([[ego.rear_axle_to_center, 0.0]])
