@@ -2,7 +2,8 @@
 
 When a source has no planned route, the route is the chain of lanes the logged future follows
 (map-matched with a small Viterbi over lanes: emission = lateral distance to a lane centerline with
-a heading gate, transitions cheap along successors, dearer for lane changes), extended along the
+a heading gate plus a small cost per radian the lane turns, transitions cheap along successors,
+dearer for lane changes), extended along the
 straightest successors. That is the NAVSIM / OpenScene stand-in for a route (``Route.source =
 "gt_future"``). The driving command follows OpenScene's rule: take the route-centerline point
 nearest the ego, walk ``COMMAND_LOOKAHEAD_M`` along the centerline, and express that point in the
@@ -33,6 +34,9 @@ ROUTE_AHEAD_M = 120.0
 MAX_EXTENSION_LANES = 30
 
 _OFF_LANE_COST = 50.0  # emission cost of a point that matches no lane
+#: emission cost per radian of a lane's total heading change: where a straight lane and a turning
+#: lane overlap (the start of an intersection), a path that has not turned yet stays straight.
+_COST_PER_TURN_RAD = 0.3
 _COST_SUCCESSOR = 0.5
 _COST_NEIGHBOR = 3.0
 _COST_JUMP = 25.0
@@ -79,8 +83,19 @@ def _lane_costs(m: MapData, path: np.ndarray, lanes: np.ndarray) -> np.ndarray:
     heading_ok = np.abs(wrap_angle(path[:, 2:3] - seg_heading[None])) <= MATCH_HEADING_RAD
     dist = np.where(heading_ok & (dist <= MATCH_DISTANCE_M), dist, _OFF_LANE_COST)
     starts = np.flatnonzero(np.concatenate([[True], np.diff(seg.lane) != 0]))  # segments are grouped by lane
-    costs[:, np.searchsorted(lanes, seg.lane[starts])] = np.minimum.reduceat(dist, starts, axis=1)
+    best = np.minimum.reduceat(dist, starts, axis=1)
+    turn = _COST_PER_TURN_RAD * _heading_changes(m, seg.lane[starts])
+    costs[:, np.searchsorted(lanes, seg.lane[starts])] = np.where(best < _OFF_LANE_COST, best + turn[None], _OFF_LANE_COST)
     return costs
+
+
+def _heading_changes(m: MapData, lanes: np.ndarray) -> np.ndarray:
+    """(k,) |end heading - start heading| of the centerlines of ``lanes`` (each has >= 2 points), radians."""
+    first = m.lane_centerlines.offsets[lanes]
+    last = m.lane_centerlines.offsets[lanes + 1] - 1
+    v = m.lane_centerlines.values
+    d0, d1 = v[first + 1] - v[first], v[last] - v[last - 1]
+    return np.abs(wrap_angle(np.arctan2(d1[:, 1], d1[:, 0]) - np.arctan2(d0[:, 1], d0[:, 0])))
 
 
 def _transition_costs(m: MapData, lanes: np.ndarray) -> np.ndarray:
