@@ -31,6 +31,7 @@ def run(tmp_path_factory):
         (A, "left", "inter", 1.0, 0, straight(6.0, lateral=LANE_WIDTH)),  # into the parked car 20 m ahead
         (A, "straight", "intra", 1.0, 1, bad),
         (A, "straight", "intra", 1.0, 2, straight(6.0, lateral=-8.0)),  # leaves the road
+        (A, "straight", "intra", 2.0, 0, straight(6.0) * 1e4),  # absurd: 240 km in 4 s
         (C, "straight", "intra", 0.5, 0, straight(6.0)),
         (D, "straight", "intra", 0.5, 0, straight(6.0)),  # no such scene in the shard
     ]
@@ -51,8 +52,8 @@ def test_rows_columns_and_human_rows(run):
     assert table.schema.equals(SCORES_SCHEMA)
     frame = table.to_pandas()
     # scene order, human row first, then the scene's candidates in expand order; C unscoreable, D unknown
-    assert frame["token"].tolist() == [A] * 5 + [B]
-    assert frame["kind"].tolist() == ["human", "intra", "inter", "intra", "intra", "human"]
+    assert frame["token"].tolist() == [A] * 6 + [B]
+    assert frame["kind"].tolist() == ["human", "intra", "inter", "intra", "intra", "intra", "human"]
     assert frame.loc[0, "candidate_id"] == f"{A}:human" and frame.loc[0, "intent"] == "straight"
     assert frame.loc[1, "candidate_id"] == f"{A}:straight:0.5:0"
     np.testing.assert_array_equal(arrow_to_poses(table.column("poses"))[0], scenes[0].ego.future_poses)
@@ -64,7 +65,7 @@ def test_rows_columns_and_human_rows(run):
 def test_scores_equal_one_direct_call(run):
     run_dir, _, scenes, rows = run
     frame = _table(run_dir).to_pandas()
-    poses = np.stack([scenes[0].ego.future_poses] + [r[5] for r in rows[:4]])
+    poses = np.stack([scenes[0].ego.future_poses] + [r[5] for r in rows[:5]])
     direct = score_trajectories(scenes[0], poses, config=ScoreConfig().scorer_config())
     got = frame[frame["token"] == A].reset_index(drop=True)
     for name in METRIC_COLUMNS[:-1]:
@@ -77,13 +78,14 @@ def test_scores_equal_one_direct_call(run):
 def test_failures_recorded_not_crashing(run):
     run_dir, manifest, _, _ = run
     frame = _table(run_dir).to_pandas()
-    nan_row = frame[frame["candidate_id"] == f"{A}:straight:1:1"].iloc[0]
-    assert not nan_row["valid"] and nan_row["error"] and nan_row["sdr"] == 0.0
+    for cid, needle in ((f"{A}:straight:1:1", "NaN"), (f"{A}:straight:2:0", "beyond")):
+        row = frame[frame["candidate_id"] == cid].iloc[0]
+        assert not row["valid"] and needle in row["error"] and row["sdr"] == 0.0 and row["pdms"] == 0.0
     fails = {(f["scene"], f["field"]) for f in manifest["failures"]}
-    assert (A, f"poses[{A}:straight:1:1]") in fails
+    assert (A, f"poses[{A}:straight:1:1]") in fails and (A, f"poses[{A}:straight:2:0]") in fails
     assert (C, "scene") in fails  # no drivable area / route: reported, not scored as 1
     assert (D, "token") in fails
-    assert manifest["num_failures"] == 3
+    assert manifest["num_failures"] == 4
 
 
 def test_summary_and_determinism(run):
@@ -92,7 +94,7 @@ def test_summary_and_determinism(run):
     frame = _table(run_dir).to_pandas()
     assert summary["human_mean"]["pdms"] == pytest.approx(frame.loc[frame["kind"] == "human", "pdms"].mean(), abs=1e-6)
     assert set(summary["human_mean"]) == set(METRIC_COLUMNS)
-    assert (summary["scenes"], summary["scored_scenes"], summary["candidates"], summary["invalid_rows"]) == (3, 2, 4, 1)
+    assert (summary["scenes"], summary["scored_scenes"], summary["candidates"], summary["invalid_rows"]) == (3, 2, 5, 2)
     first = manifest["shards"]["scores-00000-of-00001.parquet"]["sha256"]
     again = run_stage("score", run_dir, force=True, show_progress=False)
     assert again["shards"]["scores-00000-of-00001.parquet"]["sha256"] == first

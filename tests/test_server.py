@@ -93,6 +93,7 @@ def test_score_group_equals_single_calls(server):
         ("/score_group", {"token": A, "poses": straight(5.0).tolist()}, None, 400, "B x 8 x 3"),
         ("/score_group", {"token": A, "poses": []}, None, 400, "B x 8 x 3"),
         ("/score", {"token": C, "poses": straight(5.0).tolist()}, None, 422, "cannot be scored"),
+        ("/score_group", {"token": A, "poses": [straight(5.0).tolist(), (straight(5.0) * 1e4).tolist()]}, None, 422, "trajectory 1"),
         ("/nope", {"token": A}, None, 404, "routes"),
         ("/ping", {}, None, 405, "routes"),
     ],
