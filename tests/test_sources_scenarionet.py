@@ -169,7 +169,14 @@ def test_lane_map(sample_recordings):
     assert m.lane_successors.lengths().sum() > m.num_lanes // 2
     # Singapore drives on the left: the yellow road divider is on the lanes' right
     assert (m.lane_right_marks == "SOLID_YELLOW").sum() > 10 * max((m.lane_left_marks == "SOLID_YELLOW").sum(), 1)
-    assert {"DASHED_WHITE", "SOLID_WHITE"} <= set(m.lane_left_marks) | set(m.lane_right_marks)
+    # the converter's drivable-area outlines are road edges; unmarked intersection lanes have no paint
+    assert {"DASHED_WHITE", "ROAD_EDGE"} <= set(m.lane_left_marks) | set(m.lane_right_marks)
+    assert "NONE" in set(m.lane_left_marks[m.lane_is_intersection])
+    assert "NONE" not in set(m.lane_left_marks[~m.lane_is_intersection])
+    # geometric neighbours: same-direction lanes, separated by a dashed lane divider
+    has_left = np.flatnonzero(m.lane_left_neighbors >= 0)
+    assert len(has_left) >= 20 and not m.lane_is_intersection[m.lane_left_neighbors[has_left]].any()
+    assert np.mean(m.lane_left_marks[has_left] == "DASHED_WHITE") > 0.9
 
 
 def test_agents_near_ego(sample_scenes):

@@ -32,9 +32,11 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
   keep their measured velocities.
 * **Map**: lanes (centerline; polygon if given, else built from ``width`` or from the scenario's
   median lane width), lane mark types (from the lane's ``left/right_boundaries`` when given,
-  otherwise by associating road lines lying along each lane edge), topology from
+  otherwise by associating road lines lying along each lane edge; the converters' drivable-area
+  outlines ``boundary_<k>`` count as ROAD_EDGE; unmatched: NONE inside intersections, else UNKNOWN), topology from
   ``entry_lanes`` / ``exit_lanes`` (or, when a conversion has none, from lane ends meeting lane
-  starts), neighbours, crosswalks, and the drivable area: the nuScenes drivable-area raster of the
+  starts), neighbours (given, or the parallel same-direction lane one lane width to the side),
+  crosswalks, and the drivable area: the nuScenes drivable-area raster of the
   map location when available (:mod:`fte_pipeline.sources.nuscenes_raster`), else the union of
   the lane polygons.
 * **Traffic lights**: ``dynamic_map_states`` lane states; red = STOP / ARROW_STOP / RED.
@@ -95,6 +97,8 @@ LINE_MARKS = {
 }
 #: ScenarioNet polygon feature type -> area layer.
 AREA_LAYERS = {"CROSSWALK": MapLayer.CROSSWALK, "DRIVEWAY": MapLayer.CARPARK_AREA}
+#: id prefix of the drivable-area outlines ScenarioNet's nuScenes / nuPlan converters store as solid white lines.
+OUTLINE_PREFIX = "boundary_"
 #: traffic-light states that mean "stop".
 RED_STATES = frozenset({"LANE_STATE_STOP", "LANE_STATE_ARROW_STOP", "TRAFFIC_LIGHT_RED"})
 #: datasets whose ego position is the rear axle (others: box centre).
@@ -123,6 +127,10 @@ MARK_MIN_FRACTION = 0.5
 #: lane end / start points closer than this (metres) are linked when no topology is given.
 TOPOLOGY_LINK_DISTANCE = 0.5
 TOPOLOGY_LINK_HEADING = np.pi / 4
+#: a neighbour probe (one lane width to the side) must land this close to the neighbour's centerline (metres) ...
+NEIGHBOR_MATCH_DISTANCE = 1.0
+#: ... which must head the same way within this (radians).
+NEIGHBOR_HEADING = np.pi / 9
 
 
 def _err(path: Path, message: str, scene: str | None = None, field: str | None = None) -> SourceError:
@@ -154,9 +162,13 @@ def _time_axis(data: dict, path: Path, scene: str, length: int) -> np.ndarray:
     return ts
 
 
+#: a time axis whose steps are within this of 0.1 s (float32 timestamps) is taken as 10 Hz.
+GRID_TOLERANCE_S = 1e-4
+
+
 def _resample_plan(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """For a non-10 Hz axis: (T',) new times, (T',) left source index, (T',) weight of the right one; None if already 10 Hz."""
-    if len(ts) < 2 or np.all(np.abs(np.diff(ts) - AGENT_DT) < 1e-6):
+    if len(ts) < 2 or np.all(np.abs(np.diff(ts) - AGENT_DT) < GRID_TOLERANCE_S):
         return None
     steps = int(np.floor((ts[-1] - ts[0]) / AGENT_DT + 1e-6)) + 1
     new = ts[0] + np.arange(steps) * AGENT_DT
@@ -330,15 +342,18 @@ def _densify(line: np.ndarray, step: float) -> np.ndarray:
     return np.concatenate([start + np.repeat(seg, n, axis=0) * t[:, None], line[-1:]], axis=0)
 
 
-def _associate_marks(centerlines: list[np.ndarray], half_widths: np.ndarray, lines: list[tuple[np.ndarray, str]]) -> tuple[list[str], list[str]]:
+def _associate_marks(
+    centerlines: list[np.ndarray], half_widths: np.ndarray, lines: list[tuple[np.ndarray, str]]
+) -> tuple[list[str | None], list[str | None]]:
     """Left / right mark types of each lane from the road lines running along its edges.
 
     Every interior centerline point is offset by the lane's half width to both sides; a side takes
     the majority mark of the lines within ``MARK_MATCH_DISTANCE`` of its samples if at least
-    ``MARK_MIN_FRACTION`` of them matched, else "UNKNOWN".
+    ``MARK_MIN_FRACTION`` of them matched, else None.
     """
     num = len(centerlines)
-    left_marks, right_marks = ["UNKNOWN"] * num, ["UNKNOWN"] * num
+    left_marks: list[str | None] = [None] * num
+    right_marks: list[str | None] = [None] * num
     if not lines or num == 0:
         return left_marks, right_marks
     marks = sorted({m for _, m in lines})
@@ -390,6 +405,44 @@ def _geometric_topology(centerlines: list[np.ndarray]) -> tuple[list[list[int]],
     return succ, pred
 
 
+def _geometric_neighbors(centerlines: list[np.ndarray], half_widths: np.ndarray, is_intersection: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) left and right same-direction neighbour lane index (-1 if none) of every lane.
+
+    Used when a conversion gives no neighbours (nuScenes): from the middle of a lane's centerline,
+    a probe one lane width (twice its half width) to each side must land within
+    ``NEIGHBOR_MATCH_DISTANCE`` of another lane's centerline heading the same way (within
+    ``NEIGHBOR_HEADING``); intersection lanes get none.
+    """
+    num = len(centerlines)
+    left, right = np.full(num, -1, dtype=np.int64), np.full(num, -1, dtype=np.int64)
+    usable = np.array([len(c) >= 2 for c in centerlines], dtype=bool) & ~is_intersection
+    if usable.sum() < 2:
+        return left, right
+    points, owners, dirs = [], [], []
+    for i in np.flatnonzero(usable):
+        dense = _densify(centerlines[i], 1.0)
+        tangent = np.gradient(dense, axis=0)
+        points.append(dense)
+        owners.append(np.full(len(dense), i))
+        dirs.append(np.arctan2(tangent[:, 1], tangent[:, 0]))
+    tree = cKDTree(np.concatenate(points))
+    owner_all, dir_all = np.concatenate(owners), np.concatenate(dirs)
+    for i in np.flatnonzero(usable):
+        line = centerlines[i]
+        mid = len(line) // 2 if len(line) > 2 else 0
+        seg = line[min(mid + 1, len(line) - 1)] - line[max(min(mid + 1, len(line) - 1) - 1, 0)]
+        heading = np.arctan2(seg[1], seg[0])
+        normal = np.array([-np.sin(heading), np.cos(heading)])
+        for sign, out in ((1.0, left), (-1.0, right)):
+            probe = line[mid] + sign * normal * 2.0 * half_widths[i]
+            dist, idx = tree.query(probe, k=8, distance_upper_bound=NEIGHBOR_MATCH_DISTANCE)
+            for d, j in zip(np.atleast_1d(dist), np.atleast_1d(idx)):
+                if np.isfinite(d) and owner_all[j] != i and abs(wrap_angle(dir_all[j] - heading)) < NEIGHBOR_HEADING:
+                    out[i] = owner_all[j]
+                    break
+    return left, right
+
+
 def _union_areas(rings: list[np.ndarray], prefix: str, layer: MapLayer) -> list[tuple[str, MapLayer, np.ndarray, list[np.ndarray]]]:
     """The union of polygon ``rings`` as (id, layer, shell, holes) areas (deterministic ring order)."""
     rings = [r for r in rings if len(r) >= 3]
@@ -428,7 +481,8 @@ def _build_map(
         elif ftype in LINE_MARKS:
             line = _as_points(feat.get("polyline"))
             if line is not None:
-                lines.append((line, LINE_MARKS[ftype]))
+                # the nuScenes / nuPlan converters add the drivable-area outline as "boundary_<k>" solid lines
+                lines.append((line, "ROAD_EDGE" if str(fid).startswith(OUTLINE_PREFIX) else LINE_MARKS[ftype]))
         elif ftype in AREA_LAYERS:
             ring = _as_points(feat.get("polygon"))
             if ring is not None and len(ring) >= 3:
@@ -458,8 +512,9 @@ def _build_map(
 
     # mark types: explicit boundaries first, geometry for the rest
     geo_left, geo_right = _associate_marks(centerlines, half_widths, lines)
-    left_marks = [_boundary_mark(f.get("left_boundaries")) or geo_left[i] for i, f in enumerate(lane_raw)]
-    right_marks = [_boundary_mark(f.get("right_boundaries")) or geo_right[i] for i, f in enumerate(lane_raw)]
+    unmatched = ["NONE" if inside else "UNKNOWN" for inside in is_int]  # no paint inside intersections
+    left_marks = [_boundary_mark(f.get("left_boundaries")) or geo_left[i] or unmatched[i] for i, f in enumerate(lane_raw)]
+    right_marks = [_boundary_mark(f.get("right_boundaries")) or geo_right[i] or unmatched[i] for i, f in enumerate(lane_raw)]
 
     # topology
     has_topology = any("exit_lanes" in f or "entry_lanes" in f for f in lane_raw)
@@ -470,8 +525,13 @@ def _build_map(
         succ_idx, pred_idx = _geometric_topology(centerlines)
         successors = [[lane_ids[j] for j in s] for s in succ_idx]
         predecessors = [[lane_ids[j] for j in p] for p in pred_idx]
-    left_neighbors = [next(iter(_feature_ids(f.get("left_neighbor"))), None) for f in lane_raw]
-    right_neighbors = [next(iter(_feature_ids(f.get("right_neighbor"))), None) for f in lane_raw]
+    if any("left_neighbor" in f or "right_neighbor" in f for f in lane_raw):
+        left_neighbors = [next(iter(_feature_ids(f.get("left_neighbor"))), None) for f in lane_raw]
+        right_neighbors = [next(iter(_feature_ids(f.get("right_neighbor"))), None) for f in lane_raw]
+    else:
+        left_idx, right_idx = _geometric_neighbors(centerlines, half_widths, np.asarray(is_int, dtype=bool))
+        left_neighbors = [lane_ids[j] if j >= 0 else None for j in left_idx]
+        right_neighbors = [lane_ids[j] if j >= 0 else None for j in right_idx]
 
     # drivable area
     if raster is not None:
@@ -588,7 +648,9 @@ class ScenarioNetAdapter(SourceAdapter):
         arrays = _stack_tracks(tracks, [sdc] + agent_ids, length, item, scene)
         light_ids, light_red = _traffic_lights(data.get("dynamic_map_states"), length, item, scene)
         plan = _resample_plan(ts)
-        if plan is not None:
+        if plan is None:
+            ts = ts[0] + np.arange(len(ts)) * AGENT_DT  # exact grid (float32 sources jitter by microseconds)
+        else:
             ts, left, w = plan
             valid = _interp_valid(arrays["valid"], left, w)
             arrays = {k: (_interp(v, left, w, angle=(k == "heading")) if k != "valid" else valid) for k, v in arrays.items()}
