@@ -143,7 +143,8 @@ def render_card(facts: CardFacts) -> str:
         f"Samples skipped by the export (reasons in `export/_manifest.json`): {facts.failures}.",
         "",
         f"Images: scenes with a front camera JPEG: {facts.views.get('camera', 0)}; scenes without a camera image, "
-        f"which use a rendered bird's-eye-view PNG instead (map, agents at t0, ego history; no future), although "
+        f"which use the filter stage's bird's-eye-view PNG instead (map, lane marks, traffic lights and objects at "
+        "t0; no future), although "
         f"the prompt still says \"front view\": {facts.views.get('bev', 0)}.",
         "",
         "## Trajectory normalization",

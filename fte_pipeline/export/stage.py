@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fte_pipeline.export.dataset_card import CardFacts, render_card
+from fte_pipeline.filter.bev_view import bev_png
 from fte_pipeline.export.hf import image_cell, shard_name
 from fte_pipeline.export.prompt import scene_user_prompt
 from fte_pipeline.export.rl import easyr1_record, easyr1_table, verl_record, verl_table
@@ -84,16 +85,14 @@ class _SceneFacts:
 
 
 def scene_image(scene: Scene, config: ExportConfig) -> tuple[dict, str] | None:
-    """The scene's HF Image cell and its view ("camera" or "bev"); None if it has no camera and no fallback."""
+    """The scene's HF Image cell and its view: "camera", or "bev" (the filter stage's BEV raster of the scene at t0,
+    no future) for a scene without a camera; None if it has no camera and ``bev_fallback`` is off."""
     base = f"{config.image_path_prefix}{scene.source}/{scene.log_id}"
     if scene.camera is not None and scene.camera.jpeg:
         return image_cell(scene.camera.jpeg, f"{base}/{scene.camera.name}/{scene.token}.jpg"), "camera"
     if not config.bev_fallback:
         return None
-    from fte_pipeline.visualization.bev import scene_png_bytes
-
-    png = scene_png_bytes(scene, show_gt=False, show_route=scene.has_route, title=f"BEV {scene.token}")
-    return image_cell(png, f"{base}/BEV/{scene.token}.png"), "bev"
+    return image_cell(bev_png(scene), f"{base}/BEV/{scene.token}.png"), "bev"
 
 
 def choose_test_tokens(tokens: list[str], config: ExportConfig) -> set[str]:
