@@ -6,7 +6,8 @@ and the BEV raster over the decoded scenes. Prints one JSON object; the last lin
 ``scenes=<int> flagged=<int> flagged_fraction=<float> stage_scenes_per_s=<float> rules_scenes_per_s=<float> bev_scenes_per_s=<float>``.
 
 With ``--pictures DIR`` it also writes a few flagged and unflagged examples: the VLM BEV raster
-(``<token>_bev.png``) and, when the scene has one, its camera image (``<token>_camera.png``, downscaled).
+(``<token>_bev.png``), the pseudo front view (``<token>_front.png``) and, when the scene has one, its
+camera image (``<token>_camera.png``, downscaled).
 
     .venv/bin/python benchmarks/bench_filter.py [--repeat 5] [--pictures docs/images]
 """
@@ -24,6 +25,7 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from fte_pipeline.filter.bev_view import bev_png
+from fte_pipeline.filter.front_view import front_png
 from fte_pipeline.filter.heuristic import heuristic_answer
 from fte_pipeline.filter.parse import parse_answer
 from fte_pipeline.runner.executor import run_stage
@@ -92,17 +94,22 @@ def main(argv: list[str] | None = None) -> int:
             for scene in scenes:
                 bev_png(scene)
         bev_s = time.perf_counter() - start
+        start = time.perf_counter()
+        for scene in scenes:
+            front_png(scene)
+        front_s = time.perf_counter() - start
 
         examples = []
         if args.pictures:
             args.pictures.mkdir(parents=True, exist_ok=True)
             for r in _pick_examples(rows, args.per_class):
                 scene = by_token[r["token"]]
-                files = [f"{r['token']}_bev.png"]
+                files = [f"{r['token']}_bev.png", f"{r['token']}_front.png"]
                 (args.pictures / files[0]).write_bytes(bev_png(scene))
+                (args.pictures / files[1]).write_bytes(front_png(scene))
                 if scene.camera is not None:
                     files.append(f"{r['token']}_camera.png")
-                    _save_camera(scene.camera.jpeg, args.pictures / files[1])
+                    _save_camera(scene.camera.jpeg, args.pictures / files[-1])
                 examples.append({
                     "token": r["token"], "source": r["source"], "challenging": r["challenging"], "intents": r["intents"],
                     "answer": r["raw_response"], "files": files,
@@ -124,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         "stage_scenes_per_s": round(n / stage_s, 1),
         "rules_scenes_per_s": round(n * args.repeat / rules_s, 1),
         "bev_scenes_per_s": round(n * args.repeat / bev_s, 1),
+        "front_scenes_per_s": round(n / front_s, 1),
         "examples": examples,
     }
     print(json.dumps(result, indent=2))

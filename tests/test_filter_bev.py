@@ -38,3 +38,21 @@ def test_png_is_deterministic_small_and_decodable():
     assert np.array_equal(decoded, render_bev(scene))
     # the red connector is drawn in red
     assert ((decoded == (40, 40, 230)).all(axis=2)).sum() > 20
+
+
+def test_pseudo_front_view_and_view_selection():
+    from fte_pipeline.filter.front_view import FrontParams, front_png, render_front
+    from fte_pipeline.filter.stage import scene_image
+
+    scene = road_scene(num_lanes=2, ego_lane=0, agents=[(20.0, 0.0, "vehicle")])
+    p = FrontParams()
+    img = render_front(scene, p)
+    assert img.shape == (p.height, p.width, 3)
+    assert tuple(img[5, 5]) == (200, 170, 140)  # sky
+    assert tuple(img[p.height - 5, p.width // 2]) == (100, 100, 100)  # the ego lane right in front
+    assert tuple(img[p.height // 2 + 3, p.width // 2]) == (230, 140, 40)  # the vehicle 20 m ahead, on the horizon line
+    assert front_png(scene) == front_png(scene)
+    assert scene_image(scene, "pseudo_front")[1] == "pseudo_front" and scene_image(scene, "auto")[1] == "bev"
+    with_camera = road_scene(with_camera=True)
+    assert scene_image(with_camera, "auto") == (with_camera.camera.jpeg, "camera")
+    assert scene_image(with_camera, "bev")[1] == "bev"

@@ -1,14 +1,15 @@
 """The ``filter`` stage: flag challenging scenes (several feasible maneuvers) with the paper's VLM prompt.
 
 Per scene shard it builds the paper's request around the scene's front camera image (or, without one,
-the BEV raster of :mod:`fte_pipeline.filter.bev_view`), asks the configured backend, and parses the
+the BEV raster of :mod:`fte_pipeline.filter.bev_view`, or on request the pseudo front view of
+:mod:`fte_pipeline.filter.front_view`), asks the configured backend, and parses the
 answer with :func:`fte_pipeline.filter.parse.parse_answer`. An answer that does not parse is asked again
 (``parse_retries`` times, sampling at ``retry_temperature`` with a per-scene seed); if it still does not
 parse the scene is recorded as a ``Failure`` with the raw text and its row has ``challenging`` = null,
 never a guessed value. The default backend ("heuristic") answers from the map and agents.
 
 Output rows (docs/architecture.md): token, challenging, intents (COMMANDS names), non_lane_keeping_intent
-("Yes" / "No" / "" when unparsed), summary, backend, view ("camera" / "bev"), raw_response.
+("Yes" / "No" / "" when unparsed), summary, backend, view ("camera" / "bev" / "pseudo_front"), raw_response.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fte_pipeline.filter.bev_view import bev_png
+from fte_pipeline.filter.front_view import front_png
 from fte_pipeline.filter.heuristic import HeuristicParams, heuristic_answer
 from fte_pipeline.filter.parse import AnswerParseError, FilterAnswer, parse_answer
 from fte_pipeline.filter.prompt import build_request
@@ -60,7 +62,10 @@ class FilterConfig:
     batch_size: int = field(default=8, metadata={"help": "transformers: requests per generate call"})
     dtype: str = field(default="auto", metadata={"help": "transformers: auto, float32, bfloat16 or float16 (device from --device)"})
     cache_dir: str = field(default="", metadata={"help": "response cache folder; empty: <run>/filter/vlm_cache; 'none': off"})
-    view: str = field(default="auto", metadata={"help": "image shown to the VLM: auto (camera, else BEV), camera or bev"})
+    view: str = field(
+        default="auto",
+        metadata={"help": "image shown to the VLM: auto (camera, else BEV), camera, bev or pseudo_front (rendered from the map)"},
+    )
     max_pixels: int = field(default=262144, metadata={"help": "downscale images to at most this many pixels before sending"})
     max_tokens: int = field(default=512, metadata={"help": "maximum answer tokens"})
     temperature: float = field(default=0.0, metadata={"help": "first-attempt sampling temperature (0: greedy)"})
@@ -96,13 +101,18 @@ def _model_options(config: FilterConfig, ctx: RunContext) -> dict[str, Any]:
 
 
 def scene_image(scene: Scene, view: str) -> tuple[bytes, str]:
-    """(encoded image, view name) shown to the VLM for ``view`` = auto / camera / bev.
+    """(encoded image, view name) shown to the VLM for ``view`` = auto / camera / bev / pseudo_front.
 
-    Raises ValueError naming the scene when ``view == "camera"`` and the scene has no camera image.
+    "auto" is the camera image when the scene has one, else the BEV raster. Raises ValueError naming the
+    scene when ``view == "camera"`` and the scene has no camera image.
     """
-    if view not in ("auto", "camera", "bev"):
-        raise ValueError(f"filter: view must be auto, camera or bev, got {view!r}")
-    if view != "bev" and scene.camera is not None and scene.camera.jpeg:
+    if view == "bev":
+        return bev_png(scene), "bev"
+    if view == "pseudo_front":
+        return front_png(scene), "pseudo_front"
+    if view not in ("auto", "camera"):
+        raise ValueError(f"filter: view must be auto, camera, bev or pseudo_front, got {view!r}")
+    if scene.camera is not None and scene.camera.jpeg:
         return scene.camera.jpeg, "camera"
     if view == "camera":
         raise ValueError(f"scene {scene.token}: has no camera image and view=camera")
