@@ -224,3 +224,22 @@ def test_validate_names_scene_and_field_of_each_problem():
     }
     assert all(p.scene == scene.token for p in problems.values())
     assert "index [3, 1]" in problems["ego.future_poses"].message
+
+
+def test_route_at_a_branch_follows_the_path_and_prefers_straight_when_ambiguous():
+    c_a, p_a = _straight_lane(0.0, -50.0, 0.0)
+    c_b, p_b = _straight_lane(0.0, 0.0, 60.0)
+    angle = np.linspace(0.0, np.pi / 2, 20)
+    c_c = np.stack([15.0 * np.sin(angle), 15.0 * (1 - np.cos(angle))], axis=1)  # quarter circle to the left
+    c_c = np.concatenate([c_c, c_c[-1] + np.stack([np.zeros(10), np.linspace(1.0, 40.0, 10)], axis=1)])
+    p_c = lane_polygon(c_c + [0.0, 1.75], c_c - [0.0, 1.75])
+    m = build_map(
+        ["a", "b", "c"], [c_a, c_b, c_c], [p_a, p_b, p_c], [False, True, True], ["VEHICLE"] * 3, ["NONE"] * 3, ["NONE"] * 3,
+        [["b", "c"], [], []], [[], ["a"], ["a"]], [None] * 3, [None] * 3, [],
+    )
+    short = np.stack([np.linspace(-10.0, 1.0, 12), np.zeros(12), np.zeros(12)], axis=1)  # stops at the branch
+    route = build_route(m, short)
+    assert list(route.lane_ids) == ["a", "b"] and driving_command(route.centerline).tolist() == [0, 1, 0, 0]
+    turning = np.concatenate([short[:-1], np.concatenate([c_c[:20], angle[:, None]], axis=1)])  # takes the left turn
+    route = build_route(m, turning)
+    assert list(route.lane_ids) == ["a", "c"] and driving_command(route.centerline).tolist() == [1, 0, 0, 0]
