@@ -95,24 +95,32 @@ def make_scene(token: str, ego_speed: float, future: np.ndarray, agents: list[di
     return Scene(token, "log-" + token, "handmade", "nowhere", 0, "test", ego, ag, two_lane_map(crosswalk_x), route, lights or TrafficLights.empty())
 
 
-def ingest_sample(run_dir) -> list:
-    """Runs the ``ingest`` stage on the bundled sample (data/sample/av2) into ``run_dir``; its scene shard paths."""
+_INGESTED: dict[str, list] = {}
+
+
+def ingest_sample(tmp_path_factory) -> tuple:
+    """(run dir, scene shard paths) of one ``ingest`` run over the bundled sample (data/sample), shared by every
+    cot test of the session; (None, []) without the sample."""
     from pathlib import Path
 
     from fte_pipeline.runner.executor import run_stage
 
     if not (Path(__file__).resolve().parents[1] / "data" / "sample" / "av2").is_dir():
-        return []
-    manifest = run_stage("ingest", run_dir, show_progress=False)
-    assert manifest["status"] == "complete", manifest
-    return sorted((Path(run_dir) / "ingest").glob("scenes-*.parquet"))
+        return None, []
+    if "run" not in _INGESTED:
+        run = tmp_path_factory.mktemp("cot-ingest")
+        manifest = run_stage("ingest", run, show_progress=False)
+        assert manifest["status"] == "complete", manifest
+        _INGESTED["run"] = [run, sorted((Path(run) / "ingest").glob("scenes-*.parquet"))]
+    run, paths = _INGESTED["run"]
+    return run, list(paths)
 
 
-def sample_scenes(run_dir) -> list[Scene]:
-    """The real AV2 scenes of the bundled sample, through the ingest stage; [] without the sample."""
+def sample_scenes(tmp_path_factory) -> list[Scene]:
+    """The real scenes of the bundled sample (AV2 and nuScenes), through the ingest stage; [] without it."""
     from fte_pipeline.scene.io import read_scenes
 
-    return [scene for path in ingest_sample(run_dir) for scene in read_scenes(path)]
+    return [scene for path in ingest_sample(tmp_path_factory)[1] for scene in read_scenes(path)]
 
 
 def resample_along(poses: np.ndarray, distances: np.ndarray) -> np.ndarray:
@@ -143,3 +151,55 @@ def shift_toward(poses: np.ndarray, target_line: np.ndarray) -> np.ndarray:
     full = np.vstack([np.zeros(2), xy])
     h = np.arctan2(np.diff(full[:, 1]), np.diff(full[:, 0]))
     return np.column_stack([xy, h])
+
+
+def left_change(scene: Scene) -> np.ndarray | None:
+    """An expansion of ``scene`` that changes into its same-direction left neighbour lane, or None if it has none."""
+    from fte_pipeline.cot.path import SweptPath, match_lanes
+
+    lane = int(match_lanes(scene.map, SweptPath.of_scene(scene, scene.ego.future_poses).poses).lane_at_time[0])
+    if lane < 0 or scene.map.lane_left_neighbors[lane] < 0 or np.linalg.norm(scene.ego.velocity) < 3 or abs(scene.ego.future_poses[-1, 2]) > 0.3:
+        return None  # (a turning GT shifted toward a straight neighbour is no lane change)
+    left = int(scene.map.lane_left_neighbors[lane])
+    own, other = scene.map.lane_centerlines[lane], scene.map.lane_centerlines[left]
+    if np.dot(own[-1] - own[0], other[-1] - other[0]) <= 0:
+        return None  # an oncoming lane linked as neighbour
+    line = np.vstack([other] + [scene.map.lane_centerlines[int(s)] for s in scene.map.lane_successors[left]])
+    return shift_toward(scene.ego.future_poses, line)
+
+
+def write_select_stage(run_dir, scene_paths) -> None:
+    """A completed ``select`` stage for ``run_dir``: per scene the human GT, a braking and (where possible) a
+    lane-change-left expansion, all selected, in the documented schema, with its manifest."""
+    import json
+    from pathlib import Path
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from fte_pipeline.scene.codec import poses_to_arrow
+    from fte_pipeline.scene.io import read_scenes
+
+    out = Path(run_dir) / "select"
+    out.mkdir(parents=True, exist_ok=True)
+    shards = {}
+    for i, path in enumerate(scene_paths):
+        rows, poses = [], []
+        for s in read_scenes(path):
+            v0 = float(np.linalg.norm(s.ego.velocity))
+            cands = [(f"{s.token}:human", "human", s.ego.command_name, s.ego.future_poses)]
+            if v0 > 2:
+                cands.append((f"{s.token}:{s.ego.command_name}:0.5:0", "intra", s.ego.command_name, braking(s.ego.future_poses, v0, 2.5)))
+            lc = left_change(s)
+            if lc is not None:
+                cands.append((f"{s.token}:left:1:0", "inter", "left", lc))
+            for cid, kind, intent, p in cands:
+                rows.append({"token": s.token, "candidate_id": cid, "kind": kind, "intent": intent, "selected": True, "drop_reason": ""})
+                poses.append(p)
+        table = pa.table({**{c: [r[c] for r in rows] for c in rows[0]}, "poses": poses_to_arrow(np.array(poses))})
+        name = f"selected-{i:05d}-of-{len(scene_paths):05d}.parquet"
+        pq.write_table(table, out / name)
+        shards[name] = {"index": i, "status": "done"}
+    from fte_pipeline.runner.manifest import manifest_path
+
+    manifest_path(out).write_text(json.dumps({"stage": "select", "status": "complete", "shards": shards}))

@@ -7,9 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from cot_fixtures import agent, braking, make_scene, sample_scenes, shift_toward, straight_poses
+from cot_fixtures import agent, braking, left_change, make_scene, sample_scenes, straight_poses
 from fte_pipeline.cot.answer import dumps, validate_answer
-from fte_pipeline.cot.path import SweptPath, match_lanes
 from fte_pipeline.cot.rules import derive
 from fte_pipeline.export.trajectory_text import find_numeric_triples, navtrain_stats, parse_trajectory
 
@@ -18,7 +17,7 @@ STATS = navtrain_stats()
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    found = sample_scenes(tmp_path_factory.mktemp("ingest"))
+    found = sample_scenes(tmp_path_factory)
     if not found:
         pytest.skip("no bundled AV2 sample")
     return found
@@ -31,17 +30,10 @@ def _yes(answer):
 def test_lane_change_into_left_neighbour_is_lane_change_left(scenes):
     tried = 0
     for scene in scenes:
-        v0 = float(np.linalg.norm(scene.ego.velocity))
-        lane = match_lanes(scene.map, SweptPath.of_scene(scene, scene.ego.future_poses).poses).lane_at_time[0]
-        if v0 < 5 or lane < 0 or scene.map.lane_left_neighbors[lane] < 0 or abs(scene.ego.future_poses[-1, 2]) > 0.3:
+        poses = left_change(scene)
+        if poses is None:
             continue
-        left = int(scene.map.lane_left_neighbors[lane])
-        own, other = scene.map.lane_centerlines[int(lane)], scene.map.lane_centerlines[left]
-        if np.dot(own[-1] - own[0], other[-1] - other[0]) <= 0:
-            continue  # the AV2 adapter also lists opposite-direction neighbours; driving into one is no lane change
-        line = np.vstack([scene.map.lane_centerlines[left]] + [scene.map.lane_centerlines[int(s)] for s in scene.map.lane_successors[left]])
-        poses = shift_toward(scene.ego.future_poses, line)
-        d = derive(scene, poses, "straight", f"{scene.token}:straight:1:0", STATS)
+        d = derive(scene, poses, "left", f"{scene.token}:left:1:0", STATS)
         assert d.answer["meta_behaviour"]["command"] == "lane_change_left", scene.token
         assert "left" in d.answer["explanation"]
         human = derive(scene, scene.ego.future_poses, "straight", f"{scene.token}:human", STATS)

@@ -52,10 +52,10 @@ class ScriptedBackend(VLMBackend):
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    paths = ingest_sample(run)
+    _, paths = ingest_sample(tmp_path_factory)
     if not paths:
-        pytest.skip("no bundled AV2 sample")
+        pytest.skip("no bundled sample")
+    run = tmp_path_factory.mktemp("cot-shard")
     scene_path = paths[0]
     scenes = list(read_scenes(scene_path))
     rows, poses = [], []
@@ -174,3 +174,42 @@ def test_teacher_prompt_and_drawn_image():
     assert len(req.images) == 1 and req.system and req.key == "0123456789abcdef:human"
     braking_scene = make_scene("0123456789abcdee", 6.0, braking(fut, 6.0, 3.0), [])
     assert "no camera image" in teacher_prompt(TeacherItem(braking_scene, fut, "left", "x", d.facts, d.meta))
+
+
+def test_cot_through_the_runner_on_ingest_output(tmp_path_factory):
+    from cot_fixtures import write_select_stage
+
+    from fte_pipeline.runner.executor import run_stage
+
+    run, paths = ingest_sample(tmp_path_factory)
+    if not paths:
+        pytest.skip("no bundled sample")
+    write_select_stage(run, paths)
+    manifest = run_stage("cot", run, show_progress=False)
+    assert manifest["status"] == "complete" and manifest["num_failures"] == 0
+    out = sorted((run / "cot").glob("cot-*.parquet"))
+    assert [p.name for p in out] == [p.name.replace("scenes-", "cot-") for p in paths]
+    table = pa.concat_tables([pq.read_table(p) for p in out])
+    selected = pa.concat_tables([pq.read_table(p) for p in sorted((run / "select").glob("*.parquet"))])
+    assert table.num_rows == selected.num_rows == manifest["num_rows"]
+    rows = table.to_pylist()
+    changes = [r for r in rows if r["candidate_id"].endswith(":left:1:0")]
+    assert changes and all(r["command"] == "lane_change_left" for r in changes)
+    assert all(r["speed"] == "decelerate" for r in rows if r["candidate_id"].endswith(":0.5:0"))
+    again = run_stage("cot", run, show_progress=False)
+    assert all(e.get("skipped") for e in again["shards"].values())
+
+
+def test_teacher_request_on_a_real_camera_frame(tmp_path_factory):
+    _, paths = ingest_sample(tmp_path_factory)
+    with_camera = [s for p in paths for s in read_scenes(p) if s.camera is not None]
+    if not with_camera:
+        pytest.skip("no scene with a camera frame in the sample")
+    scene = with_camera[0]
+    d = derive(scene, scene.ego.future_poses, scene.ego.command_name, f"{scene.token}:human", STATS)
+    req = Teacher(ScriptedBackend({}), max_attempts=1).request(TeacherItem(scene, scene.ego.future_poses, scene.ego.command_name, scene.token, d.facts, d.meta), 0, None)
+    original = cv2.imdecode(np.frombuffer(scene.camera.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    drawn = cv2.imdecode(np.frombuffer(req.images[0], np.uint8), cv2.IMREAD_COLOR)
+    assert drawn.shape == original.shape
+    diff = np.abs(drawn.astype(int) - original.astype(int)).sum(axis=2) > 60
+    assert diff[original.shape[0] // 2 :].sum() > 200  # the drawn path lies on the road, in the lower half

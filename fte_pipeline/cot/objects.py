@@ -250,13 +250,14 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
         poses[i] = poses[i, first]
         valid[i] = True
     n, t = valid.shape
-    lengths = np.broadcast_to(agents.sizes[:, None, 0], (n, t))
-    widths = np.broadcast_to(agents.sizes[:, None, 1], (n, t))
-    corners = box_corners(poses[..., :2], poses[..., 2], lengths, widths)  # (N, T, 4, 2)
-    proj = path.project(corners)
     center = path.project(poses[..., :2])
-    lat_lo, lat_hi = proj.lateral.min(-1), proj.lateral.max(-1)
-    s_lo, s_hi = proj.s.min(-1), proj.s.max(-1)
+    # box extents along / across the path at each centre (the path is locally straight at box scale)
+    rel = poses[..., 2] - center.heading
+    half_l, half_w = 0.5 * agents.sizes[:, None, 0], 0.5 * agents.sizes[:, None, 1]
+    ext_lat = half_l * np.abs(np.sin(rel)) + half_w * np.abs(np.cos(rel))
+    ext_s = half_l * np.abs(np.cos(rel)) + half_w * np.abs(np.sin(rel))
+    lat_lo, lat_hi = center.lateral - ext_lat, center.lateral + ext_lat
+    s_lo, s_hi = center.s - ext_s, center.s + ext_s
     hw, hl = path.half_width, path.half_length
     gap = np.maximum(0.0, np.maximum(lat_lo - hw, -hw - lat_hi))  # (N, T) lateral gap to the corridor
     within_s = (s_hi >= -hl) & (s_lo <= path.length + hl)
