@@ -24,7 +24,9 @@ import sys
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS"):
     os.environ[_var] = "1"
 
+import atexit  # noqa: E402
 import resource  # noqa: E402
+import shutil  # noqa: E402
 import statistics  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -118,6 +120,7 @@ def scene_shard_paths(args) -> list[Path]:
             sys.exit(f"bench_scorer: {Path(args.runs_root) / args.run / 'ingest'} has no completed ingest stage")
         return outputs
     tmp = Path(tempfile.mkdtemp(prefix="bench_scorer_"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
     manifest = run_stage("ingest", tmp / "run", show_progress=False)
     return completed_outputs(tmp / "run" / "ingest") or sys.exit(f"bench_scorer: ingest failed: {manifest['status']}")
 
