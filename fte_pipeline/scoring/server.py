@@ -177,7 +177,11 @@ def parse_request(body: bytes, group: bool) -> tuple[str, np.ndarray, bool]:
 
 
 class ScoringService:
-    """Scores requests against a :class:`SceneStore` (thread-safe; one vectorized call per request)."""
+    """Scores requests against a :class:`SceneStore`, one vectorized call per request.
+
+    Requests are parsed concurrently but scored one at a time (the scorer's per-scene caches are not
+    thread-safe); for more throughput run several servers, as the released one runs gunicorn workers.
+    """
 
     def __init__(self, store: SceneStore, variant: str = "pdms", scorer_config: Any = None):
         from fte_pipeline.scoring.config import ScorerConfig
@@ -188,6 +192,7 @@ class ScoringService:
         self.config = scorer_config or ScorerConfig()
         c = self.config
         self.weights = [c.weight_ep, c.weight_ttc, c.weight_lk, c.weight_hc, c.weight_ec]
+        self._lock = threading.Lock()
 
     def score(self, body: bytes, group: bool) -> Any:
         from fte_pipeline.scoring.api import ScoringInputError
@@ -198,7 +203,8 @@ class ScoringService:
         except KeyError:
             raise RequestError(HTTPStatus.NOT_FOUND, f"unknown token {token!r} ({len(self.store)} scenes served)") from None
         try:
-            table = score_with_sdr(scene, poses, config=self.config, variant=self.variant)
+            with self._lock:
+                table = score_with_sdr(scene, poses, config=self.config, variant=self.variant)
         except ScoringInputError as exc:
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"scene {token} cannot be scored: {exc}") from exc
         invalid = np.flatnonzero(~table["valid"].to_numpy(bool))
