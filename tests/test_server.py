@@ -119,3 +119,18 @@ def test_text_reward_through_http(server):
 def test_main_without_scenes(tmp_path, capsys):
     assert main(["--run", "missing", "--runs-root", str(tmp_path)]) == 2
     assert "run `fte ingest` first" in capsys.readouterr().out
+
+
+def test_concurrent_requests(server):
+    url, _ = server
+    results = []
+
+    def hit(i):
+        results.append(_call(url, "/score", {"token": A, "poses": straight(5.0 + 0.1 * i).tolist()})[0])
+
+    threads = [threading.Thread(target=hit, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert results == [200] * 8
