@@ -139,3 +139,24 @@ def test_lane_change_found_geometrically_without_neighbour_links():
     d = derive(scene, straight_poses(8.0, 0.0, 3.5), "left", "8899aabbccddeeff:left:1:0", STATS)
     assert d.answer["meta_behaviour"]["command"] == "lane_change_left"
     assert derive(scene, fut, "straight", "8899aabbccddeeff:human", STATS).answer["meta_behaviour"]["command"] == "lane_follow"
+
+
+def test_red_light_cyclist_and_obstacle():
+    from fte_pipeline.scene.datatypes import TrafficLights
+
+    red = TrafficLights(np.array(["ego_lane"], dtype=object), np.ones((1, 9), dtype=bool))
+    stop = straight_poses(6.0, -3.0)
+    cyclist = agent("bicycle", (6, -2.4), (5.0, 0), (1.8, 0.6, 1.7))
+    scene = make_scene("1234123412341234", 6.0, stop, [cyclist], lights=red)
+    d = derive(scene, stop, "straight", "1234123412341234:human", STATS)
+    assert {"traffic_element", "cyclist"} <= _yes(d.answer)
+    assert d.answer["meta_behaviour"] == {"speed": "decelerate", "command": "yield"}
+    assert "red" in d.answer["explanation"] and "cyclist" in d.answer["explanation"]
+    debris = agent("generic_object", (20, 0.2), (0, 0), (1.0, 1.0, 0.5))
+    scene2 = make_scene("4321432143214321", 8.0, straight_poses(8.0), [debris])
+    around = derive(scene2, straight_poses(8.0, 0.0, 3.5), "straight", "4321432143214321:straight:1:0", STATS)
+    assert "road_hazard" in _yes(around.answer) and around.answer["meta_behaviour"]["command"] == "lane_change_left"
+    obstacle_sentence = around.answer["explanation"].split("obstacle")[1].split(".")[0]
+    assert "neighbouring lane" in obstacle_sentence or "changes lanes" in obstacle_sentence  # named as the reason
+    far = make_scene("4321432143214322", 8.0, straight_poses(8.0), [agent("generic_object", (20, 9.0), (0, 0), (1.0, 1.0, 0.5))])
+    assert "road_hazard" not in _yes(derive(far, straight_poses(8.0), "straight", "x", STATS).answer)

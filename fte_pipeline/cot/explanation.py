@@ -105,9 +105,9 @@ def _where(o: SceneObject) -> str:
 
 def _effect(w: _Writer, meta: MetaBehaviour, o: SceneObject, count: int) -> str:
     it = "it" if count == 1 else "them"
+    if meta.command.startswith("lane_change") and o.in_ego_lane and o.longitudinal in ("ahead", "beyond"):
+        return w.pick("which is why the ego moves over into the neighbouring lane", f"so the ego changes lanes to get around {it}")
     if meta.command.startswith("lane_change") and o.conflict:
-        if o.in_ego_lane:
-            return w.pick("which is why the ego moves over into the neighbouring lane", f"so the ego changes lanes to get around {it}")
         return w.pick(f"so the ego merges in with a safe gap to {it}", f"so the ego times the lane change to stay clear of {it}")
     if meta.command == "yield" or (meta.speed == "decelerate" and o.conflict):
         return w.pick(f"so the ego slows down and gives {it} room", "so the ego brakes to keep a safe gap", "which makes the ego reduce speed")
