@@ -152,7 +152,7 @@ def test_rerun_skips_force_is_identical_and_no_duplicates(run):
     assert {str(p.relative_to(exp)): file_sha256(p) for p in exp.rglob("*.parquet")} == before
     # a new plan (verl off, one cot shard) leaves no stale shards behind
     merged = pq.read_table(sorted((run / "cot").glob("cot-*.parquet")))
-    cot_backup = {p.name: p.read_bytes() for p in (run / "cot").glob("cot-*.parquet")}
+    cot_backup = {p.name: p.read_bytes() for p in (run / "cot").iterdir()}
     try:
         for p in (run / "cot").glob("cot-*.parquet"):
             p.unlink()
@@ -165,7 +165,7 @@ def test_rerun_skips_force_is_identical_and_no_duplicates(run):
         assert len(ids) == len(set(ids)) == len(_selected(run))
     finally:
         (run / "cot" / "cot-00000-of-00001.parquet").unlink()
-        for name, data in cot_backup.items():
+        for name, data in cot_backup.items():  # the original shards and manifest
             (run / "cot" / name).write_bytes(data)
 
 
@@ -187,3 +187,17 @@ def test_empty_shards_are_not_written(tmp_path):
     assert not (exp / ".staging").exists()
     ds = datasets.load_dataset("parquet", data_dir=str(exp / "sft"), split="train", cache_dir=str(tmp_path / "hf"))
     assert ds.num_rows == 1 and ds[0]["id"] == TOKENS[0]
+
+
+def test_test_tokens_file_sets_the_rl_test_split(run, tmp_path):
+    run, _ = run
+    tokens_file = tmp_path / "test_tokens.txt"
+    tokens_file.write_text(f"{TOKENS[1]}\textra column ignored\n{'f' * 16}\n")
+    m = run_stage("export", run, {"test_tokens_file": str(tokens_file)}, show_progress=False)
+    test = pq.read_table(run / "export" / "rl" / "data" / "test-00000-of-00001.parquet")
+    assert m["status"] == "complete" and [a["token"] for a in test.column("answer").to_pylist()] == [TOKENS[1]]
+    tokens_file.write_text(f"{TOKENS[0]}\n{TOKENS[3]}\n")  # a new list re-runs the export
+    m = run_stage("export", run, {"test_tokens_file": str(tokens_file)}, show_progress=False)
+    test = pq.read_table(run / "export" / "rl" / "data" / "test-00000-of-00001.parquet")
+    assert not any(s.get("skipped") for s in m["shards"].values())
+    assert [a["token"] for a in test.column("answer").to_pylist()] == [TOKENS[0], TOKENS[3]]

@@ -173,6 +173,14 @@ class ExportStage(Stage):
     kind = "reduce"
     description = "SFT (LLaMA-Factory) and RL (EasyR1/verl) Parquet shards"
 
+    def plan(self, config: ExportConfig, ctx: RunContext) -> list[ShardTask]:
+        """The one reduce task; a test token file is listed as an input so editing it re-runs the export."""
+        tasks = super().plan(config, ctx)
+        if config.test_tokens_file:
+            for task in tasks:
+                task.inputs["test_tokens"] = [Path(config.test_tokens_file)]
+        return tasks
+
     def run_shard(self, task: ShardTask, config: ExportConfig, ctx: RunContext) -> ShardResult:
         out = ctx.stage_dir
         stats_path = next(p for p in task.input_paths("stats") if Path(p).name == "stats.json")
