@@ -226,28 +226,21 @@ def _column(state: dict, key: str, length: int, width: int | None, path: Path, s
 
 
 def _stack_tracks(tracks: dict, ids: list[str], length: int, path: Path, scene: str) -> dict[str, np.ndarray]:
-    """Per-field (N, T, ...) arrays of the tracks ``ids``."""
+    """Per-field (N, T, ...) arrays of the tracks ``ids`` (non-empty)."""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("position", "heading", "velocity", "valid", "length", "width", "height")}
     for tid in ids:
-        state = tracks[tid].get("state")
+        state = tracks[tid].get("state") if isinstance(tracks[tid], dict) else None
         if not isinstance(state, dict):
             raise _err(path, f"track {tid} has no state dict", scene, f"tracks.{tid}.state")
-        raw = np.asarray(state.get("position", np.zeros((0, 0))), dtype=np.float64)
-        if raw.ndim != 2 or raw.shape[0] != length or raw.shape[1] < 2:
-            raise _err(path, f"track {tid} state.position has shape {raw.shape}, expected ({length}, 2 or 3)", scene, f"tracks.{tid}.state.position")
-        pos = raw[:, :2]
-        cols["position"].append(pos)
+        position = np.asarray(state.get("position", np.zeros((0, 0))), dtype=np.float64)
+        if position.ndim != 2 or position.shape[0] != length or position.shape[1] < 2:
+            raise _err(path, f"track {tid} state.position has shape {position.shape}, expected ({length}, 2 or 3)", scene, f"tracks.{tid}.state.position")
+        cols["position"].append(position[:, :2])
         cols["heading"].append(_column(state, "heading", length, None, path, scene, tid))
         cols["velocity"].append(_column(state, "velocity", length, 2, path, scene, tid))
         cols["valid"].append(_column(state, "valid", length, None, path, scene, tid) > 0.5)
         for key in ("length", "width", "height"):
             cols[key].append(_column(state, key, length, None, path, scene, tid))
-    if not ids:
-        return {
-            "position": np.zeros((0, length, 2)), "heading": np.zeros((0, length)), "velocity": np.zeros((0, length, 2)),
-            "valid": np.zeros((0, length), dtype=bool), "length": np.zeros((0, length)), "width": np.zeros((0, length)),
-            "height": np.zeros((0, length)),
-        }
     return {k: np.stack(v) for k, v in cols.items()}
 
 
@@ -273,6 +266,43 @@ def _first_valid(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     first = np.argmax(valid, axis=1)
     out = values[np.arange(len(values)), first]
     return np.where(valid.any(axis=1), out, 0.0)
+
+
+def _ego_arrays(arrays: dict[str, np.ndarray], dataset: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The ego (row 0 of the stacked tracks, valid at every step) on the recording grid.
+
+    Returns:
+        (T, 3) global rear-axle x, y, heading; (T, 2) velocity and (T, 2) acceleration in the body
+        frame of each step (central differences); (3,) length, width, height.
+    """
+    heading = wrap_angle(arrays["heading"][0])
+    length, width, height = (float(arrays[k][0, 0]) for k in ("length", "width", "height"))
+    if width > length:  # ScenarioNet's nuScenes ego box is stored width-first
+        length, width = width, length
+    position = arrays["position"][0]
+    if dataset not in REAR_AXLE_EGO_DATASETS:  # box centre -> rear axle
+        position = position - EgoState.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    always = np.ones((1, len(position)), dtype=bool)
+    velocity = central_difference(position[None], always, AGENT_DT)[0]
+    acceleration = central_difference(velocity[None], always, AGENT_DT)[0]
+    poses = np.concatenate([position, heading[:, None]], axis=1)
+    return poses, rotate(velocity, -heading), rotate(acceleration, -heading), np.array([length, width, height])
+
+
+def _object_arrays(arrays: dict[str, np.ndarray], raw_types: list[str], dataset: str) -> dict[str, np.ndarray]:
+    """The ``track_*`` fields of a Recording from rows 1: of the stacked tracks (invalid steps zero)."""
+    valid = arrays["valid"][1:]
+    types = np.empty(len(raw_types), dtype=object)
+    types[:] = [TRACK_TYPES.get(t, "generic_object") for t in raw_types]
+    sizes = np.stack([_first_valid(arrays[k][1:], valid) for k in ("length", "width", "height")], axis=1)
+    poses = np.concatenate([arrays["position"][1:], np.where(valid, wrap_angle(arrays["heading"][1:]), 0.0)[..., None]], axis=2)
+    if dataset in DERIVED_VELOCITY_DATASETS:
+        velocities = central_difference(arrays["position"][1:], valid, AGENT_DT)
+    else:
+        velocities = arrays["velocity"][1:]
+    return {
+        "track_types": types, "track_sizes": sizes, "track_poses": poses, "track_velocities": velocities, "track_valid": valid,
+    }
 
 
 # ------------------------------------------------------------------------------------------------ map
@@ -641,7 +671,10 @@ class ScenarioNetAdapter(SourceAdapter):
         sdc = str(meta.get("sdc_id", ""))
         if sdc not in tracks:
             raise _err(item, f"sdc_id {sdc!r} is not a track", scene, "metadata.sdc_id")
-        length = int(data.get("length", np.size(tracks[sdc]["state"].get("heading"))))
+        length = data.get("length")
+        if not isinstance(length, (int, np.integer)) or length < 1:
+            raise _err(item, f"length {length!r} is not a positive step count", scene, "length")
+        length = int(length)
         ts = _time_axis(data, item, scene, length)
 
         agent_ids = [str(k) for k in tracks if str(k) != sdc]
@@ -668,39 +701,15 @@ class ScenarioNetAdapter(SourceAdapter):
             mask = valid[..., None] if arrays[key].ndim == 3 else valid
             arrays[key] = np.where(mask, arrays[key], 0.0)
 
-        # ego
         if not valid[0].all():
             raise _err(item, f"ego track {sdc} is invalid at {int((~valid[0]).sum())} steps", scene, f"tracks.{sdc}.state.valid")
-        heading = wrap_angle(arrays["heading"][0])
-        ego_len, ego_wid, ego_hgt = (float(arrays[k][0, 0]) for k in ("length", "width", "height"))
-        if ego_wid > ego_len:  # ScenarioNet's nuScenes ego box is stored width-first
-            ego_len, ego_wid = ego_wid, ego_len
-        position = arrays["position"][0]
-        if dataset not in REAR_AXLE_EGO_DATASETS:
-            position = position - EgoState.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], axis=1)
-        dt = AGENT_DT
-        vel_global = central_difference(position[None], valid[:1], dt)[0]
-        acc_global = central_difference(vel_global[None], valid[:1], dt)[0]
-        ego_vel = rotate(vel_global, -heading)
-        ego_acc = rotate(acc_global, -heading)
-
-        # objects
-        agent_valid = valid[1:]
-        raw_types = [str(tracks[t].get("type", "UNSET")) for t in agent_ids]
-        types = np.empty(len(agent_ids), dtype=object)
-        types[:] = [TRACK_TYPES.get(t, "generic_object") for t in raw_types]
-        sizes = np.stack([_first_valid(arrays[k][1:], agent_valid) for k in ("length", "width", "height")], axis=1) if agent_ids else np.zeros((0, 3))
-        poses = np.concatenate([arrays["position"][1:], arrays["heading"][1:, :, None]], axis=2)
-        poses[..., 2] = np.where(agent_valid, wrap_angle(poses[..., 2]), 0.0)
-        if dataset in DERIVED_VELOCITY_DATASETS:
-            velocities = central_difference(arrays["position"][1:], agent_valid, dt)
-        else:
-            velocities = arrays["velocity"][1:]
+        ego_poses, ego_vel, ego_acc, ego_size = _ego_arrays(arrays, dataset)
+        objects = _object_arrays(arrays, [str(tracks[t].get("type", "UNSET")) for t in agent_ids], dataset)
         track_ids = np.empty(len(agent_ids), dtype=object)
         track_ids[:] = agent_ids
 
         # map
-        extent = (position.min(axis=0), position.max(axis=0))
+        extent = (ego_poses[:, :2].min(axis=0), ego_poses[:, :2].max(axis=0))
         map_location = str(meta.get("map", "unknown"))
         raster = None
         if dataset == "nuscenes":
@@ -715,16 +724,12 @@ class ScenarioNetAdapter(SourceAdapter):
             license=LICENSES.get(dataset, f"see the {dataset} dataset terms"),
             origin_file=str(item),
             timestamps_us=np.round(ts * 1e6).astype(np.int64),
-            ego_poses=np.concatenate([position, heading[:, None]], axis=1),
+            ego_poses=ego_poses,
             ego_velocities=ego_vel,
             ego_accelerations=ego_acc,
-            ego_size=np.array([ego_len, ego_wid, ego_hgt]),
+            ego_size=ego_size,
             track_ids=track_ids,
-            track_types=types,
-            track_sizes=sizes,
-            track_poses=poses,
-            track_velocities=velocities,
-            track_valid=agent_valid,
+            **objects,
             map=map_data,
             traffic_light_lane_ids=light_ids,
             traffic_light_red=light_red,
