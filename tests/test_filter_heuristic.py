@@ -219,3 +219,21 @@ def test_summary_is_short_and_factual():
     summary = parse_answer(text).summary
     assert len(summary.split()) <= 200
     assert "1 vehicles, 1 pedestrians" in summary and "20 m ahead in the ego lane" in summary and "intersection begins" in summary
+
+
+def test_geometric_neighbour_fallback_and_oncoming_links():
+    scene = road_scene(num_lanes=2, ego_lane=0)
+    scene.map.lane_left_neighbors[:] = -1
+    scene.map.lane_right_neighbors[:] = -1  # a map without neighbour links: the parallel lane is found by geometry
+    a = analyze_scene(scene)
+    assert a.lane_changes == {"right": True} and "first of 2 same-direction lanes" in parse_answer(heuristic_answer(scene)).summary
+    oncoming = road_scene(num_lanes=2, ego_lane=0)
+    oncoming.map.lane_centerlines.values[12:] = oncoming.map.lane_centerlines.values[12:][::-1]  # lane 1 runs the other way
+    assert analyze_scene(oncoming).lane_changes == {}
+
+
+def test_no_lane_change_inside_an_intersection():
+    scene = road_scene(num_lanes=2, ego_lane=0)
+    scene.map.lane_is_intersection[0] = True
+    a = analyze_scene(scene)
+    assert a.lane_changes == {"right": False} and "inside an intersection" in a.lane_change_reasons["right"]
