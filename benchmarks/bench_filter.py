@@ -1,6 +1,6 @@
 """Throughput of the default (heuristic) filter backend and of the VLM BEV raster on the bundled sample.
 
-Ingests ``data/sample`` (AV2 and the nuScenes ScenarioNet scenes, or ``--sources``) into a temporary run,
+Ingests the bundled sample (the ingest stage's default sources, or ``--sources``) into a temporary run,
 runs ``fte filter`` (default config) through the stage runner, then times the rules alone (answer + parse)
 and the BEV raster over the decoded scenes. Prints one JSON object; the last line is
 ``scenes=<int> flagged=<int> flagged_fraction=<float> stage_scenes_per_s=<float> rules_scenes_per_s=<float> bev_scenes_per_s=<float>``.
@@ -31,12 +31,6 @@ from fte_pipeline.filter.parse import parse_answer
 from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.scene.io import read_scenes
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_SOURCES = [
-    {"type": "av2", "root": str(REPO / "data/sample/av2")},
-    {"type": "scenarionet", "root": str(REPO / "data/sample/nuscenes")},
-]
-
 
 def _save_camera(jpeg: bytes, path: Path, width: int = 480) -> None:
     with Image.open(io.BytesIO(jpeg)) as im:
@@ -46,30 +40,31 @@ def _save_camera(jpeg: bytes, path: Path, width: int = 480) -> None:
 
 
 def _pick_examples(rows: list[dict], per_class: int) -> list[dict]:
-    """Up to ``per_class`` flagged and unflagged rows, spread over the sources; camera scenes first."""
+    """Up to ``per_class`` flagged and unflagged rows: camera scenes first, then one per log, then any."""
     picked = []
     for flag in (True, False):
-        candidates = [r for r in rows if r["challenging"] is flag]
-        candidates.sort(key=lambda r: (not r["has_camera"], r["shard"], r["token"]))
-        step = max(1, len(candidates) // per_class)
-        chosen = [c for c in candidates if c["has_camera"]][:1]
-        chosen += [c for c in candidates[::step] if c not in chosen]
-        picked += chosen[:per_class]
+        candidates = sorted((r for r in rows if r["challenging"] is flag), key=lambda r: (not r["has_camera"], r["shard"], r["token"]))
+        chosen, logs = [], set()
+        for r in candidates:
+            if r["log"] not in logs and len(chosen) < per_class:
+                chosen.append(r)
+                logs.add(r["log"])
+        chosen += [r for r in candidates if r not in chosen][: per_class - len(chosen)]
+        picked += chosen
     return picked
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sources", nargs="*", default=None, help="ingest sources as type:root (default: all of data/sample)")
+    ap.add_argument("--sources", nargs="*", default=None, help="ingest sources as type:root (default: stages/ingest.yaml)")
     ap.add_argument("--repeat", type=int, default=5, help="passes over the scenes when timing the rules and the raster")
     ap.add_argument("--pictures", type=Path, default=None, help="folder for example pictures (flagged / unflagged)")
     ap.add_argument("--per-class", type=int, default=3, help="examples per class with --pictures")
     args = ap.parse_args(argv)
-    sources = args.sources or DEFAULT_SOURCES
 
     with tempfile.TemporaryDirectory(prefix="bench-filter-") as tmp:
         run = Path(tmp) / "run"
-        run_stage("ingest", run, {"sources": sources}, show_progress=False)
+        run_stage("ingest", run, {"sources": args.sources} if args.sources else None, show_progress=False)
         start = time.perf_counter()
         manifest = run_stage("filter", run, show_progress=False)
         stage_s = time.perf_counter() - start
@@ -83,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows:
             r["has_camera"] = by_token[r["token"]].camera is not None
             r["source"] = by_token[r["token"]].source
+            r["log"] = by_token[r["token"]].log_id
 
         start = time.perf_counter()
         for _ in range(args.repeat):
