@@ -144,6 +144,7 @@ def test_raster_drivable_area_has_holes_and_fallback(sample_recordings, tmp_path
     assert str(m.area_ids[drivable[0]]).startswith("drivable_area_")
     # without rasters: union of the lane polygons; the ego is still on it
     plain = ScenarioNetAdapter(raster_dir=tmp_path).load(Path(rec.origin_file))
+    assert all(str(a).startswith("lane_union_") for a in plain.map.area_ids[plain.map.areas_of(MapLayer.DRIVABLE_AREA)])
     union = shapely.union_all(
         [shapely.Polygon(plain.map.area_polygons[int(i)]) for i in plain.map.areas_of(MapLayer.DRIVABLE_AREA)]
     )
@@ -344,3 +345,31 @@ def test_ingest_stage_end_to_end_is_deterministic(tmp_path):
     (camera_scene,) = [s for s in scenes if s.camera is not None]
     original = (SAMPLE / "cam_front/n015-2018-07-24-11-22-45+0800__CAM_FRONT__1532402927612460.jpg").read_bytes()
     assert camera_scene.camera.jpeg == original and camera_scene.log_id == "scene-0061"
+
+
+def test_origin_shifted_nuscenes_scenario_gets_no_raster_or_camera(tmp_path):
+    from fte_pipeline.sources.safe_pickle import load_pickle
+
+    data = load_pickle(SAMPLE / "scenarionet/sd_nuscenes_v1.0-mini_scene-0061.pkl")
+    start = data["tracks"]["ego"]["state"]["position"][0].copy()
+    for track in data["tracks"].values():
+        state = track["state"]
+        state["position"] = np.where(state["valid"][:, None] > 0, state["position"] - start, 0.0)
+    for feature in data["map_features"].values():
+        for key in ("polyline", "polygon"):
+            if key in feature:
+                points = np.asarray(feature[key], dtype=np.float64)
+                points[:, :2] -= start[:2]
+                feature[key] = points
+    folder = tmp_path / "scenarionet"
+    folder.mkdir()
+    (tmp_path / "maps").symlink_to(SAMPLE / "maps")
+    (tmp_path / "cam_front").symlink_to(SAMPLE / "cam_front")
+    path = folder / "sd_shifted.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=4))
+    rec = ScenarioNetAdapter().load(path)
+    assert rec.cameras == {}
+    drivable_ids = [str(a) for a in rec.map.area_ids[rec.map.areas_of(MapLayer.DRIVABLE_AREA)]]
+    assert drivable_ids and all(a.startswith("lane_union_") for a in drivable_ids)
+    union = shapely.union_all([shapely.Polygon(rec.map.area_polygons[int(i)]) for i in rec.map.areas_of(MapLayer.DRIVABLE_AREA)])
+    assert union.buffer(0.5).contains(shapely.points(rec.ego_poses[:, :2])).all()  # lane union, in the shifted frame

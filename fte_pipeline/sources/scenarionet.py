@@ -8,7 +8,9 @@ ScenarioNet stores one scenario per pickle (``sd_<dataset>_<version>_<id>.pkl``)
      map_features{id: {type, polyline, polygon?, width?, entry_lanes?, exit_lanes?, left/right_boundaries?, ...}},
      dynamic_map_states{id: {type: TRAFFIC_LIGHT, lane, state{object_state: [T]}}}}
 
-in one frame for the whole scenario (global map coordinates for the nuScenes conversions). This
+in one frame for the whole scenario (global map coordinates for the nuScenes conversions used here;
+newer ScenarioNet versions shift each scenario so that the ego starts at the origin, and such a
+scenario gets neither raster nor camera, which need map coordinates). This
 module reads it with the restricted unpickler and builds the log's :class:`Recording`:
 
 * **Time**: ``metadata.sample_rate`` (seconds per step, else the spacing of ``metadata.ts``) is
@@ -38,7 +40,7 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
   starts), neighbours (given, or the parallel same-direction lane one lane width to the side),
   crosswalks, and the drivable area: the nuScenes drivable-area raster of the
   map location when available (:mod:`fte_pipeline.sources.nuscenes_raster`), else the union of
-  the lane polygons.
+  the lane polygons (area ids ``drivable_area_<k>`` from the raster, ``lane_union_<k>`` otherwise).
 * **Traffic lights**: ``dynamic_map_states`` lane states; red = STOP / ARROW_STOP / RED.
 * **Camera**: nuScenes CAM_FRONT frames from an mmdetection3d info file are attached at the step
   whose ego pose they match (:mod:`fte_pipeline.sources.nuscenes_camera`).
@@ -568,7 +570,7 @@ def _build_map(
         polys = nuscenes_raster.drivable_polygons(raster, extent[0], extent[1], margin=raster_margin)
         areas += [(f"drivable_area_{k}", MapLayer.DRIVABLE_AREA, shell, holes) for k, (shell, holes) in enumerate(polys)]
     else:
-        areas += _union_areas(polygons, "drivable_area", MapLayer.DRIVABLE_AREA)
+        areas += _union_areas(polygons, "lane_union", MapLayer.DRIVABLE_AREA)
     return build_map(
         lane_ids, centerlines, polygons, is_int, lane_types, left_marks, right_marks,
         successors, predecessors, left_neighbors, right_neighbors, areas,
@@ -711,8 +713,10 @@ class ScenarioNetAdapter(SourceAdapter):
         # map
         extent = (ego_poses[:, :2].min(axis=0), ego_poses[:, :2].max(axis=0))
         map_location = str(meta.get("map", "unknown"))
+        # newer converters shift a scenario so that the ego starts at (0, 0): then it is not in map coordinates
+        global_frame = dataset == "nuscenes" and not np.allclose(arrays["position"][0, 0], 0.0)
         raster = None
-        if dataset == "nuscenes":
+        if global_frame:
             raster_file = self.raster_file(item, map_location)
             raster = nuscenes_raster.load_packed_raster(raster_file) if raster_file is not None else None
         map_data = _build_map(data["map_features"], dataset, item, scene, raster, extent, self.raster_margin)
@@ -734,7 +738,7 @@ class ScenarioNetAdapter(SourceAdapter):
             traffic_light_lane_ids=light_ids,
             traffic_light_red=light_red,
         )
-        if dataset == "nuscenes":
+        if global_frame:
             for frame in self.camera_frames(item):
                 step = nuscenes_camera.matching_step(frame, rec, str(meta.get("date", "")))
                 if step is not None:
