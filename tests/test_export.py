@@ -140,6 +140,8 @@ def test_rl_loads_one_row_per_token(run, tmp_path):
                                  split="train", cache_dir=str(tmp_path))
     assert verl.num_rows == 3 and verl[0]["prompt"][0]["role"] == "user" and isinstance(verl[0]["images"][0], PIL.Image)
     assert verl[0]["reward_model"]["ground_truth"]["token"] == verl[0]["extra_info"]["token"]
+    by_card = datasets.load_dataset(str(run / "export"), "verl", cache_dir=str(tmp_path))  # the card's HF configs
+    assert {k: v.num_rows for k, v in by_card.items()} == {"train": 3, "test": 1}
 
 
 def test_rerun_skips_force_is_identical_and_no_duplicates(run):
