@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 _GRID_LIMIT = 200.0  # metres: the grid never extends beyond +-this around the ego
@@ -35,7 +36,8 @@ class PolygonIndex:
     """Index over P polygons. ``rings`` are (n, 2) closed rings (first point not repeated).
 
     Attributes (built by :meth:`build`):
-        edges: (E, 4) x1, y1, x2, y2 of every ring edge; ``edge_poly`` (E,) owning polygon.
+        edges: (E, 4) x1, y1, x2, y2 of every ring edge; ``edge_poly`` (E,) owning polygon (sorted),
+            ``edge_start`` (P + 1,) offsets of each polygon's edges.
         bbox: (P, 4) xmin, ymin, xmax, ymax per polygon.
         origin, cell, nx, ny: the grid (cell (ix, iy) covers origin + [ix, ix+1) * cell, ...).
         pair_cell, pair_poly, pair_inside: sparse (cell, polygon, inside?) records sorted by cell.
@@ -47,6 +49,7 @@ class PolygonIndex:
     num_polygons: int
     edges: np.ndarray
     edge_poly: np.ndarray
+    edge_start: np.ndarray
     bbox: np.ndarray
     origin: np.ndarray
     cell: float
@@ -93,7 +96,9 @@ class PolygonIndex:
             lo, hi = np.zeros(2), np.full(2, cell)
         origin = np.floor(lo / cell) * cell - cell
         nx, ny = (np.ceil((hi - origin) / cell).astype(np.int64) + 2).tolist()
-        index = cls(num, edges, edge_poly, bbox, origin, float(cell), int(nx), int(ny), *([None] * 6))
+        edge_start = np.searchsorted(edge_poly, np.arange(num + 1)).astype(np.int64)
+        bbox = np.where(np.isfinite(bbox), bbox, np.array([np.inf, np.inf, -np.inf, -np.inf]))
+        index = cls(num, edges, edge_poly, edge_start, bbox, origin, float(cell), int(nx), int(ny), *([None] * 6))
         index._build_bands()
         index._build_cells()
         return index
@@ -186,88 +191,178 @@ class PolygonIndex:
         return np.unique(poly[enter][which] * (nx * ny) + rows[enter][which] * nx + cols)
 
     # ---------------------------------------------------------------------------------------------
-    def _exact(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
-        """(Q,) strict containment of points (px, py) in polygons ``poly`` (crossing number)."""
-        if len(poly) == 0:
-            return np.zeros(0, dtype=bool)
-        rows = np.clip(self._rows_of(py), 0, self.ny - 1)
-        key = poly * self.ny + rows
-        start = np.searchsorted(self.band_key, key, side="left")
-        stop = np.searchsorted(self.band_key, key, side="right")
-        q, pos = _expand_ranges(start, stop - start)
-        out_of_grid = (py < self.origin[1]) | (py >= self.origin[1] + self.ny * self.cell)
-        if out_of_grid.any():  # rows were clipped: test all edges of those polygons instead
-            sel = np.flatnonzero(out_of_grid)
-            keep = ~out_of_grid[q]
-            q, pos = q[keep], pos[keep]
-            counts = np.bincount(self.edge_poly, minlength=self.num_polygons)
-            starts = np.searchsorted(self.edge_poly, np.arange(self.num_polygons))
-            q2, e2 = _expand_ranges(starts[poly[sel]], counts[poly[sel]])
-            q = np.concatenate([q, sel[q2]])
-            edge = np.concatenate([self.band_edge[pos], e2])
-        else:
-            edge = self.band_edge[pos]
-        e = self.edges[edge]
-        x, y = px[q], py[q]
-        x1, y1, x2, y2 = e[:, 0], e[:, 1], e[:, 2], e[:, 3]
-        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
-        up = (y1 <= y) & (y < y2)
-        down = (y2 <= y) & (y < y1)
-        crosses = (up & (cross > 0)) | (down & (cross < 0))
-        on_edge = (
-            (cross == 0)
-            & (x >= np.minimum(x1, x2)) & (x <= np.maximum(x1, x2))
-            & (y >= np.minimum(y1, y2)) & (y <= np.maximum(y1, y2))
-        )
-        n = len(poly)
-        parity = np.bincount(q, weights=crosses, minlength=n).astype(np.int64) % 2 == 1
-        boundary = np.bincount(q, weights=on_edge, minlength=n) > 0
-        return parity & ~boundary
-
-    def _cells_of(self, points: np.ndarray) -> np.ndarray:
-        ix = np.floor((points[:, 0] - self.origin[0]) / self.cell).astype(np.int64)
-        iy = np.floor((points[:, 1] - self.origin[1]) / self.cell).astype(np.int64)
-        ok = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
-        return np.where(ok, iy * self.nx + ix, -1)
+    def _arrays(self):
+        return (self.edges, self.edge_start, self.band_key, self.band_edge, self.origin, self.cell, self.nx, self.ny,
+                self.cell_start, self.pair_poly, self.pair_inside, self.bbox)
 
     def contains_pairs(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """All (point index, polygon index) pairs with the point strictly inside; points (Q, 2)."""
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        cells = self._cells_of(points)
-        in_grid = np.flatnonzero(cells >= 0)
-        c = cells[in_grid]
-        start = self.cell_start[c]
-        q, pos = _expand_ranges(start, self.cell_start[c + 1] - start)
-        pt = in_grid[q]
-        poly = self.pair_poly[pos]
-        inside = self.pair_inside[pos].copy()
-        check = np.flatnonzero(~inside)
-        inside[check] = self._exact(points[pt[check], 0], points[pt[check], 1], poly[check])
-        pt, poly = pt[inside], poly[inside]
-        off = np.flatnonzero(cells < 0)
-        if len(off) and self.num_polygons:
-            b = self.bbox
-            cand = (
-                (points[off, 0, None] >= b[None, :, 0]) & (points[off, 0, None] <= b[None, :, 2])
-                & (points[off, 1, None] >= b[None, :, 1]) & (points[off, 1, None] <= b[None, :, 3])
-            )
-            oi, pj = np.nonzero(cand)
-            ok = self._exact(points[off[oi], 0], points[off[oi], 1], pj)
-            pt = np.concatenate([pt, off[oi[ok]]])
-            poly = np.concatenate([poly, pj[ok]])
+        points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
+        count = _pairs_kernel(points, *self._arrays(), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        pt, poly = np.empty(count, np.int64), np.empty(count, np.int64)
+        _pairs_kernel(points, *self._arrays(), pt, poly)
         return pt, poly
 
-    def contains_any(self, points: np.ndarray) -> np.ndarray:
-        """(Q,) bool: point strictly inside at least one polygon; points (Q, 2)."""
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        cells = self._cells_of(points)
-        status = np.where(cells >= 0, self.union[np.maximum(cells, 0)], 2)
-        out = status == 1
-        check = np.flatnonzero(status == 2)
-        if len(check):
-            pt, _ = self.contains_pairs(points[check])
-            out[check[pt]] = True
-        return out
+    def contains_any(self, points: np.ndarray, subset: np.ndarray | None = None) -> np.ndarray:
+        """(Q,) bool: point strictly inside at least one polygon (of ``subset``, a (P,) mask); points (Q, 2)."""
+        points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
+        if subset is None:
+            return _any_kernel(points, *self._arrays(), self.union)
+        return _any_of_kernel(points, *self._arrays(), np.asarray(subset, dtype=np.bool_))
+
+    def corner_membership(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For (Q, 4, 2) box corners: (Q,) number of polygons holding >= 1 corner and (Q,) whether one
+        polygon holds all 4 (strict interior)."""
+        corners = np.ascontiguousarray(np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2))
+        return _corner_kernel(corners, *self._arrays())
+
+
+@numba.njit(cache=True)
+def _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny) -> bool:
+    """Strict containment of (x, y) in polygon p: crossing number over the edges of the point's row band
+    (all of p's edges outside the grid rows); a point on an edge is outside."""
+    row = int(np.floor((y - origin[1]) / cell))
+    if 0 <= row < ny:
+        key = p * ny + row
+        lo = np.searchsorted(band_key, key, side="left")
+        hi = np.searchsorted(band_key, key, side="right")
+    else:
+        lo, hi = edge_start[p], edge_start[p + 1]
+    odd = False
+    for i in range(lo, hi):
+        e = band_edge[i] if 0 <= row < ny else i
+        x1, y1, x2, y2 = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
+        if cross == 0.0 and min(x1, x2) <= x <= max(x1, x2) and min(y1, y2) <= y <= max(y1, y2):
+            return False
+        if (y1 <= y < y2 and cross > 0.0) or (y2 <= y < y1 and cross < 0.0):
+            odd = not odd
+    return odd
+
+
+@numba.njit(cache=True)
+def _pairs_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+                  pair_inside, bbox, out_pt, out_poly) -> int:
+    """Counts (and, if out arrays are sized, writes) all (point, polygon) strict-containment pairs."""
+    write = out_pt.shape[0] > 0
+    n = 0
+    for q in range(points.shape[0]):
+        x, y = points[q, 0], points[q, 1]
+        ix = int(np.floor((x - origin[0]) / cell))
+        iy = int(np.floor((y - origin[1]) / cell))
+        if 0 <= ix < nx and 0 <= iy < ny:
+            c = iy * nx + ix
+            for j in range(cell_start[c], cell_start[c + 1]):
+                p = pair_poly[j]
+                if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                    if write:
+                        out_pt[n], out_poly[n] = q, p
+                    n += 1
+        else:
+            for p in range(bbox.shape[0]):
+                if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
+                    if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                        if write:
+                            out_pt[n], out_poly[n] = q, p
+                        n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _any_of_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+                   pair_inside, bbox, subset) -> np.ndarray:
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for q in range(points.shape[0]):
+        x, y = points[q, 0], points[q, 1]
+        ix = int(np.floor((x - origin[0]) / cell))
+        iy = int(np.floor((y - origin[1]) / cell))
+        if 0 <= ix < nx and 0 <= iy < ny:
+            c = iy * nx + ix
+            for j in range(cell_start[c], cell_start[c + 1]):
+                p = pair_poly[j]
+                if subset[p] and (pair_inside[j] or _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny)):
+                    out[q] = True
+                    break
+        else:
+            for p in range(bbox.shape[0]):
+                if subset[p] and bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
+                    if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                        out[q] = True
+                        break
+    return out
+
+
+@numba.njit(cache=True)
+def _record(seen, counts, m, p) -> int:
+    """Adds one corner hit on polygon p to the (seen, counts) list of length m; returns the new length."""
+    for i in range(m):
+        if seen[i] == p:
+            counts[i] += 1
+            return m
+    if m < seen.shape[0]:
+        seen[m] = p
+        counts[m] = 1
+        m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def _corner_kernel(corners, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+                   pair_inside, bbox):
+    nq = corners.shape[0]
+    touched = np.zeros(nq, dtype=np.int64)
+    full = np.zeros(nq, dtype=np.bool_)
+    seen = np.empty(256, dtype=np.int64)
+    counts = np.empty(256, dtype=np.int64)
+    for q in range(nq):
+        m = 0
+        for k in range(4):
+            x, y = corners[q, k, 0], corners[q, k, 1]
+            ix = int(np.floor((x - origin[0]) / cell))
+            iy = int(np.floor((y - origin[1]) / cell))
+            if 0 <= ix < nx and 0 <= iy < ny:
+                c = iy * nx + ix
+                for j in range(cell_start[c], cell_start[c + 1]):
+                    p = pair_poly[j]
+                    if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                        m = _record(seen, counts, m, p)
+            else:  # outside the grid: every polygon whose bounding box holds the point
+                for p in range(bbox.shape[0]):
+                    if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
+                        if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                            m = _record(seen, counts, m, p)
+        touched[q] = m
+        for i in range(m):
+            if counts[i] == 4:
+                full[q] = True
+    return touched, full
+
+
+@numba.njit(cache=True)
+def _any_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+                pair_inside, bbox, union) -> np.ndarray:
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for q in range(points.shape[0]):
+        x, y = points[q, 0], points[q, 1]
+        ix = int(np.floor((x - origin[0]) / cell))
+        iy = int(np.floor((y - origin[1]) / cell))
+        if 0 <= ix < nx and 0 <= iy < ny:
+            c = iy * nx + ix
+            status = union[c]
+            if status == 1:
+                out[q] = True
+            elif status == 2:
+                for j in range(cell_start[c], cell_start[c + 1]):
+                    if _pip(x, y, pair_poly[j], edges, edge_start, band_key, band_edge, origin, cell, ny):
+                        out[q] = True
+                        break
+        else:
+            for p in range(bbox.shape[0]):
+                if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
+                    if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                        out[q] = True
+                        break
+    return out
 
 
 @dataclass

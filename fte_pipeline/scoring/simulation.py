@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 
 from fte_pipeline.geometry.se2 import wrap_angle
@@ -25,7 +26,7 @@ KNOT_STRIDE = 5  # 0.5 s knots on the 0.1 s grid
 # nuPlan LQRTracker / BatchLQRTracker constants.
 Q_LONGITUDINAL = 10.0
 R_LONGITUDINAL = 1.0
-Q_LATERAL = (1.0, 10.0, 0.0)
+Q_LATERAL = np.array([1.0, 10.0, 0.0])
 R_LATERAL = 1.0
 TRACKING_HORIZON = 10
 JERK_PENALTY = 1e-4
@@ -99,6 +100,39 @@ def _difference_regulariser(m: int) -> np.ndarray:
     return np.concatenate([np.zeros((m - 2, 1)), band], axis=1)
 
 
+@numba.njit(cache=True)
+def _curvature_fit(velocity: np.ndarray, dpsi: np.ndarray) -> np.ndarray:
+    """(K, m) curvature profiles: nuPlan's regularised least squares, solved in profile space.
+
+    With z = the curvature profile (z_0 = kappa_0, z_i - z_{i-1} = dt * kappa_dot_{i-1}) the normal
+    equations are tridiagonal: (diag((v dt)^2) + 1e-10 e0 e0^T + (1e-2 / dt^2) D^T D) z = v dt * dpsi,
+    solved per rollout with the Thomas algorithm (SPD, no pivoting needed).
+    """
+    k, m = dpsi.shape
+    w = CURVATURE_RATE_PENALTY / (DT * DT)
+    out = np.empty((k, m))
+    cp = np.empty(m)
+    dp = np.empty(m)
+    for r in range(k):
+        for i in range(m):
+            a = velocity[r, i] * DT
+            diag = a * a + w * (1.0 if (i == 0 or i == m - 1) else 2.0)
+            if i == 0:
+                diag += INITIAL_CURVATURE_PENALTY
+            rhs = a * dpsi[r, i]
+            if i == 0:
+                cp[i] = -w / diag
+                dp[i] = rhs / diag
+            else:
+                den = diag + w * cp[i - 1]
+                cp[i] = -w / den
+                dp[i] = (rhs + w * dp[i - 1]) / den
+        out[r, m - 1] = dp[m - 1]
+        for i in range(m - 2, -1, -1):
+            out[r, i] = dp[i] - cp[i] * out[r, i + 1]
+    return out
+
+
 def fit_profiles(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and curvature profiles (K, 40) fitted to (K, 41, 3) reference poses (nuPlan LQR)."""
     d = np.diff(reference[..., :2], axis=1)
@@ -106,82 +140,86 @@ def fit_profiles(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     proj = np.cos(psi) * d[..., 0] + np.sin(psi) * d[..., 1]
     velocity = proj @ _velocity_fit_operator(reference.shape[1] - 1).T
     dpsi = wrap_angle(np.diff(reference[..., 2], axis=1))
-    m = dpsi.shape[1]
-    lower = _integration_matrix(m)
-    a = velocity[:, :, None] * DT * lower[None]  # (K, m, m): dpsi_i = v_i dt kappa_i
-    penalty = np.full(m, CURVATURE_RATE_PENALTY)
-    penalty[0] = INITIAL_CURVATURE_PENALTY
-    normal = np.einsum("kij,kil->kjl", a, a) + np.diag(penalty)[None]
-    rhs = np.einsum("kij,ki->kj", a, dpsi)
-    coef = np.linalg.solve(normal, rhs[..., None])[..., 0]
-    curvature = coef @ lower.T
-    return velocity, curvature
+    return velocity, _curvature_fit(np.ascontiguousarray(velocity), np.ascontiguousarray(dpsi))
+
+
+@numba.njit(cache=True)
+def _wrap(a: float) -> float:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@numba.njit(cache=True)
+def _track(reference, velocity, curvature, start, states):
+    """LQR tracker + kinematic bicycle, in place into states (K, 41, 11); closed-form lateral LQR."""
+    k, n_ref = reference.shape[0], reference.shape[1]
+    m = n_ref - 1
+    n = TRACKING_HORIZON
+    inv_l = 1.0 / WHEEL_BASE
+    gain_lon = Q_LONGITUDINAL / (Q_LONGITUDINAL + R_LONGITUDINAL)  # B = N * dt = 1
+    q0, q1 = Q_LATERAL[0], Q_LATERAL[1]
+    accel_lag = DT / (DT + ACCEL_TIME_CONSTANT)
+    steer_lag = DT / (DT + STEERING_TIME_CONSTANT)
+    vk = np.empty(n)
+    for r in range(k):
+        for j in range(11):
+            states[r, 0, j] = start[j]
+        x, y, psi = start[X], start[Y], start[HEADING]
+        v, a, delta, omega = start[VX], start[AX], start[STEERING], start[YAW_RATE]
+        for c in range(m):
+            ridx = min(c + n, m - 1)
+            v_ref = velocity[r, ridx]
+            xr, yr, hr = reference[r, c, 0], reference[r, c, 1], reference[r, c, 2]
+            e_lat = -(x - xr) * np.sin(hr) + (y - yr) * np.cos(hr)
+            e_psi = _wrap(psi - hr)
+            if v_ref <= STOPPING_VELOCITY and v <= STOPPING_VELOCITY:
+                a_cmd = -STOPPING_GAIN * (v - v_ref)
+                u = 0.0
+            else:
+                a_cmd = -gain_lon * (v - v_ref)
+                # Compose the 10 affine steps x_{j+1} = M_j x_j + B u + g_j in closed form:
+                # e_psi_j - e_psi_0 = sum_{i<j} c_i, e_lat_N = e_lat_0 + dt sum_j v_j e_psi_j (u = 0),
+                # and the same sums of the steering-rate response for B.
+                s_c = 0.0
+                s_b = 0.0
+                lat_c = 0.0
+                lat_b = 0.0
+                for j in range(n):
+                    vk[j] = v + a_cmd * j * DT
+                for j in range(n):
+                    kap = curvature[r, min(c + j, m - 1)]
+                    lat_c += DT * vk[j] * s_c
+                    lat_b += DT * vk[j] * s_b
+                    s_c += vk[j] * DT * (delta * inv_l - kap)
+                    s_b += vk[j] * j * DT * DT * inv_l
+                e_lat_n = e_lat + lat_c
+                sum_v = 0.0
+                for j in range(n):
+                    sum_v += vk[j]
+                e_lat_n += e_psi * DT * sum_v
+                e_psi_n = _wrap(e_psi + s_c)
+                u = -(q0 * lat_b * e_lat_n + q1 * s_b * e_psi_n) / (q0 * lat_b * lat_b + q1 * s_b * s_b + R_LATERAL)
+            a_new = a + accel_lag * (a_cmd - a)
+            steer_rate = steer_lag * u
+            x_new = x + v * np.cos(psi) * DT
+            y_new = y + v * np.sin(psi) * DT
+            psi = _wrap(psi + v * np.tan(delta) * inv_l * DT)
+            x, y = x_new, y_new
+            v = v + a_new * DT
+            delta = min(max(delta + steer_rate * DT, -MAX_STEERING), MAX_STEERING)
+            omega_new = v * np.tan(delta) * inv_l
+            st = states[r, c + 1]
+            st[X], st[Y], st[HEADING], st[VX], st[VY] = x, y, psi, v, 0.0
+            st[AX], st[AY], st[STEERING], st[STEERING_RATE] = a_new, 0.0, delta, steer_rate
+            st[YAW_RATE], st[YAW_ACCEL] = omega_new, (omega_new - omega) / DT
+            a, omega = a_new, omega_new
 
 
 def simulate(reference: np.ndarray, start: np.ndarray) -> np.ndarray:
     """Tracks (K, 41, 3) reference poses from the (11,) start state; returns (K, 41, 11) states."""
-    k, n_ref, _ = reference.shape
-    m = n_ref - 1
+    reference = np.ascontiguousarray(reference, dtype=np.float64)
     velocity, curvature = fit_profiles(reference)
-    horizon = np.arange(TRACKING_HORIZON)
-    ref_idx = np.minimum(np.arange(m) + TRACKING_HORIZON, m - 1)
-    v_ref_all = velocity[:, ref_idx]  # (K, m)
-    win_idx = np.minimum(np.arange(m)[:, None] + horizon[None, :], m - 1)
-    kappa_all = curvature[:, win_idx]  # (K, m, N)
-    cos_r, sin_r = np.cos(reference[..., 2]), np.sin(reference[..., 2])
-
-    states = np.zeros((k, n_ref, NUM_STATE))
-    states[:, 0] = start
-    x = np.full(k, start[X])
-    y = np.full(k, start[Y])
-    psi = np.full(k, start[HEADING])
-    v = np.full(k, start[VX])
-    a = np.full(k, start[AX])
-    delta = np.full(k, start[STEERING])
-    omega = np.full(k, start[YAW_RATE])
-
-    gain_lon = Q_LONGITUDINAL / (Q_LONGITUDINAL + R_LONGITUDINAL)  # B = N*dt = 1
-    q0, q1, _ = Q_LATERAL
-    hdt = horizon * DT
-    inv_l = 1.0 / WHEEL_BASE
-    w_b1 = (horizon * DT * DT * inv_l)  # d(e_psi)/du contribution weights of v_j
-    accel_lag = DT / (DT + ACCEL_TIME_CONSTANT)
-    steer_lag = DT / (DT + STEERING_TIME_CONSTANT)
-    for c in range(m):
-        v_ref = v_ref_all[:, c]
-        # Lateral errors w.r.t. the reference pose at the current index.
-        dx, dy = x - reference[:, c, 0], y - reference[:, c, 1]
-        e_lat = -dx * sin_r[:, c] + dy * cos_r[:, c]
-        e_psi = wrap_angle(psi - reference[:, c, 2])
-        stopping = (v_ref <= STOPPING_VELOCITY) & (v <= STOPPING_VELOCITY)
-        a_cmd = np.where(stopping, -STOPPING_GAIN * (v - v_ref), -gain_lon * (v - v_ref))
-        # Closed form of the 10 composed affine lateral steps (see docs/scoring.md).
-        vk = v[:, None] + a_cmd[:, None] * hdt[None, :]  # (K, N)
-        ck = vk * DT * (delta[:, None] * inv_l - kappa_all[:, c])
-        sk = np.cumsum(ck, axis=1) - ck  # exclusive prefix sums: e_psi_k - e_psi_0 (u = 0)
-        sum_v = vk.sum(axis=1)
-        e_lat_n = e_lat + e_psi * DT * sum_v + DT * np.einsum("kn,kn->k", vk, sk)
-        e_psi_n = wrap_angle(e_psi + ck.sum(axis=1))
-        bk = vk * w_b1
-        sb = np.cumsum(bk, axis=1) - bk
-        b_psi = bk.sum(axis=1)
-        b_lat = DT * np.einsum("kn,kn->k", vk, sb)
-        u = -(q0 * b_lat * e_lat_n + q1 * b_psi * e_psi_n) / (q0 * b_lat * b_lat + q1 * b_psi * b_psi + R_LATERAL)
-        u = np.where(stopping, 0.0, u)
-        # Kinematic bicycle propagation (derivatives from the old state).
-        a_new = a + accel_lag * (a_cmd - a)
-        steer_rate = steer_lag * u  # ((delta + dt u) - delta) * lag / dt
-        x = x + v * np.cos(psi) * DT
-        y = y + v * np.sin(psi) * DT
-        psi = wrap_angle(psi + v * np.tan(delta) * inv_l * DT)
-        v = v + a_new * DT
-        delta = np.clip(delta + steer_rate * DT, -MAX_STEERING, MAX_STEERING)
-        omega_new = v * np.tan(delta) * inv_l
-        st = states[:, c + 1]
-        st[:, X], st[:, Y], st[:, HEADING], st[:, VX] = x, y, psi, v
-        st[:, AX], st[:, STEERING], st[:, STEERING_RATE] = a_new, delta, steer_rate
-        st[:, YAW_RATE], st[:, YAW_ACCEL] = omega_new, (omega_new - omega) / DT
-        a, omega = a_new, omega_new
+    states = np.empty(reference.shape[:2] + (NUM_STATE,))
+    _track(reference, velocity, curvature, np.asarray(start, dtype=np.float64), states)
     return states
 
 

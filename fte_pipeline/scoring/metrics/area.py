@@ -26,22 +26,13 @@ def ego_areas(ctx: SceneContext, coords: np.ndarray, states: np.ndarray) -> EgoA
     """Flags from (K, T, 5, 2) ego box coords and (K, T, 11) states."""
     k, t = coords.shape[:2]
     kt = k * t
-    corners = coords[:, :, :4].reshape(-1, 2)
-    non_drivable = ~ctx.drivable.contains_any(corners).reshape(k, t, 4).all(axis=2)
-    pts = coords.reshape(-1, 2)  # 5 points per (k, t)
-    pt, lane = ctx.lanes.contains_pairs(pts)
-    owner, which = pt // 5, pt % 5
-    is_corner = which < 4
-    nl = max(ctx.lanes.num_polygons, 1)
-    key = owner[is_corner] * nl + lane[is_corner]
-    ukey, counts = np.unique(key, return_counts=True)
-    touched = np.bincount(ukey // nl, minlength=kt)
-    full = np.bincount(ukey[counts == 4] // nl, minlength=kt) > 0
+    corners = coords[:, :, :4]
+    non_drivable = ~ctx.drivable.contains_any(corners.reshape(-1, 2)).reshape(k, t, 4).all(axis=2)
+    touched, full = ctx.lanes.corner_membership(corners.reshape(kt, 4, 2))
     multiple = (touched > 1) & ~full
-    on_route_center = ~is_corner & ctx.lane_on_route[lane] if len(lane) else np.zeros(0, bool)
-    in_route = np.zeros(kt, dtype=bool)
-    in_route[owner[on_route_center]] = True
-    center_int = ctx.intersections.contains_any(coords[:, :, CENTER].reshape(-1, 2))
+    center = coords[:, :, CENTER].reshape(-1, 2)
+    in_route = ctx.lanes.contains_any(center, ctx.lane_on_route)
+    center_int = ctx.intersections.contains_any(center)
     rear_int = ctx.intersections.contains_any(states[..., :2].reshape(-1, 2))
     return EgoAreas(
         multiple_lanes=multiple.reshape(k, t),

@@ -1,50 +1,167 @@
-"""Object-based sub-metrics: NC (at-fault collisions), TTC, TLC (red lights), vectorised over proposals.
+"""Object-based sub-metrics: NC (at-fault collisions), TTC, TLC (red lights).
 
-NAVSIM loops over time with per-proposal ignore lists. A contact with an object is only ever judged at
-the *first* step (NC) or first (step, projection) in loop order (TTC) at which it is not skipped: a
-non-at-fault / non-violating first contact puts the object on the ignore list, an at-fault one already
-sets the minimum. So we find the first event per (proposal, object) and classify only those.
+NC and TTC are compiled (numba) loops in NAVSIM's exact order - time, projection, object - with the
+per-proposal ignore lists of the official scorer, over all proposals; a per (proposal, object) swept
+bounding-box test and a per-step centre-distance test skip pairs that cannot touch before the exact
+separating-axis test (touching counts as intersecting, like shapely ``intersects``).
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from fte_pipeline.scoring import ego_geometry
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights
 from fte_pipeline.scoring.metrics.area import EgoAreas
-from fte_pipeline.scoring.metrics.geometry import convex_intersects, polygon_intersects_boxes
+from fte_pipeline.scoring.metrics.geometry import polygon_intersects_boxes
 from fte_pipeline.scoring.observation import Observation
-from fte_pipeline.scoring.simulation import HEADING, VX, VY
 
 FL, FR, CENTER = ego_geometry.FRONT_LEFT, ego_geometry.FRONT_RIGHT, ego_geometry.CENTER
+_EGO_REACH = ego_geometry.CIRCUMRADIUS
 
 
-def _angle_deg(states: np.ndarray, centroid: np.ndarray) -> np.ndarray:
-    """(P,) angle between the ego heading and the rear axle -> centroid vector, degrees."""
-    v = centroid - states[:, :2]
-    norm = np.hypot(v[:, 0], v[:, 1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cos = (np.cos(states[:, HEADING]) * v[:, 0] + np.sin(states[:, HEADING]) * v[:, 1]) / norm
-    return np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0)))
+@numba.njit(cache=True)
+def _separated_on_axes(a, na, b, nb, axes_of, n_axes_of) -> bool:
+    """True if some edge normal of ring ``axes_of`` (first n_axes_of points) separates a and b strictly."""
+    for i in range(n_axes_of):
+        j = (i + 1) % n_axes_of
+        ax = -(axes_of[j, 1] - axes_of[i, 1])
+        ay = axes_of[j, 0] - axes_of[i, 0]
+        amin, amax = np.inf, -np.inf
+        for p in range(na):
+            v = a[p, 0] * ax + a[p, 1] * ay
+            amin, amax = min(amin, v), max(amax, v)
+        bmin, bmax = np.inf, -np.inf
+        for p in range(nb):
+            v = b[p, 0] * ax + b[p, 1] * ay
+            bmin, bmax = min(bmin, v), max(bmax, v)
+        if amax < bmin or bmax < amin:
+            return True
+    return False
 
 
-def _candidate_pairs(centers: np.ndarray, obs: Observation, steps: int, margin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(k, n) pairs whose swept bounding boxes over ``steps`` come within reach; centers (K, T, 2)."""
-    reach = ego_geometry.CIRCUMRADIUS + margin[:, None]  # (K, 1)
-    elo = centers.min(axis=1) - reach
-    ehi = centers.max(axis=1) + reach
-    c = obs.centroids[:, :steps]
-    pres = obs.present[:, :steps]
-    alo = np.where(pres[..., None], c, np.inf).min(axis=1) - obs.radius[:, None]
-    ahi = np.where(pres[..., None], c, -np.inf).max(axis=1) + obs.radius[:, None]
-    ok = pres.any(axis=1)
-    hit = (
-        (elo[:, None, 0] <= ahi[None, :, 0]) & (ehi[:, None, 0] >= alo[None, :, 0])
-        & (elo[:, None, 1] <= ahi[None, :, 1]) & (ehi[:, None, 1] >= alo[None, :, 1]) & ok[None, :]
-    )
-    return np.nonzero(hit)
+@numba.njit(cache=True)
+def _intersects(a, na, b, nb) -> bool:
+    """Closed convex rings a (na points) and b (nb points) intersect (SAT; a 2-point ring is a segment)."""
+    return not (_separated_on_axes(a, na, b, nb, a, na) or _separated_on_axes(a, na, b, nb, b, nb))
+
+
+@numba.njit(cache=True)
+def _angle_deg(x, y, h, cx, cy) -> float:
+    vx, vy = cx - x, cy - y
+    norm = math.hypot(vx, vy)
+    if norm == 0.0:
+        return 0.0
+    c = (math.cos(h) * vx + math.sin(h) * vy) / norm
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+@numba.njit(cache=True)
+def _swept_boxes_meet(elo, ehi, alo, ahi) -> bool:
+    return elo[0] <= ahi[0] and ehi[0] >= alo[0] and elo[1] <= ahi[1] and ehi[1] >= alo[1]
+
+
+def _agent_bounds(obs: Observation, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    c, pres = obs.centroids[:, :steps], obs.present[:, :steps]
+    lo = np.where(pres[..., None], c, np.inf).min(axis=1) - obs.radius[:, None]
+    hi = np.where(pres[..., None], c, -np.inf).max(axis=1) + obs.radius[:, None]
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is_agent, speed, elo, ehi, alo, ahi,
+               stopped, behind_deg, static_score, reach):
+    k, t_n = states.shape[0], states.shape[1]
+    n_obj = corners.shape[0]
+    out = np.ones(k)
+    ignore = np.zeros(n_obj, dtype=np.bool_)
+    near = np.zeros(n_obj, dtype=np.bool_)
+    bumper = np.empty((2, 2))
+    for r in range(k):
+        ignore[:] = False
+        for n in range(n_obj):
+            near[n] = _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n])
+        for t in range(t_n):
+            ex, ey = coords[r, t, 4, 0], coords[r, t, 4, 1]
+            for n in range(n_obj):
+                if not near[n] or ignore[n] or not present[n, t]:
+                    continue
+                lim = reach + radius[n]
+                if (ex - cent[n, t, 0]) ** 2 + (ey - cent[n, t, 1]) ** 2 > lim * lim:
+                    continue
+                if not _intersects(coords[r, t], 4, corners[n, t], 4):
+                    continue
+                st = states[r, t]
+                if math.hypot(st[3], st[4]) <= stopped:  # STOPPED_EGO
+                    ignore[n] = True
+                    continue
+                if not is_agent[n] or speed[n] <= stopped:  # STOPPED_TRACK
+                    at_fault = True
+                elif _angle_deg(st[0], st[1], st[2], cent[n, t, 0], cent[n, t, 1]) > behind_deg:  # ACTIVE_REAR
+                    at_fault = False
+                else:
+                    bumper[0] = coords[r, t, 0]
+                    bumper[1] = coords[r, t, 3]
+                    at_fault = _intersects(bumper, 2, corners[n, t], 4) or lateral_fault[r, t]  # FRONT / LATERAL
+                if at_fault:
+                    out[r] = min(out[r], 0.0 if is_agent[n] else static_score)
+                else:
+                    ignore[n] = True
+    return out
+
+
+@numba.njit(cache=True)
+def _ttc_kernel(states, coords, risky, corners, cent, present, radius, elo, ehi, alo, ahi, last_step, offsets, dt,
+                stopped, ahead_deg, behind_deg, reach):
+    k = states.shape[0]
+    n_obj, n_steps = corners.shape[0], corners.shape[1]
+    out = np.ones(k)
+    ignore = np.zeros(n_obj, dtype=np.bool_)
+    near = np.zeros(n_obj, dtype=np.bool_)
+    box = np.empty((4, 2))
+    for r in range(k):
+        ignore[:] = False
+        for n in range(n_obj):
+            near[n] = _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n])
+        done = False
+        for t in range(last_step + 1):
+            st = states[r, t]
+            v = math.hypot(st[3], st[4])
+            if v < stopped:
+                continue
+            ch, sh = math.cos(st[2]), math.sin(st[2])
+            for f in offsets:
+                s = t + f
+                if s >= n_steps:
+                    continue
+                d = v * f * dt
+                for p in range(4):
+                    box[p, 0] = coords[r, t, p, 0] + d * ch
+                    box[p, 1] = coords[r, t, p, 1] + d * sh
+                ex, ey = coords[r, t, 4, 0] + d * ch, coords[r, t, 4, 1] + d * sh
+                for n in range(n_obj):
+                    if not near[n] or ignore[n] or not present[n, s]:
+                        continue
+                    lim = reach + radius[n]
+                    if (ex - cent[n, s, 0]) ** 2 + (ey - cent[n, s, 1]) ** 2 > lim * lim:
+                        continue
+                    if not _intersects(box, 4, corners[n, s], 4):
+                        continue
+                    ang = _angle_deg(st[0], st[1], st[2], cent[n, s, 0], cent[n, s, 1])
+                    if ang < ahead_deg or (risky[r, t] and not ang > behind_deg):
+                        out[r] = 0.0
+                        done = True
+                        break
+                    ignore[n] = True
+                if done:
+                    break
+            if done:
+                break
+    return out
 
 
 def no_at_fault_collisions(
@@ -52,36 +169,15 @@ def no_at_fault_collisions(
 ) -> np.ndarray:
     """(K,) NC in {0, 0.5, 1} over steps 0..T-1 against ``obs`` (its first T steps)."""
     k, t = states.shape[:2]
-    nc = np.ones(k)
     if len(obs.ids) == 0:
-        return nc
-    pk, pn = _candidate_pairs(coords[:, :, CENTER], obs, t, np.zeros(k))
-    if len(pk) == 0:
-        return nc
-    pk_t, pn_t = np.repeat(pk, t), np.repeat(pn, t)
-    tt = np.tile(np.arange(t), len(pk))
-    d = np.hypot(*(coords[pk_t, tt, CENTER] - obs.centroids[pn_t, tt]).T)
-    near = obs.present[pn_t, tt] & (d <= ego_geometry.CIRCUMRADIUS + obs.radius[pn_t])
-    pk_t, pn_t, tt = pk_t[near], pn_t[near], tt[near]
-    hit = convex_intersects(coords[pk_t, tt, :4], obs.corners[pn_t, tt])
-    pk_t, pn_t, tt = pk_t[hit], pn_t[hit], tt[hit]
-    if len(pk_t) == 0:
-        return nc
-    pair = pk_t * len(obs.ids) + pn_t  # events are ordered by (pair, t)
-    first = np.r_[True, pair[1:] != pair[:-1]]
-    ek, en, et = pk_t[first], pn_t[first], tt[first]
-    st = states[ek, et]
-    stopped_ego = np.hypot(st[:, VX], st[:, VY]) <= config.collision_stopped_speed
-    stopped_track = ~obs.is_agent[en] | (obs.speed[en] <= config.collision_stopped_speed)
-    behind = _angle_deg(st, obs.centroids[en, et]) > config.behind_angle_deg
-    bumper = coords[ek, et][:, [FL, FR]]
-    front = convex_intersects(bumper, obs.corners[en, et])
-    lateral_fault = areas.multiple_lanes[ek, et] | areas.non_drivable[ek, et]
-    active = ~stopped_ego & ~stopped_track & ~behind
-    at_fault = ~stopped_ego & (stopped_track | (active & (front | lateral_fault)))
-    score = np.where(obs.is_agent[en], 0.0, config.static_collision_score)
-    np.minimum.at(nc, ek[at_fault], score[at_fault])
-    return nc
+        return np.ones(k)
+    center = coords[:, :, CENTER]
+    alo, ahi = _agent_bounds(obs, t)
+    return _nc_kernel(
+        states, coords, areas.multiple_lanes | areas.non_drivable, obs.corners, obs.centroids, obs.present,
+        obs.radius, obs.is_agent, obs.speed, center.min(axis=1) - _EGO_REACH, center.max(axis=1) + _EGO_REACH,
+        alo, ahi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
+    )
 
 
 def time_to_collision(
@@ -89,55 +185,20 @@ def time_to_collision(
 ) -> np.ndarray:
     """(K,) TTC in {0, 1}: loop t = 0..last_step, projections ``config.ttc_future_steps`` (0.1 s steps)."""
     k = states.shape[0]
-    ttc = np.ones(k)
     if len(obs.ids) == 0:
-        return ttc
+        return np.ones(k)
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
-    steps = np.arange(last_step + 1)
-    speed = np.hypot(states[..., VX], states[..., VY])  # (K, T)
-    heading = states[..., HEADING]
-    dist = speed * config.dt
-    margin = dist[:, steps].max(axis=1) * offsets.max()
-    centers = coords[:, : last_step + 1, CENTER]
-    pk, pn = _candidate_pairs(centers, obs, min(obs.num_steps, last_step + 1 + offsets.max()), margin)
-    if len(pk) == 0:
-        return ttc
-    # Dense (pair, t, offset) distance prefilter, then exact SAT on the survivors.
-    t_idx = steps[:, None] + offsets[None, :]  # (T, F)
-    valid_tf = t_idx < obs.num_steps
-    t_idx = np.minimum(t_idx, obs.num_steps - 1)
-    shift = dist[pk][:, steps, None] * offsets[None, None, :]  # (P, T, F)
-    cos_h, sin_h = np.cos(heading[pk][:, steps]), np.sin(heading[pk][:, steps])
-    ctr = coords[pk][:, steps, CENTER]  # (P, T, 2)
-    ax_ = obs.centroids[pn][:, t_idx]  # (P, T, F, 2)
-    dxx = ctr[:, :, None, 0] + shift * cos_h[:, :, None] - ax_[..., 0]
-    dyy = ctr[:, :, None, 1] + shift * sin_h[:, :, None] - ax_[..., 1]
-    reach = (ego_geometry.CIRCUMRADIUS + obs.radius[pn])[:, None, None]
-    keep = (
-        (dxx * dxx + dyy * dyy <= reach * reach)
-        & obs.present[pn][:, t_idx]
-        & valid_tf[None]
-        & (speed[pk][:, steps] >= config.stopped_speed_threshold)[:, :, None]
+    speed = np.hypot(states[:, : last_step + 1, 3], states[:, : last_step + 1, 4])
+    margin = speed.max(axis=1) * config.dt * offsets.max()
+    center = coords[:, : last_step + 1, CENTER]
+    reach = _EGO_REACH + margin[:, None]
+    alo, ahi = _agent_bounds(obs, min(obs.num_steps, last_step + 1 + int(offsets.max())))
+    risky = areas.multiple_lanes | areas.non_drivable | areas.rear_in_intersection
+    return _ttc_kernel(
+        states, coords, risky, obs.corners, obs.centroids, obs.present, obs.radius,
+        center.min(axis=1) - reach, center.max(axis=1) + reach, alo, ahi, last_step, offsets, config.dt,
+        config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )
-    pi, te, fi = np.nonzero(keep)  # C order = (pair, t, offset) = NAVSIM loop order per pair
-    pk_e, pn_e = pk[pi], pn[pi]
-    fe = offsets[fi]
-    step = te + fe
-    sh = shift[pi, te, fi]
-    off = np.stack([sh * cos_h[pi, te], sh * sin_h[pi, te]], axis=1)
-    box = coords[pk_e, te, :4] + off[:, None, :]
-    hit = convex_intersects(box, obs.corners[pn_e, step])
-    pk_e, pn_e, te, step = pk_e[hit], pn_e[hit], te[hit], step[hit]
-    if len(pk_e) == 0:
-        return ttc
-    pair = pk_e * len(obs.ids) + pn_e  # ordered by (pair, t, offset) = NAVSIM loop order per pair
-    first = np.r_[True, pair[1:] != pair[:-1]]
-    ek, en, et, es = pk_e[first], pn_e[first], te[first], step[first]
-    angle = _angle_deg(states[ek, et], obs.centroids[en, es])
-    risky_area = areas.multiple_lanes[ek, et] | areas.non_drivable[ek, et] | areas.rear_in_intersection[ek, et]
-    violation = (angle < config.ahead_angle_deg) | (risky_area & ~(angle > config.behind_angle_deg))
-    ttc[ek[violation]] = 0.0
-    return ttc
 
 
 def traffic_light_compliance(coords: np.ndarray, red: RedLights) -> np.ndarray:
