@@ -66,7 +66,7 @@ def test_tiny_transformers_model_gibberish_is_recorded_as_failures(run_dir, tiny
     assert all(r["raw_response"] for r in rows)
     failures = manifest["failures"]
     assert [f["scene"] for f in failures] == TOKENS and {f["field"] for f in failures} == {"raw_response"}
-    assert all("after 2 attempts" in f["error"] and "last raw response" in f["error"] for f in failures)
+    assert all("after 2 attempt(s)" in f["error"] and "last raw response" in f["error"] for f in failures)
     assert manifest["filter_summary"]["parsed"] == 0 and manifest["filter_summary"]["flagged_fraction"] is None
     assert (run_dir / "filter" / "vlm_cache").is_dir()
 
@@ -103,3 +103,14 @@ def test_camera_view_without_a_camera_is_a_failure_not_a_crash(run_dir):
         manifest = run_stage("filter", run_dir, options, show_progress=False)
     assert [r["token"] for r in _rows(run_dir)] == [TOKENS[2]]
     assert [(f["scene"], f["field"]) for f in manifest["failures"]] == [(t, "camera") for t in (TOKENS[0], TOKENS[1], TOKENS[3])]
+
+
+def test_bad_scene_is_a_failure_naming_the_field_and_the_rest_of_the_shard_goes_on(tmp_path):
+    bad = road_scene(TOKENS[1], num_lanes=2)
+    bad.map.lane_left_neighbors[1] = 9
+    write_upstream(tmp_path, "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(TOKENS[0], num_lanes=1), bad])})
+    manifest = run_stage("filter", tmp_path, show_progress=False)
+    rows = pq.read_table(tmp_path / "filter" / "filter-00000-of-00001.parquet").to_pylist()
+    assert [r["challenging"] for r in rows] == [False, None]
+    (failure,) = manifest["failures"]
+    assert failure["scene"] == TOKENS[1] and "map.lane_left_neighbors" in failure["error"] and "after 1 attempt(s)" in failure["error"]

@@ -75,7 +75,7 @@ class FilterConfig:
     min_lookahead_m: float = field(default=10.0, metadata={"help": "heuristic: minimum look-ahead distance, metres"})
 
 
-def _backend_label(config: FilterConfig, backend: VLMBackend) -> str:
+def _backend_label(config: FilterConfig) -> str:
     if config.backend == "heuristic":
         return "heuristic"
     model = Path(config.model).name if config.backend == "transformers" else config.model
@@ -141,7 +141,8 @@ class FilterStage(Stage):
             backend = get_backend("heuristic", answer_fn=lambda req: heuristic_answer(by_token[req.key], params))
         else:
             backend = _model_backend(config.backend, tuple(sorted(_model_options(config, ctx).items())))
-        label = _backend_label(config, backend)
+        label = _backend_label(config)
+        attempts = 1 if config.backend == "heuristic" else config.parse_retries + 1  # the rules are deterministic
 
         items: list[tuple[Scene, bytes | None, str]] = []
         for scene in scenes:
@@ -160,7 +161,7 @@ class FilterStage(Stage):
         problems: dict[int, list[str]] = {i: [] for i in range(len(items))}
         pending = list(range(len(items)))
         stats = {"requests": 0, "cached": 0}
-        for attempt in range(config.parse_retries + 1):
+        for attempt in range(attempts):
             if not pending:
                 break
             requests: list[VLMRequest] = [
@@ -195,7 +196,7 @@ class FilterStage(Stage):
                 failures.append(
                     Failure(
                         str(path),
-                        f"no parseable answer from {label} after {config.parse_retries + 1} attempts ({'; '.join(problems[i])}); "
+                        f"no parseable answer from {label} after {attempts} attempt(s) ({'; '.join(problems[i])}); "
                         f"last raw response: {raw.get(i, '')[:500]!r}",
                         scene=scene.token,
                         field="raw_response",
