@@ -109,7 +109,8 @@ def plot_scene(
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(title or f"{scene.source} {scene.token} [{ego.command_name}]", fontsize=8)
-    ax.legend(loc="lower right", fontsize=6)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower right", fontsize=6)
     return ax
 
 
