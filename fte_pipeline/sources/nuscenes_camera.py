@@ -5,7 +5,9 @@ each sample has ``timestamp`` (s), ``ego2global`` (4, 4), ``lidar_points.lidar2e
 ``images[CAM]`` with ``img_path``, ``cam2img`` (3, 3 intrinsics), ``cam2ego`` (4, 4) and
 ``lidar2cam`` (4, 4). It is read with the restricted unpickler. The nuScenes ego frame is the
 rear-axle frame (x forward, y left), so ``cam2ego`` is already the camera -> rear-axle transform
-(camera axes x right, y down, z forward); without it, ``lidar2ego @ inv(lidar2cam)`` is used.
+(camera axes x right, y down, z forward); without it, ``lidar2ego @ inv(lidar2cam)`` is used, an
+approximation: mmdetection3d's ``lidar2cam`` also holds the ego motion between the lidar and camera
+timestamps (0.33 m for the bundled frame at 8.6 m/s).
 
 ScenarioNet recordings carry no absolute timestamps or sample tokens, so a frame is matched to a
 recording step by its ego pose: the step whose rear-axle pose is nearest to the frame's
