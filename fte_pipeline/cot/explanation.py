@@ -31,10 +31,15 @@ MAX_WORDS = 125
 MAX_OBJECT_SENTENCES = 4
 
 
+def sample_seed(seed: int, sample_id: str) -> int:
+    """A 63-bit integer that depends only on ``seed`` and ``sample_id``."""
+    digest = hashlib.sha256(f"{seed}:{sample_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
 def sample_rng(seed: int, sample_id: str) -> np.random.Generator:
     """A generator that depends only on ``seed`` and ``sample_id``."""
-    digest = hashlib.sha256(f"{seed}:{sample_id}".encode()).digest()
-    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+    return np.random.default_rng(sample_seed(seed, sample_id))
 
 
 class _Writer:
@@ -116,7 +121,7 @@ def _effect(w: _Writer, meta: MetaBehaviour, o: SceneObject, count: int) -> str:
     if o.longitudinal == "behind":
         return w.pick(f"so the ego keeps its motion predictable for {it}", f"and {it} does not constrain the plan beyond a steady, predictable motion")
     if o.longitudinal == "beyond":
-        return w.pick(f"so the ego keeps {it} in view", f"which the ego keeps monitoring")
+        return w.pick(f"so the ego keeps {it} in view", "which the ego keeps monitoring")
     away = {"left": "right", "right": "left"}.get(o.side, "")
     return w.pick("so the ego keeps a safe lateral margin", f"so the ego stays toward the {away} of its lane" if away else f"so the ego leaves {it} room",
                   f"and the ego passes {it} with enough clearance")
@@ -137,7 +142,8 @@ def _object_sentence(w: _Writer, meta: MetaBehaviour, o: SceneObject, count: int
         state = {"stopped": "is stopped", "same_direction": "is moving the same way", "oncoming": "is coming toward the ego", "crossing": crossing}[o.motion]
         if count > 1:
             state = state.replace("is ", "are ", 1)
-        lead = w.pick(f"{article} {noun} {where} {state}", f"{article} {'vehicle' if count == 1 else 'vehicles'} {where}, a {o.noun}, {state}") if count == 1 else f"{article} {noun} {where} {state}"
+        plain = f"{article} {noun} {where} {state}"
+        lead = w.pick(plain, f"A vehicle {where}, a {o.noun}, {state}") if count == 1 and "vehicle" not in o.noun else plain
         if o.conflict and o.longitudinal == "ahead":
             lead += f" about {_metres(o.distance)} ahead" if o.side != "center" else f" about {_metres(o.distance)} away"
         return f"{lead}, {effect}."
@@ -212,7 +218,7 @@ def _closing(w: _Writer, facts: CriticalFacts, meta: MetaBehaviour) -> str:
                   "The ego thus balances safety and progress.")
 
 
-def _fillers(w: _Writer, meta: MetaBehaviour, facts: CriticalFacts) -> list[str]:
+def _fillers(w: _Writer, meta: MetaBehaviour) -> list[str]:
     k = meta.kinematics
     out = [w.pick(f"In total it covers about {_metres(k.distance)} in four seconds.", f"It travels roughly {_metres(k.distance)} over the horizon.")
            if k.distance >= 1.0 else "It stays essentially in place over the horizon."]
@@ -257,7 +263,7 @@ def compose(scene: Scene, facts: CriticalFacts, meta: MetaBehaviour, intent: str
     if w.rng.random() < 0.5:
         tail.reverse()
     sentences = [opening] + middle + tail
-    for extra in _fillers(w, meta, facts):
+    for extra in _fillers(w, meta):
         if _words(sentences) >= MIN_WORDS:
             break
         sentences.insert(len(sentences) - 1, (3, extra))

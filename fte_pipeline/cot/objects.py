@@ -58,9 +58,10 @@ LANE_HALF_WIDTH = 1.75
 STATIC_SPEED = 0.5
 #: A standing vehicle whose centre is farther than this from every lane centreline is parked (metres).
 PARKED_OFF_CENTER = 1.3
-#: Vehicles at least this long are called trucks (metres); at least ``BUS_LENGTH`` long, buses.
+#: Vehicles at least this long are called trucks (metres); at least ``LARGE_LENGTH`` long (a bus or an
+#: articulated truck, which size alone cannot tell apart), large vehicles.
 TRUCK_LENGTH = 6.0
-BUS_LENGTH = 10.0
+LARGE_LENGTH = 10.0
 #: Agent steps examined: t0 .. t0 + 5 s on the 0.1 s grid; the ego path covers the first 41.
 HORIZON_STEPS = 51
 PATH_STEPS = 41
@@ -73,7 +74,7 @@ class SceneObject:
     Attributes:
         track_id: the source's track id.
         agent_type: one of ``OBJECT_TYPES``.
-        noun: what to call it ("car", "truck", "pedestrian", "cyclist", "traffic cone", ...).
+        noun: what to call it ("car", "truck", "large vehicle", "pedestrian", "cyclist", "traffic cone", ...).
         classes: the critical-object classes it supports, in ``CRITICAL_OBJECT_CLASSES`` order.
         motion: "parked", "stopped", "static", "same_direction", "oncoming", "crossing" or "walking".
         side: "left", "right" or "center" (inside the corridor) when first observed (normally t0).
@@ -138,8 +139,8 @@ class CriticalFacts:
 
 
 def vehicle_noun(length: float) -> str:
-    """"bus", "truck" or "car" by box length in metres."""
-    return "bus" if length >= BUS_LENGTH else "truck" if length >= TRUCK_LENGTH else "car"
+    """"large vehicle", "truck" or "car" by box length in metres."""
+    return "large vehicle" if length >= LARGE_LENGTH else "truck" if length >= TRUCK_LENGTH else "car"
 
 
 _STATIC_NOUNS = {"traffic_cone": "traffic cone", "barrier": "barrier", "czone_sign": "construction sign", "generic_object": "obstacle"}

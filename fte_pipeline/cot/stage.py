@@ -22,11 +22,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fte_pipeline.cot.answer import AnswerError, dumps, validate_answer
+from fte_pipeline.cot.explanation import sample_seed
 from fte_pipeline.cot.rules import Derived, derive
 from fte_pipeline.cot.teacher import Teacher, TeacherItem
-from fte_pipeline.export.trajectory_text import navtrain_stats, trajectory_to_text
+from fte_pipeline.export.trajectory_text import TrajectoryStats, navtrain_stats, trajectory_to_text
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
+from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scenes
 
 RULES = "rules"
@@ -146,14 +148,24 @@ class CotStage(Stage):
                         "fallbacks": sum(r["backend"] == FALLBACK for r in rows), "retried": sum(r["attempts"] > 1 for r in rows)}
         return ShardResult(table=_table(rows, kept_poses), failures=failures, stats=result_stats)
 
-    def _teach(self, work, scenes, config: CotConfig, failures: list[Failure], source: str, stats) -> tuple[list[dict], list[np.ndarray]]:
+    def _teach(
+        self,
+        work: list[tuple[dict[str, Any], np.ndarray, Derived]],
+        scenes: dict[str, Scene],
+        config: CotConfig,
+        failures: list[Failure],
+        source: str,
+        stats: TrajectoryStats,
+    ) -> tuple[list[dict[str, Any]], list[np.ndarray]]:
+        """Teacher answers for ``work`` (base row, poses, rules result); failures appended to ``failures``."""
         from fte_pipeline.vlm.base import get_backend
 
         backend = get_backend(config.backend, **config.options())
         try:
             teacher = Teacher(backend, config.max_attempts, config.max_tokens, config.temperature)
             items = [
-                TeacherItem(scenes[base["token"]], poses, str(base["intent"]), str(base["candidate_id"]), d.facts, d.meta, seed=config.wording_seed)
+                TeacherItem(scenes[base["token"]], poses, str(base["intent"]), str(base["candidate_id"]), d.facts, d.meta,
+                            seed=sample_seed(config.wording_seed, str(base["candidate_id"])) % 2**31)
                 for base, poses, d in work
             ]
             results = teacher.label(items)
@@ -163,9 +175,12 @@ class CotStage(Stage):
         for (base, poses, derived), res in zip(work, results):
             answer = None
             if res.answer is not None:
-                answer = {**res.answer, "future_trajectory": trajectory_to_text(poses, stats)}
-                validate_answer(answer)
-            else:
+                try:
+                    answer = validate_answer({**res.answer, "future_trajectory": trajectory_to_text(poses, stats)})
+                except AnswerError as exc:
+                    res.errors.append(f"with the trajectory appended: {exc}")
+                    res.answer = None
+            if answer is None:
                 failures.append(Failure(source, f"teacher failed on sample {base['candidate_id']!r} after {res.attempts} attempts: "
                                         + " | ".join(res.errors), scene=base["token"], field="answer"))
                 if config.fallback_to_rules:
