@@ -8,7 +8,6 @@ import pytest
 from fte_pipeline.filter.heuristic import analyze_scene, heuristic_answer, mark_crossable
 from fte_pipeline.filter.parse import parse_answer
 from fte_pipeline.scene.datatypes import (
-    AGENT_T0_INDEX,
     NUM_AGENT_STEPS,
     Agents,
     Camera,

@@ -90,14 +90,13 @@ def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
 
 @dataclass
 class _LaneGeometry:
-    """Per lane (M,): nearest distance / point / heading to the rear axle, arc length there, length, end headings."""
+    """Per lane (M,): nearest distance / point / heading to the rear axle, arc length there, length, end heading."""
 
     distance: np.ndarray
     nearest: np.ndarray
     heading: np.ndarray
     s_nearest: np.ndarray
     length: np.ndarray
-    start_heading: np.ndarray
     end_heading: np.ndarray
 
 
@@ -107,7 +106,7 @@ def lane_geometry(m: MapData) -> _LaneGeometry:
     pts, offsets = m.lane_centerlines.values, m.lane_centerlines.offsets
     geo = _LaneGeometry(
         distance=np.full(n, np.inf), nearest=np.zeros((n, 2)), heading=np.zeros(n), s_nearest=np.zeros(n),
-        length=np.zeros(n), start_heading=np.zeros(n), end_heading=np.zeros(n),
+        length=np.zeros(n), end_heading=np.zeros(n),
     )
     if len(pts) < 2:
         return geo
@@ -126,7 +125,7 @@ def lane_geometry(m: MapData) -> _LaneGeometry:
     lane_first = np.searchsorted(lane, np.arange(n), side="left")
     lane_last = np.searchsorted(lane, np.arange(n), side="right") - 1
     has = lane_last >= lane_first
-    before = np.concatenate([[0.0], cum])[np.clip(lane_first, 0, len(cum))]
+    before = np.concatenate([[0.0], cum])[lane_first]
     s_seg = cum - seg_len - before[lane] + t * seg_len
     order = np.lexsort((dist, lane))
     _, first = np.unique(lane[order], return_index=True)
@@ -134,7 +133,6 @@ def lane_geometry(m: MapData) -> _LaneGeometry:
     idx = lane[best]
     geo.distance[idx], geo.nearest[idx], geo.heading[idx], geo.s_nearest[idx] = dist[best], proj[best], seg_heading[best], s_seg[best]
     geo.length = np.bincount(lane, weights=seg_len, minlength=n)
-    geo.start_heading[has] = seg_heading[lane_first[has]]
     geo.end_heading[has] = seg_heading[lane_last[has]]
     return geo
 
