@@ -10,6 +10,7 @@ warmup_steps: 100                   # linear learning-rate warmup steps
 val_fraction: 0.2                   # share of logs held out for validation (at least one log when there are two or more)
 mirror: true                        # add each training scene mirrored about the ego x axis (left <-> right command)
 agent_dropout: 0.1                  # probability of hiding each agent token in a training example
+noisings: 4                         # (timestep, noise) draws per scene per step; one scene encoding serves them all
 normalization: navsim               # trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)
 d_model: 128                        # token width
 num_heads: 4                        # attention heads
@@ -21,4 +22,5 @@ num_lanes: 32                       # nearest lane-centerline pieces encoded as 
 lane_points: 10                     # points per lane piece
 lane_piece_length: 20.0             # arc length of a lane piece, metres
 radius: 60.0                        # agents and lanes farther than this from the ego are ignored, metres
+train_stride_s: 0.1                 # re-cut training windows from the ingest stage's sources at this stride, seconds (0: train on the run's ingest scenes as they are)
 threads: 0                          # torch CPU threads (0: torch's default)

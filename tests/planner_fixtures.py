@@ -103,3 +103,44 @@ def make_scene(i: int, command: str | None = None, log_id: str | None = None) ->
 
 def make_scenes(n: int, start: int = 0) -> list[Scene]:
     return [make_scene(i) for i in range(start, start + n)]
+
+
+def write_ingest(run_dir, scenes: list[Scene], num_shards: int = 2) -> list:
+    """Writes ``scenes`` as the completed ``ingest`` stage of ``run_dir`` (shards + manifest); returns the shard paths."""
+    from pathlib import Path
+
+    from fte_pipeline.runner.atomic import atomic_write_json, atomic_write_parquet
+    from fte_pipeline.runner.manifest import manifest_path
+    from fte_pipeline.scene.io import scenes_to_table
+
+    stage_dir = Path(run_dir) / "ingest"
+    shards, paths = {}, []
+    for i in range(num_shards):
+        name = f"scenes-{i:05d}-of-{num_shards:05d}.parquet"
+        atomic_write_parquet(stage_dir / name, scenes_to_table(scenes[i::num_shards]))
+        shards[name] = {"index": i, "status": "done"}
+        paths.append(stage_dir / name)
+    atomic_write_json(manifest_path(stage_dir), {"stage": "ingest", "status": "complete", "shards": shards})
+    return paths
+
+
+class StraightLinePlanner:
+    """A plug-in planner for the interface tests: constant speed along x, spread by noise_scale * N(0, 1) in y."""
+
+    def __init__(self, speed: float):
+        self.speed = speed
+
+    @classmethod
+    def load(cls, checkpoint: str, device: str = "cpu", **options) -> "StraightLinePlanner":
+        return cls(float(checkpoint or 5.0))
+
+    def sample(self, scenes, intents, k, noise_scale, seeds):
+        out = np.zeros((len(scenes), k, 8, 3))
+        for b, scene in enumerate(scenes):
+            if not np.isfinite(scene.ego.velocity).all():
+                raise ValueError(f"scene {scene.token}: bad velocity")
+            for j in range(k):
+                rng = np.random.default_rng(int(seeds[b, j]))
+                out[b, j, :, 0] = EGO_FUTURE_TIMES * self.speed
+                out[b, j, :, 1] = noise_scale * rng.normal()
+        return out

@@ -109,10 +109,10 @@ class ExpandStage(Stage):
         tasks = super().plan(config, ctx)
         extra = {}
         ckpt = self.checkpoint_path(config, ctx)
-        if ckpt:
-            if not Path(ckpt).exists():
-                raise FileNotFoundError(f"expand: planner checkpoint {ckpt} does not exist; run `fte train-planner` first or pass --checkpoint")
+        if ckpt and Path(ckpt).exists():
             extra["planner-checkpoint"] = [Path(ckpt)]
+        elif not config.planner:  # a plug-in planner may take a non-file checkpoint (a model id, a URL)
+            raise FileNotFoundError(f"expand: planner checkpoint {ckpt} does not exist; run `fte train-planner` first or pass --checkpoint")
         if config.challenging_tokens_file:
             extra["challenging-tokens"] = [Path(config.challenging_tokens_file)]
         for task in tasks:  # listed as inputs so a new checkpoint or token list re-runs the shards

@@ -101,7 +101,7 @@ def _agent_features(scene: Scene, cfg: FeatureConfig, sign: float) -> tuple[np.n
     vel = np.asarray(agents.velocities, dtype=np.float64)[:, AGENT_T0_INDEX]
     sizes = np.asarray(agents.sizes, dtype=np.float64)
     dist = np.hypot(pose[:, 0], pose[:, 1])
-    keep = valid & (dist <= cfg.radius)
+    keep = valid & ~(dist > cfg.radius)  # NaN positions are kept, so they raise below
     if keep.any():
         _finite(scene.token, "agents.poses", pose[keep])
         _finite(scene.token, "agents.velocities", vel[keep])

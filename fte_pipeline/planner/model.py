@@ -62,6 +62,11 @@ def _mlp(d_in: int, d: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d), nn.SiLU(), nn.Linear(d, d))
 
 
+def _per_token(c: torch.Tensor) -> torch.Tensor:
+    """(B, m) or (B, k, m) conditioning -> broadcastable over (B, k, 8, m)."""
+    return c[:, None, None] if c.dim() == 2 else c[:, :, None]
+
+
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return x * (1 + scale) + shift
 
@@ -90,10 +95,10 @@ class DenoiserBlock(nn.Module):
         return k, v
 
     def forward(self, h: torch.Tensor, c: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], attn_mask: torch.Tensor) -> torch.Tensor:
-        """h: (B, k, 8, d); c: (B, d) SiLU-activated conditioning."""
+        """h: (B, k, 8, d); c: (B, d) or per sample (B, k, d), SiLU-activated conditioning."""
         b, k, n, d = h.shape
         hd = d // self.heads
-        mods = self.ada(c)[:, None, None].chunk(9, dim=-1)
+        mods = _per_token(self.ada(c)).chunk(9, dim=-1)
         x = _modulate(self.norm(h), mods[0], mods[1])
         q, kk, v = self.qkv(x).view(b * k, n, 3, self.heads, hd).permute(2, 0, 3, 1, 4)
         a = F.scaled_dot_product_attention(q, kk, v).transpose(1, 2).reshape(b, k, n, d)
@@ -107,7 +112,7 @@ class DenoiserBlock(nn.Module):
 
 
 class TrajectoryDenoiser(nn.Module):
-    """eps-prediction network: (x_t (B, k, 8, 3), t (B,), command (B,), SceneContext) -> (B, k, 8, 3)."""
+    """eps-prediction network: (x_t (B, k, 8, 3), t (B,) or (B, k), command (B,), SceneContext) -> (B, k, 8, 3)."""
 
     def __init__(self, model_cfg: ModelConfig, feature_cfg: FeatureConfig):
         super().__init__()
@@ -158,14 +163,16 @@ class TrajectoryDenoiser(nn.Module):
         return SceneContext(kv=kv, attn_mask=mask[:, None, None, :], cond=self.ego_cond(ego) + self.pool_cond(pooled))
 
     def condition(self, t: torch.Tensor, command: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
-        """(B,) steps and command indices -> (B, d) SiLU-activated conditioning vector."""
-        c = ctx.cond + self.time_cond(timestep_embedding(t, self.model_cfg.d_model)) + self.command_embed(command)
-        return F.silu(c)
+        """Steps t (B,) or per sample (B, k), command indices (B,) -> (B, d) or (B, k, d) SiLU-activated conditioning."""
+        d = self.model_cfg.d_model
+        base = ctx.cond + self.command_embed(command)
+        temb = self.time_cond(timestep_embedding(t.reshape(-1), d)).view(*t.shape, d)
+        return F.silu(base + temb if t.dim() == 1 else base[:, None] + temb)
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, command: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
         c = self.condition(t, command, ctx)
         h = self.pose_in(x) + self.pos_embed
         for block, kv in zip(self.blocks, ctx.kv):
             h = block(h, c, kv, ctx.attn_mask)
-        shift, scale = self.final_ada(c)[:, None, None].chunk(2, dim=-1)
+        shift, scale = _per_token(self.final_ada(c)).chunk(2, dim=-1)
         return self.head(_modulate(self.final_norm(h), shift, scale))

@@ -40,8 +40,8 @@ def cosine_alphas_cumprod(num_timesteps: int = NUM_TRAIN_TIMESTEPS, s: float = 0
 
 
 def q_sample(x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, alphas_cumprod: torch.Tensor) -> torch.Tensor:
-    """Forward noising of (B, ..., 8, 3) ``x0`` at integer steps ``t`` (B,)."""
-    a = alphas_cumprod.to(x0.device, x0.dtype)[t].view(-1, *([1] * (x0.dim() - 1)))
+    """Forward noising of (B, ..., 8, 3) ``x0`` at integer steps ``t`` (B,) or (B, m); ``eps`` has the broadcast shape."""
+    a = alphas_cumprod.to(x0.device, x0.dtype)[t].view(*t.shape, *([1] * (eps.dim() - t.dim())))
     return a.sqrt() * x0 + (1 - a).sqrt() * eps
 
 
@@ -87,16 +87,17 @@ class DDIMSampler:
         steps = ddim_timesteps(self.num_steps, len(ac))
         x = noise[:, :, 0] * (noise_scale if self.scale_initial_noise else 1.0)
         for i, t in enumerate(steps):
-            a = ac[t]
             a_prev = ac[steps[i + 1]] if i + 1 < len(steps) else 1.0
-            eps = denoise(x, t)
-            x0 = ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp(-self.x0_clip, self.x0_clip)
-            eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
-            sigma = self.eta * math.sqrt(max((1 - a_prev) / (1 - a) * (1 - a / a_prev), 0.0))
-            mean = math.sqrt(a_prev) * x0 + math.sqrt(max(0.0, 1 - a_prev - sigma**2)) * eps
-            std = max(sigma, self.min_std)
-            z = noise[:, :, i + 1]
-            if self.noise_clip > 0:
-                z = z.clamp(-self.noise_clip, self.noise_clip)
-            x = mean + (noise_scale * std) * z
+            x = self.step(x, denoise(x, t), ac[t], a_prev, noise[:, :, i + 1], noise_scale)
         return x.clamp(-self.x0_clip, self.x0_clip)
+
+    def step(self, x: torch.Tensor, eps: torch.Tensor, a: float, a_prev: float, z: torch.Tensor, noise_scale: float) -> torch.Tensor:
+        """One reverse step x_t -> x_t' given predicted ``eps``, alpha-bars ``a``, ``a_prev`` and draws ``z``."""
+        x0 = ((x - math.sqrt(1 - a) * eps) / math.sqrt(a)).clamp(-self.x0_clip, self.x0_clip)
+        eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
+        sigma = self.eta * math.sqrt(max((1 - a_prev) / (1 - a) * (1 - a / a_prev), 0.0))
+        mean = math.sqrt(a_prev) * x0 + math.sqrt(max(0.0, 1 - a_prev - sigma**2)) * eps
+        std = max(sigma, self.min_std)
+        if self.noise_clip > 0:
+            z = z.clamp(-self.noise_clip, self.noise_clip)
+        return mean + (noise_scale * std) * z

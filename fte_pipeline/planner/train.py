@@ -34,6 +34,7 @@ class TrainSettings:
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     agent_dropout: float = 0.1
+    noisings: int = 4
     seed: int = 0
 
 
@@ -45,10 +46,11 @@ def diffusion_loss(
     eps: torch.Tensor,
     alphas_cumprod: torch.Tensor,
 ) -> torch.Tensor:
-    """MSE between predicted and true eps for (B, 8, 3) normalised ``x0`` at steps ``t`` (B,)."""
+    """MSE between predicted and true eps for (B, 8, 3) normalised ``x0``, m noisings per scene:
+    steps ``t`` (B, m) and ``eps`` (B, m, 8, 3) (one scene encoding serves all m)."""
     ctx = model.encode_scene(*(batch[key] for key in SCENE_KEYS))
-    xt = q_sample(x0, t, eps, alphas_cumprod)
-    pred = model(xt[:, None], t, batch["command"], ctx)[:, 0]
+    xt = q_sample(x0[:, None], t, eps, alphas_cumprod)
+    pred = model(xt, t, batch["command"], ctx)
     return torch.mean((pred - eps) ** 2)
 
 
@@ -61,13 +63,15 @@ def _take(data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.T
 
 
 @torch.no_grad()
-def evaluate(model: TrajectoryDenoiser, data: dict[str, torch.Tensor], x0: torch.Tensor, seed: int, batch_size: int = 512) -> float:
+def evaluate(
+    model: TrajectoryDenoiser, data: dict[str, torch.Tensor], x0: torch.Tensor, seed: int, noisings: int = 4, batch_size: int = 256
+) -> float:
     """Mean eps-MSE over ``data`` with seeded timesteps and noise (the same on every call)."""
     model.eval()
     gen = torch.Generator().manual_seed(seed)
     n = x0.shape[0]
-    t_all = torch.randint(0, NUM_TRAIN_TIMESTEPS, (n,), generator=gen).to(x0.device)
-    eps_all = torch.randn(x0.shape, generator=gen).to(x0.device)
+    t_all = torch.randint(0, NUM_TRAIN_TIMESTEPS, (n, noisings), generator=gen).to(x0.device)
+    eps_all = torch.randn((n, noisings, *x0.shape[1:]), generator=gen).to(x0.device)
     alphas = cosine_alphas_cumprod().to(x0.device)
     total = 0.0
     for start in range(0, n, batch_size):
@@ -130,8 +134,8 @@ def train_denoiser(
                 keep = torch.rand(batch["agent_mask"].shape, generator=gen).to(device) >= settings.agent_dropout
                 batch["agent_mask"] = batch["agent_mask"] & keep
                 batch["agents"] = batch["agents"] * batch["agent_mask"][..., None]
-            t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (idx.numel(),), generator=gen).to(device)
-            eps = torch.randn((idx.numel(), *x0.shape[1:]), generator=gen).to(device)
+            t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (idx.numel(), settings.noisings), generator=gen).to(device)
+            eps = torch.randn((idx.numel(), settings.noisings, *x0.shape[1:]), generator=gen).to(device)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step)
             loss = diffusion_loss(model, batch, x0[idx], t, eps, alphas)
@@ -143,7 +147,7 @@ def train_denoiser(
             step += 1
         history["train_loss"].append(float(np.mean(losses)))
         if val_data is not None:
-            history["val_loss"].append(evaluate(model, val_data, val_x0, settings.seed + 1))
+            history["val_loss"].append(evaluate(model, val_data, val_x0, settings.seed + 1, settings.noisings))
         if hasattr(bar, "set_postfix"):
             bar.set_postfix(loss=f"{history['train_loss'][-1]:.4f}", val=f"{history['val_loss'][-1]:.4f}" if history["val_loss"] else "-")
         if time.perf_counter() - start > settings.max_minutes * 60 and len(history["train_loss"]) < settings.epochs:

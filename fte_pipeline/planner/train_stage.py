@@ -45,6 +45,7 @@ class TrainPlannerConfig:
     val_fraction: float = field(default=0.2, metadata={"help": "share of logs held out for validation (at least one log when there are two or more)"})
     mirror: bool = field(default=True, metadata={"help": "add each training scene mirrored about the ego x axis (left <-> right command)"})
     agent_dropout: float = field(default=0.1, metadata={"help": "probability of hiding each agent token in a training example"})
+    noisings: int = field(default=4, metadata={"help": "(timestep, noise) draws per scene per step; one scene encoding serves them all"})
     normalization: str = field(default="navsim", metadata={"help": "trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)"})
     d_model: int = field(default=128, metadata={"help": "token width"})
     num_heads: int = field(default=4, metadata={"help": "attention heads"})
@@ -56,6 +57,10 @@ class TrainPlannerConfig:
     lane_points: int = field(default=10, metadata={"help": "points per lane piece"})
     lane_piece_length: float = field(default=20.0, metadata={"help": "arc length of a lane piece, metres"})
     radius: float = field(default=60.0, metadata={"help": "agents and lanes farther than this from the ego are ignored, metres"})
+    train_stride_s: float = field(
+        default=0.1,
+        metadata={"help": "re-cut training windows from the ingest stage's sources at this stride, seconds (0: train on the run's ingest scenes as they are)"},
+    )
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
 
     def feature_config(self) -> FeatureConfig:
@@ -65,7 +70,7 @@ class TrainPlannerConfig:
         return ModelConfig(self.d_model, self.num_heads, self.num_layers, self.scene_layers, self.ffn_mult)
 
     def settings(self, seed: int) -> TrainSettings:
-        return TrainSettings(self.epochs, self.max_minutes, self.batch_size, self.lr, self.weight_decay, self.warmup_steps, self.agent_dropout, seed)
+        return TrainSettings(self.epochs, self.max_minutes, self.batch_size, self.lr, self.weight_decay, self.warmup_steps, self.agent_dropout, self.noisings, seed)
 
 
 def split_logs(log_ids: list[str], val_fraction: float, seed: int) -> tuple[set[str], set[str]]:
@@ -101,24 +106,47 @@ class TrainPlannerStage(Stage):
     kind = "reduce"
     description = "train the diffusion trajectory planner (eps-MSE, cosine T=100) on the ingested scenes"
 
+    def training_shards(self, task: ShardTask, config: TrainPlannerConfig, ctx: RunContext) -> list[Path]:
+        """The run's scene shards, or (``train_stride_s`` > 0) windows re-cut at that stride from the same sources."""
+        if config.train_stride_s <= 0:
+            return task.input_paths("ingest")
+        from fte_pipeline.runner.executor import run_stage
+        from fte_pipeline.runner.manifest import completed_outputs, load_manifest
+
+        ingest = load_manifest(ctx.stage_output_dir("ingest"))
+        if ingest is None or "config" not in ingest:
+            raise ValueError(f"train-planner: {ctx.stage_output_dir('ingest')} has no manifest config to re-cut windows from")
+        options = {**ingest["config"], "stride_s": config.train_stride_s}
+        windows_run = ctx.stage_dir / "windows"
+        manifest = run_stage("ingest", windows_run, options, seed=ctx.seed, show_progress=ctx.show_progress)
+        if manifest["status"] != "complete":
+            raise RuntimeError(f"train-planner: re-cutting windows at {config.train_stride_s} s failed, see {windows_run / 'ingest'}")
+        return completed_outputs(windows_run / "ingest") or []
+
     def run_shard(self, task: ShardTask, config: TrainPlannerConfig, ctx: RunContext) -> ShardResult:
         if config.threads > 0:
             torch.set_num_threads(config.threads)
         fcfg = config.feature_config()
-        scenes: list[tuple[Scene, str]] = [(s, str(p)) for p in task.input_paths("ingest") for s in read_scenes(p)]
-        train_logs, val_logs = split_logs([s.log_id for s, _ in scenes], config.val_fraction, ctx.seed)
+        items: list[dict[str, np.ndarray]] = []
+        mirrored: list[dict[str, np.ndarray] | None] = []
+        item_logs: list[str] = []
         failures: list[Failure] = []
-        parts = {}
-        for name, logs, mirror in (("train", train_logs, config.mirror), ("val", val_logs, False)):
-            items: list[dict[str, np.ndarray]] = []
-            for scene, source in scenes:
-                if scene.log_id in logs:
-                    got, bad = encode_scenes([scene], fcfg, mirror, source)
-                    items += got
-                    failures += bad
-            parts[name] = stack_features(items) if items else None
+        shards = self.training_shards(task, config, ctx)
+        for path in ctx.progress(shards, desc="train-planner: encoding scenes", unit="shard"):
+            for scene in read_scenes(path):
+                got, bad = encode_scenes([scene], fcfg, config.mirror, str(path))
+                failures += bad
+                if got:
+                    items.append(got[0])
+                    mirrored.append(got[1] if config.mirror else None)
+                    item_logs.append(scene.log_id)
+        train_logs, val_logs = split_logs(item_logs, config.val_fraction, ctx.seed)
+        train_items = [it for it, log in zip(items, item_logs) if log in train_logs]
+        train_items += [m for m, log in zip(mirrored, item_logs) if log in train_logs and m is not None]
+        val_items = [it for it, log in zip(items, item_logs) if log in val_logs]
+        parts = {"train": stack_features(train_items) if train_items else None, "val": stack_features(val_items) if val_items else None}
         if parts["train"] is None:
-            raise ValueError(f"train-planner: no encodable training scenes in {len(task.input_paths('ingest'))} ingest shards")
+            raise ValueError(f"train-planner: no encodable training scenes in {len(shards)} scene shards")
         normalizer = TrajectoryNormalizer.named(config.normalization, parts["train"]["target"])
         torch.manual_seed(ctx.seed)
         model = TrajectoryDenoiser(config.model_config(), fcfg)
