@@ -373,3 +373,16 @@ def test_origin_shifted_nuscenes_scenario_gets_no_raster_or_camera(tmp_path):
     assert drivable_ids and all(a.startswith("lane_union_") for a in drivable_ids)
     union = shapely.union_all([shapely.Polygon(rec.map.area_polygons[int(i)]) for i in rec.map.areas_of(MapLayer.DRIVABLE_AREA)])
     assert union.buffer(0.5).contains(shapely.points(rec.ego_poses[:, :2])).all()  # lane union, in the shifted frame
+
+
+def test_lane_polygon_from_boundary_features(tmp_path):
+    scenario = _scenario(0.1, 60, "waymo")
+    lane = scenario["map_features"]["lane_a"]
+    del lane["width"]
+    lane["right_boundaries"] = [{"lane_start_index": "0", "lane_end_index": "49", "boundary_type": "ROAD_EDGE_BOUNDARY",
+                                 "boundary_feature_id": "edge_1"}]
+    scenario["map_features"]["edge_1"] = {"type": "ROAD_EDGE_BOUNDARY", "polyline": lane["polyline"] + [0.0, -2.2]}
+    m = _load(tmp_path, scenario).map
+    ring = m.lane_polygons[0]
+    np.testing.assert_allclose([ring[:, 1].max(), ring[:, 1].min()], [1.8, -2.2], atol=1e-6)
+    assert m.lane_left_marks.tolist() == ["DASHED_WHITE"] and m.lane_right_marks.tolist() == ["ROAD_EDGE"]

@@ -32,8 +32,8 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
   span are left out. nuScenes velocities are recomputed
   from positions (the converter fills forward differences and zeros at track ends); other datasets
   keep their measured velocities.
-* **Map**: lanes (centerline; polygon if given, else built from ``width`` or from the scenario's
-  median lane width), lane mark types (from the lane's ``left/right_boundaries`` when given,
+* **Map**: lanes (centerline; polygon if given, else built from ``width``, from the distance to the
+  lane's ``left/right_boundaries`` features, or from the scenario's median lane width), lane mark types (from the lane's ``left/right_boundaries`` when given,
   otherwise by associating road lines lying along each lane edge; the converters' drivable-area
   outlines ``boundary_<k>`` count as ROAD_EDGE; unmatched: NONE inside intersections, else UNKNOWN), topology from
   ``entry_lanes`` / ``exit_lanes`` (or, when a conversion has none, from lane ends meeting lane
@@ -122,6 +122,8 @@ NUSCENES_TAIL_STEPS = 10
 NUSCENES_TAIL_JUMP = 0.3
 
 DEFAULT_LANE_HALF_WIDTH = 1.75
+#: a lane boundary farther than this from the centerline (metres) is not used for the lane's width.
+MAX_HALF_WIDTH = 4.0
 #: a lane edge sample belongs to a road line within this distance (metres).
 MARK_MATCH_DISTANCE = 1.0
 #: a lane side takes the majority line type if at least this fraction of its samples matched.
@@ -416,6 +418,24 @@ def _associate_marks(
     return left_marks, right_marks
 
 
+def _boundary_half_width(line: np.ndarray, boundaries: Any, features: dict, default: float) -> np.ndarray:
+    """(n,) distance from each centerline point to the lane's boundary features on one side (metres).
+
+    ``boundaries`` are Waymo-style ``{boundary_feature_id, ...}`` records; points farther than
+    ``MAX_HALF_WIDTH`` from every boundary (or lanes without any) get ``default``.
+    """
+    rings = []
+    for b in boundaries or []:
+        feature = features.get(str(b.get("boundary_feature_id"))) if isinstance(b, dict) else None
+        points = _as_points(feature.get("polyline")) if isinstance(feature, dict) else None
+        if points is not None:
+            rings.append(_densify(points, 0.5))
+    if not rings:
+        return np.full(len(line), default)
+    dist, _ = cKDTree(np.concatenate(rings)).query(line, distance_upper_bound=MAX_HALF_WIDTH)
+    return np.where(np.isfinite(dist) & (dist > 0.3), dist, default)
+
+
 def _geometric_topology(centerlines: list[np.ndarray]) -> tuple[list[list[int]], list[list[int]]]:
     """Successors / predecessors of lanes whose end point meets another lane's start (same heading)."""
     num = len(centerlines)
@@ -532,13 +552,14 @@ def _build_map(
             if length > 1.0:
                 half_widths[i] = float(np.clip(_ring_area(polygons[i]) / (2.0 * length), 0.5, 4.0))
             continue
+        left_w = _boundary_half_width(line, feat.get("left_boundaries"), features, default_half)
+        right_w = _boundary_half_width(line, feat.get("right_boundaries"), features, default_half)
         width = feat.get("width")
-        left_w = right_w = np.full(len(line), default_half)
-        if width is not None and np.size(width) == 2 * len(line):
+        if width is not None and np.size(width) == 2 * len(line):  # Waymo: per-point left / right half widths
             w = np.asarray(width, dtype=np.float64).reshape(len(line), 2)
-            left_w = np.where(w[:, 0] > 0, w[:, 0], default_half)
-            right_w = np.where(w[:, 1] > 0, w[:, 1], default_half)
-            half_widths[i] = float(np.mean((left_w + right_w) / 2))
+            left_w = np.where(w[:, 0] > 0, w[:, 0], left_w)
+            right_w = np.where(w[:, 1] > 0, w[:, 1], right_w)
+        half_widths[i] = float(np.mean((left_w + right_w) / 2))
         normals = _normals(line)
         polygons[i] = np.concatenate([line + normals * left_w[:, None], (line - normals * right_w[:, None])[::-1]]) if len(line) >= 2 else np.zeros((0, 2))
 
