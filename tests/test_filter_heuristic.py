@@ -181,7 +181,7 @@ def test_occupied_neighbour_lane_blocks_the_lane_change():
     blocked = analyze_scene(road_scene(num_lanes=2, ego_lane=0, agents=[(3.0, -3.5, "vehicle")]))
     assert blocked.lane_changes == {"right": False} and "occupied" in blocked.lane_change_reasons["right"]
     assert not blocked.challenging
-    far = analyze_scene(road_scene(num_lanes=2, ego_lane=0, agents=[(40.0, -3.5, "vehicle")]))
+    far = analyze_scene(road_scene(num_lanes=2, ego_lane=0, agents=[(60.0, -3.5, "vehicle")]))
     assert far.lane_changes == {"right": True} and far.challenging
 
 
@@ -236,3 +236,10 @@ def test_no_lane_change_inside_an_intersection():
     scene.map.lane_is_intersection[0] = True
     a = analyze_scene(scene)
     assert a.lane_changes == {"right": False} and "inside an intersection" in a.lane_change_reasons["right"]
+
+
+def test_a_fast_car_closing_from_behind_blocks_the_lane_change():
+    scene = road_scene(num_lanes=2, ego_lane=0, speed=10.0, agents=[(-25.0, -3.5, "vehicle")])
+    assert analyze_scene(scene).lane_changes == {"right": True}  # same speed as the ego: the gap stays open
+    scene.agents.velocities[0, :, 0] = 22.0  # 12 m/s faster: it reaches the ego within 2 s
+    assert analyze_scene(scene).lane_changes == {"right": False}

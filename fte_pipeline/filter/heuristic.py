@@ -11,7 +11,8 @@ metres, radians, seconds. The feasible maneuvers it considers:
   component nearer to the ego decides: the second word for the left boundary, the first for the right),
   and only if the space beside the ego in that lane is free: no object whose box overlaps
   ``[rear - gap, front + gap]`` longitudinally within ``lane_half_width_m`` of the neighbour's centreline,
-  with ``gap = side_gap_m + speed * side_gap_s``.
+  with ``gap = side_gap_m + speed * side_gap_s``, now and at each of ``side_times_s`` ahead when objects
+  keep their t0 velocity and the ego its speed (a fast car closing from behind blocks the change).
 * **Branches**: successors that split within the look-ahead distance ``max(speed * horizon_s,
   min_lookahead_m)`` (the next 4 s of travel; a minimum so a car waiting at a junction still sees it),
   each classified by its heading change (> ``turn_angle`` left, < -``turn_angle`` right, else straight);
@@ -45,6 +46,7 @@ class HeuristicParams:
     lane_half_width_m: float = 1.75
     side_gap_m: float = 4.0
     side_gap_s: float = 1.0
+    side_times_s: tuple[float, ...] = (0.0, 1.0, 2.0)
     turn_angle: float = 0.5
     nearby_m: float = 50.0
 
@@ -203,15 +205,21 @@ def _side_is_free(scene: Scene, lane_y: float, params: HeuristicParams, speed: f
         return True
     valid = agents.valid[:, AGENT_T0_INDEX]
     xy = agents.poses[valid, AGENT_T0_INDEX, :2]
+    vel = np.nan_to_num(agents.velocities[valid, AGENT_T0_INDEX])
     half_len = 0.5 * agents.sizes[valid, 0]
     half_wid = 0.5 * agents.sizes[valid, 1]
     ego_len = float(scene.ego.size[0])
     centre = scene.ego.rear_axle_to_center
     gap = params.side_gap_m + speed * params.side_gap_s
     front, rear = centre + 0.5 * ego_len + gap, centre - 0.5 * ego_len - gap
-    lateral = np.abs(xy[:, 1] - lane_y) < params.lane_half_width_m + half_wid
-    longitudinal = (xy[:, 0] - half_len < front) & (xy[:, 0] + half_len > rear)
-    return not bool(np.any(lateral & longitudinal))
+    for tau in params.side_times_s:  # constant-velocity look at the gap, relative to the ego at its speed
+        x = xy[:, 0] + (vel[:, 0] - speed) * tau
+        y = xy[:, 1] + vel[:, 1] * tau
+        lateral = np.abs(y - lane_y) < params.lane_half_width_m + half_wid
+        longitudinal = (x - half_len < front) & (x + half_len > rear)
+        if np.any(lateral & longitudinal):
+            return False
+    return True
 
 
 def _red_lanes(scene: Scene) -> set[str]:
