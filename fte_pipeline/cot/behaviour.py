@@ -10,7 +10,8 @@ else ``keep`` (also a vehicle that stays stopped).
 Command, first rule that applies:
 
 1. ``reverse``: the trajectory ends at least ``REVERSE_X`` metres behind t0.
-2. ``lane_change_left`` / ``lane_change_right``: the lanes matched along the path move into the left
+2. ``lane_change_left`` / ``lane_change_right`` (with a heading change under ``TURN_HEADING``; a larger one
+   is a turn): the lanes matched along the path move into the left
    (right) neighbour of the lane before (directly, or into a successor of that neighbour), or, where the
    map has no link, into a lane running parallel ``GEOMETRIC_NEIGHBOUR`` metres to that side; without a
    lane match, the end point is offset laterally by at least ``LANE_CHANGE_OFFSET`` from the route
@@ -128,27 +129,30 @@ def _lane_change(map_data: MapData, lane_at_time: np.ndarray, poses: np.ndarray)
 
     A move from lane ``a`` into ``b`` is a change when ``b`` is ``a``'s neighbour on that side (or a
     successor of it, or the neighbour of a successor of ``a``); when ``b`` is not reachable from ``a`` by
-    successors and the map has no such link, when ``b`` runs parallel one lane to that side.
+    successors and the map has no such link, when ``b`` runs parallel one lane to that side. Moves between
+    intersection lanes, and moves the path later undoes (it returns to ``a``), do not count.
     """
-    steps = [k for k in range(1, len(lane_at_time)) if lane_at_time[k] >= 0]
     prev = -1
-    for k in steps:
+    for k in range(len(lane_at_time)):
         b = int(lane_at_time[k])
-        a = prev
-        prev = b
-        if a < 0 or a == b:
+        if b < 0:
             continue
+        a, prev = prev, b
+        if a < 0 or a == b or map_data.lane_is_intersection[a] or map_data.lane_is_intersection[b]:
+            continue  # no lane changes inside intersections (parallel connectors are often linked as neighbours)
+        if a in set(lane_at_time[k:].tolist()):
+            continue  # the path drifts back: no lasting change
         successors = set(map_data.lane_successors[a].tolist())
-        for side, neighbors in (("left", map_data.lane_left_neighbors), ("right", map_data.lane_right_neighbors)):
+        side = None
+        for name, neighbors in (("left", map_data.lane_left_neighbors), ("right", map_data.lane_right_neighbors)):
             n = int(neighbors[a])
-            if n >= 0 and (b == n or b in set(map_data.lane_successors[n].tolist())):
-                return side, (a, b)
-            if any(int(neighbors[x]) == b for x in successors):
-                return side, (a, b)
-        if b not in successors:
+            if (n >= 0 and (b == n or b in set(map_data.lane_successors[n].tolist()))) or any(int(neighbors[x]) == b for x in successors):
+                side = name
+                break
+        if side is None and b not in successors:
             side = _geometric_side(map_data, a, b, poses[k])
-            if side is not None:
-                return side, (a, b)
+        if side is not None:
+            return side, (a, b)
     return None
 
 
@@ -183,11 +187,12 @@ def meta_behaviour(scene: Scene, poses: np.ndarray, facts: CriticalFacts) -> Met
         o.conflict and o.longitudinal == "ahead" and o.agent_type in ("pedestrian", "bicycle", "vehicle") for o in facts.objects
     )
     slows = kin.end_speed < YIELD_SPEED and (speed == "decelerate" or kin.max_speed < STOPPED_SPEED)
+    turning = abs(kin.heading_change) >= TURN_HEADING or (in_intersection and abs(kin.heading_change) >= INTERSECTION_TURN_HEADING)
     if poses[-1, 0] <= REVERSE_X:
         command = "reverse"
-    elif change is not None:
+    elif change is not None and abs(kin.heading_change) < TURN_HEADING:
         command = f"lane_change_{change[0]}"
-    elif abs(kin.heading_change) >= TURN_HEADING or (in_intersection and abs(kin.heading_change) >= INTERSECTION_TURN_HEADING):
+    elif turning:
         command = "left_turn" if kin.heading_change > 0 else "right_turn"
     elif slows and held:
         command = "yield"
@@ -195,4 +200,4 @@ def meta_behaviour(scene: Scene, poses: np.ndarray, facts: CriticalFacts) -> Met
         command = "straight"
     else:
         command = "lane_follow"
-    return MetaBehaviour(speed, command, kin, change[1] if change is not None else None)
+    return MetaBehaviour(speed, command, kin, change[1] if change is not None and command.startswith("lane_change") else None)

@@ -26,7 +26,7 @@ from fte_pipeline.scene.datatypes import Scene
 
 #: Word-count window the composer aims for.
 MIN_WORDS = 80
-MAX_WORDS = 125
+MAX_WORDS = 115
 #: At most this many object sentences.
 MAX_OBJECT_SENTENCES = 4
 
