@@ -103,3 +103,20 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
         get_backend("transformers", model=str(tmp_path))
     with pytest.raises(ValueError, match="unknown VLM backend"):
         get_backend("nope")
+
+
+def test_processor_level_chat_template_is_used_when_the_tokenizer_has_none(tiny_checkpoint, tmp_path):
+    import json
+
+    folder = tmp_path / "ckpt"
+    shutil.copytree(tiny_checkpoint, folder)
+    template = (folder / "chat_template.jinja").read_text()
+    (folder / "chat_template.jinja").unlink()
+    config = json.loads((folder / "tokenizer_config.json").read_text())
+    config.pop("chat_template", None)
+    (folder / "tokenizer_config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="no chat template"):
+        get_backend("transformers", model=str(folder))
+    (folder / "chat_template.json").write_text(json.dumps({"chat_template": template}))
+    backend = get_backend("transformers", model=str(folder))
+    assert backend.tokenizer.chat_template == template and backend.generate(sample_requests()[:1])[0].ok

@@ -22,6 +22,19 @@ from fte_pipeline.vlm.cache import ResponseCache
 from fte_pipeline.vlm.images import bound_pixels, decode_image
 
 
+def _folder_chat_template(path: Path) -> str:
+    """The processor-level chat template of a checkpoint (``chat_template.jinja`` or ``chat_template.json``)."""
+    import json
+
+    if (path / "chat_template.jinja").is_file():
+        return (path / "chat_template.jinja").read_text(encoding="utf-8")
+    if (path / "chat_template.json").is_file():
+        template = json.loads((path / "chat_template.json").read_text(encoding="utf-8")).get("chat_template")
+        if isinstance(template, str) and template:
+            return template
+    raise ValueError(f"transformers backend: {path} has no chat template (tokenizer, chat_template.jinja or chat_template.json)")
+
+
 class TransformersBackend(VLMBackend):
     """Batched local generation.
 
@@ -69,7 +82,7 @@ class TransformersBackend(VLMBackend):
         if self.tokenizer.pad_token is None:
             self.tokenizer.pad_token = self.tokenizer.eos_token
         if not self.tokenizer.chat_template:
-            raise ValueError(f"transformers backend: {path} has no chat template for its tokenizer")
+            self.tokenizer.chat_template = _folder_chat_template(path)
         self.image_processor = AutoImageProcessor.from_pretrained(path)
         self.net = AutoModelForImageTextToText.from_pretrained(path, dtype=torch_dtype).to(device).eval()
         self.image_token_id = int(self.net.config.image_token_id)
