@@ -160,3 +160,11 @@ def test_red_light_cyclist_and_obstacle():
     assert "neighbouring lane" in obstacle_sentence or "changes lanes" in obstacle_sentence  # named as the reason
     far = make_scene("4321432143214322", 8.0, straight_poses(8.0), [agent("generic_object", (20, 9.0), (0, 0), (1.0, 1.0, 0.5))])
     assert "road_hazard" not in _yes(derive(far, straight_poses(8.0), "straight", "x", STATS).answer)
+
+
+def test_a_drift_into_the_left_lane_and_back_is_no_lane_change():
+    scene = make_scene("5566778899aabbcc", 8.0, straight_poses(8.0), [])
+    t = np.arange(1, 9) * 0.5
+    y = 3.5 * np.sin(np.pi * t / 4.0)
+    weave = np.column_stack([8.0 * t, y, np.arctan2(np.gradient(y, 8.0 * t), 1.0)])
+    assert derive(scene, weave, "straight", "5566778899aabbcc:straight:1:2", STATS).answer["meta_behaviour"]["command"] == "lane_follow"

@@ -140,8 +140,8 @@ def _lane_change(map_data: MapData, lane_at_time: np.ndarray, poses: np.ndarray)
         a, prev = prev, b
         if a < 0 or a == b or map_data.lane_is_intersection[a] or map_data.lane_is_intersection[b]:
             continue  # no lane changes inside intersections (parallel connectors are often linked as neighbours)
-        if a in set(lane_at_time[k:].tolist()):
-            continue  # the path drifts back: no lasting change
+        if a in set(lane_at_time[k:].tolist()) or b in set(lane_at_time[:k].tolist()):
+            continue  # the path drifts back (or this is the way back): no lasting change
         successors = set(map_data.lane_successors[a].tolist())
         side = None
         for name, neighbors in (("left", map_data.lane_left_neighbors), ("right", map_data.lane_right_neighbors)):
