@@ -3,6 +3,8 @@ become failures, never guesses), and the openai backend with the paper's prompt,
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pyarrow.parquet as pq
 import pytest
 from export_fixtures import write_upstream
@@ -114,3 +116,21 @@ def test_bad_scene_is_a_failure_naming_the_field_and_the_rest_of_the_shard_goes_
     assert [r["challenging"] for r in rows] == [False, None]
     (failure,) = manifest["failures"]
     assert failure["scene"] == TOKENS[1] and "map.lane_left_neighbors" in failure["error"] and "after 1 attempt(s)" in failure["error"]
+
+
+SAMPLE_AV2 = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
+
+
+@pytest.mark.skipif(not SAMPLE_AV2.is_dir(), reason="bundled sample data/sample/av2 not present")
+def test_real_sample_scenes_all_parse_and_render(tmp_path):
+    from fte_pipeline.filter.bev_view import bev_png
+    from fte_pipeline.filter.front_view import front_png
+    from fte_pipeline.scene.io import read_scenes
+
+    ingest = run_stage("ingest", tmp_path, {"sources": [{"type": "av2", "root": str(SAMPLE_AV2)}]}, show_progress=False)
+    manifest = run_stage("filter", tmp_path, show_progress=False)
+    rows = [r for p in sorted((tmp_path / "filter").glob("filter-*.parquet")) for r in pq.read_table(p).to_pylist()]
+    assert manifest["num_failures"] == 0 and len(rows) == ingest["num_rows"] > 0
+    assert all(r["challenging"] is not None and r["intents"] and r["summary"] for r in rows)
+    scene = next(read_scenes(sorted((tmp_path / "ingest").glob("scenes-*.parquet"))[0]))
+    assert len(bev_png(scene)) < 200_000 and len(front_png(scene)) < 200_000
