@@ -115,7 +115,8 @@ def test_bad_scene_is_a_failure_naming_the_field_and_the_rest_of_the_shard_goes_
     rows = pq.read_table(tmp_path / "filter" / "filter-00000-of-00001.parquet").to_pylist()
     assert [r["challenging"] for r in rows] == [False, None]
     (failure,) = manifest["failures"]
-    assert failure["scene"] == TOKENS[1] and "map.lane_left_neighbors" in failure["error"] and "after 1 attempt(s)" in failure["error"]
+    assert failure["scene"] == TOKENS[1] and failure["field"] == "backend"
+    assert "map.lane_left_neighbors" in failure["error"] and "after 1 attempt(s)" in failure["error"]
 
 
 SAMPLE_AV2 = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"

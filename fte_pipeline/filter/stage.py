@@ -6,7 +6,8 @@ the BEV raster of :mod:`fte_pipeline.filter.bev_view`, or on request the pseudo 
 answer with :func:`fte_pipeline.filter.parse.parse_answer`. An answer that does not parse is asked again
 (``parse_retries`` times, sampling at ``retry_temperature`` with a per-scene seed); if it still does not
 parse the scene is recorded as a ``Failure`` with the raw text and its row has ``challenging`` = null,
-never a guessed value. The default backend ("heuristic") answers from the map and agents.
+never a guessed value (a request that never got an answer is a ``Failure`` with ``field="backend"``).
+The default backend ("heuristic") answers from the map and agents.
 
 Output rows (docs/architecture.md): token, challenging, intents (COMMANDS names), non_lane_keeping_intent
 ("Yes" / "No" / "" when unparsed), summary, backend, view ("camera" / "bev" / "pseudo_front"), raw_response.
@@ -199,7 +200,7 @@ class FilterStage(Stage):
                         f"no parseable answer from {label} after {attempts} attempt(s) ({'; '.join(problems[i])}); "
                         f"last raw response: {raw.get(i, '')[:500]!r}",
                         scene=scene.token,
-                        field="raw_response",
+                        field="raw_response" if i in raw else "backend",
                     )
                 )
             rows.append(
