@@ -70,6 +70,14 @@ def intersection_areas(lane_polygons: Ragged, is_intersection: np.ndarray) -> li
     return polygon_rings(union)
 
 
+def _mean_direction(centerline: np.ndarray) -> np.ndarray:
+    """(2,) unit vector from the first to the last point of a polyline (zero if degenerate)."""
+    c = np.asarray(centerline, dtype=np.float64).reshape(-1, 2)
+    d = c[-1] - c[0] if len(c) >= 2 else np.zeros(2)
+    n = np.hypot(*d)
+    return d / n if n > 1e-9 else np.zeros(2)
+
+
 def build_map(
     lane_ids: list[str],
     centerlines: list[np.ndarray],
@@ -88,7 +96,9 @@ def build_map(
 ) -> MapData:
     """Assembles a global-frame :class:`MapData` from per-lane lists and (id, layer, shell, holes) areas.
 
-    Topology is given by lane ids and resolved to indices; links to unknown lanes are dropped.
+    Topology is given by lane ids and resolved to indices; links to unknown lanes are dropped, and so
+    are neighbour links to lanes running the other way (AV2 links oncoming lanes as neighbours too,
+    while ``MapData`` neighbours are same-direction lanes by contract).
     With ``add_intersections`` the union of intersection lanes is appended as INTERSECTION areas
     (ids ``intersection_<k>``), so the PDM scorer sees intersections as drivable.
     """
@@ -97,8 +107,14 @@ def build_map(
     def links(lists: list[list[str]]) -> Ragged:
         return Ragged.from_list([[index[str(x)] for x in ids if str(x) in index] for ids in lists], (), np.int64)
 
+    directions = np.array([_mean_direction(c) for c in centerlines]).reshape(-1, 2)
+
     def neighbor(ids: list[str | None]) -> np.ndarray:
-        return np.array([index.get(str(x), -1) if x is not None else -1 for x in ids], dtype=np.int64)
+        out = np.array([index.get(str(x), -1) if x is not None else -1 for x in ids], dtype=np.int64)
+        linked = np.flatnonzero(out >= 0)
+        same_way = np.einsum("ij,ij->i", directions[linked], directions[out[linked]]) > 0.0
+        out[linked[~same_way]] = -1
+        return out
 
     lane_polygons = Ragged.from_list(polygons, (2,))
     is_int = np.asarray(is_intersection, dtype=bool).reshape(-1)
