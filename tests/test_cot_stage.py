@@ -213,3 +213,24 @@ def test_teacher_request_on_a_real_camera_frame(tmp_path_factory):
     assert drawn.shape == original.shape
     diff = np.abs(drawn.astype(int) - original.astype(int)).sum(axis=2) > 60
     assert diff[original.shape[0] // 2 :].sum() > 200  # the drawn path lies on the road, in the lower half
+
+
+def test_unusable_rows_become_named_failures(shards, tmp_path):
+    _, scene_path, _, scenes = shards
+    s = scenes[0]
+    bad = s.ego.future_poses.copy()
+    bad[3, 1] = np.nan
+    table = pa.table({
+        "token": [s.token, s.token], "candidate_id": [f"{s.token}:human", f"{s.token}:straight:1:9"], "kind": ["human", "intra"],
+        "intent": ["straight", "straight"], "selected": [True, True], "poses": poses_to_arrow(np.array([s.ego.future_poses, bad])),
+    })
+    path = tmp_path / "selected-00000-of-00001.parquet"
+    pq.write_table(table, path)
+    task = ShardTask(0, 1, {"ingest": [scene_path], "select": [path]}, output="cot-00000-of-00001.parquet")
+    result = CotStage().run_shard(task, CotConfig(), RunContext(tmp_path, "cot", show_progress=False))
+    assert result.table.column("candidate_id").to_pylist() == [f"{s.token}:human"]
+    (failure,) = result.failures
+    assert failure.scene == s.token and failure.field == "poses" and f"{s.token}:straight:1:9" in failure.error and str(path) == failure.source
+    with pytest.raises(KeyError, match="lacks columns"):
+        pq.write_table(table.drop(["intent"]), path)
+        CotStage().run_shard(task, CotConfig(), RunContext(tmp_path, "cot", show_progress=False))
