@@ -12,11 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numba
 import numpy as np
 
-_GRID_LIMIT = 200.0  # metres: the grid never extends beyond +-this around the ego
-_SUBSEG = 4.0  # sub-segment length used for boundary rasterisation, in cells
+_GRID_LIMIT = 120.0  # metres: the grid never extends beyond +-this around the ego (exact fallback outside)
 
 
 def _expand_ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -42,7 +43,8 @@ class PolygonIndex:
         origin, cell, nx, ny: the grid (cell (ix, iy) covers origin + [ix, ix+1) * cell, ...).
         pair_cell, pair_poly, pair_inside: sparse (cell, polygon, inside?) records sorted by cell.
         cell_start: (nx*ny + 1,) offsets of each cell's records.
-        band_key, band_edge: sorted (polygon * ny + row) keys and edge ids of edges overlapping that row.
+        band_start, band_edge: edge ids of the edges overlapping each (polygon * ny + row) band, as offsets
+            (P * ny + 1,) into ``band_edge``.
         union: (ny, nx) uint8: 0 in no polygon, 1 strictly inside some polygon, 2 needs an exact test.
     """
 
@@ -58,7 +60,7 @@ class PolygonIndex:
     pair_poly: np.ndarray
     pair_inside: np.ndarray
     cell_start: np.ndarray
-    band_key: np.ndarray
+    band_start: np.ndarray
     band_edge: np.ndarray
     union: np.ndarray
 
@@ -114,85 +116,19 @@ class PolygonIndex:
         owner, rows = _expand_ranges(r0, r1 - r0 + 1)
         key = self.edge_poly[owner] * self.ny + rows
         order = np.argsort(key, kind="stable")
-        self.band_key, self.band_edge = key[order], owner[order]
+        counts = np.bincount(key, minlength=self.num_polygons * self.ny)
+        self.band_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.band_edge = owner[order]
 
     def _build_cells(self) -> None:
-        cell, nx, ny = self.cell, self.nx, self.ny
-        e = self.edges
-        # Boundary cells: every cell whose circumcircle meets an edge (conservative, tight).
-        length = np.hypot(e[:, 2] - e[:, 0], e[:, 3] - e[:, 1])
-        pieces = np.maximum(1, np.ceil(length / (_SUBSEG * cell))).astype(np.int64)
-        seg_owner, piece = _expand_ranges(np.zeros(len(e), dtype=np.int64), pieces)
-        t0 = piece / pieces[seg_owner]
-        t1 = (piece + 1) / pieces[seg_owner]
-        eo = e[seg_owner]
-        ax, ay = eo[:, 0] + (eo[:, 2] - eo[:, 0]) * t0, eo[:, 1] + (eo[:, 3] - eo[:, 1]) * t0
-        bx, by = eo[:, 0] + (eo[:, 2] - eo[:, 0]) * t1, eo[:, 1] + (eo[:, 3] - eo[:, 1]) * t1
-        block = int(_SUBSEG) + 3
-        base_x = np.floor((np.minimum(ax, bx) - self.origin[0]) / cell).astype(np.int64) - 1
-        base_y = np.floor((np.minimum(ay, by) - self.origin[1]) / cell).astype(np.int64) - 1
-        off = np.arange(block)
-        cx = base_x[:, None, None] + off[None, None, :]
-        cy = base_y[:, None, None] + off[None, :, None]
-        px = self.origin[0] + (cx + 0.5) * cell
-        py = self.origin[1] + (cy + 0.5) * cell
-        dx, dy = (bx - ax)[:, None, None], (by - ay)[:, None, None]
-        den = dx * dx + dy * dy
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = np.where(den > 0, ((px - ax[:, None, None]) * dx + (py - ay[:, None, None]) * dy) / den, 0.0)
-        t = np.clip(t, 0.0, 1.0)
-        dist = np.hypot(px - (ax[:, None, None] + t * dx), py - (ay[:, None, None] + t * dy))
-        near = (dist <= cell * 0.7072) & (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
-        poly_b = np.broadcast_to(self.edge_poly[seg_owner][:, None, None], near.shape)[near]
-        key_b = np.unique(poly_b * (nx * ny) + (cy * nx + cx)[near])
-        # Inside cells: scanline over row centres, cells whose centre lies between crossing pairs.
-        key_i = self._inside_cell_keys()
-        key_i = key_i[~np.isin(key_i, key_b, assume_unique=True)]
-        keys = np.concatenate([key_b, key_i])
-        inside = np.concatenate([np.zeros(len(key_b), bool), np.ones(len(key_i), bool)])
-        cells = keys % (nx * ny)
-        order = np.lexsort((keys // (nx * ny), cells))
-        cells = cells[order]
-        self.pair_poly = (keys // (nx * ny))[order]
-        self.pair_inside = inside[order]
-        self.cell_start = np.searchsorted(cells, np.arange(nx * ny + 1)).astype(np.int64)
-        union = np.zeros(nx * ny, dtype=np.uint8)
-        union[cells[~self.pair_inside]] = 2
-        union[cells[self.pair_inside]] = 1
-        self.union = union
+        self.cell_start, self.pair_poly, self.pair_inside, self.union = _rasterize(
+            self.edges, self.edge_start, self.bbox, self.origin, self.cell, self.nx, self.ny
+        )
 
-    def _inside_cell_keys(self) -> np.ndarray:
-        e, cell, nx, ny = self.edges, self.cell, self.nx, self.ny
-        y1, y2 = e[:, 1], e[:, 3]
-        # Rows whose centre y_c satisfies min(y) <= y_c < max(y) (half-open: vertices counted once).
-        lo = np.ceil((np.minimum(y1, y2) - self.origin[1]) / cell - 0.5).astype(np.int64)
-        hi = np.ceil((np.maximum(y1, y2) - self.origin[1]) / cell - 0.5).astype(np.int64) - 1
-        lo, hi = np.maximum(lo, 0), np.minimum(hi, ny - 1)
-        owner, rows = _expand_ranges(lo, np.maximum(hi - lo + 1, 0))
-        if len(owner) == 0:
-            return np.zeros(0, dtype=np.int64)
-        yc = self.origin[1] + (rows + 0.5) * cell
-        eo = e[owner]
-        xc = eo[:, 0] + (yc - eo[:, 1]) * (eo[:, 2] - eo[:, 0]) / (eo[:, 3] - eo[:, 1])
-        poly = self.edge_poly[owner]
-        order = np.lexsort((xc, rows, poly))
-        poly, rows, xc = poly[order], rows[order], xc[order]
-        # Consecutive crossings of the same (polygon, row) pair up as [enter, exit) intervals.
-        grp = poly * ny + rows
-        first = np.r_[True, grp[1:] != grp[:-1]]
-        rank = np.arange(len(grp)) - np.maximum.accumulate(np.where(first, np.arange(len(grp)), 0))
-        enter = np.flatnonzero(rank % 2 == 0)
-        enter = enter[enter + 1 < len(grp)]
-        enter = enter[grp[enter + 1] == grp[enter]]
-        x_in, x_out = xc[enter], xc[enter + 1]
-        c0 = np.maximum(np.ceil((x_in - self.origin[0]) / cell - 0.5).astype(np.int64), 0)
-        c1 = np.minimum(np.floor((x_out - self.origin[0]) / cell - 0.5).astype(np.int64), nx - 1)
-        which, cols = _expand_ranges(c0, np.maximum(c1 - c0 + 1, 0))
-        return np.unique(poly[enter][which] * (nx * ny) + rows[enter][which] * nx + cols)
 
     # ---------------------------------------------------------------------------------------------
     def _arrays(self):
-        return (self.edges, self.edge_start, self.band_key, self.band_edge, self.origin, self.cell, self.nx, self.ny,
+        return (self.edges, self.edge_start, self.band_start, self.band_edge, self.origin, self.cell, self.nx, self.ny,
                 self.cell_start, self.pair_poly, self.pair_inside, self.bbox)
 
     def contains_pairs(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -218,14 +154,112 @@ class PolygonIndex:
 
 
 @numba.njit(cache=True)
-def _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny) -> bool:
+def _rasterize(edges, edge_start, bbox, origin, cell, nx, ny):
+    """Per polygon, classifies the grid cells of its bounding box: boundary (an edge passes within the
+    cell's circumcircle) or inside (centre inside by scanline parity, no boundary); returns the records
+    sorted by cell then polygon: (cell_start (nx*ny+1,), pair_poly, pair_inside, union (nx*ny,) uint8)."""
+    n_poly = bbox.shape[0]
+    half_diag = cell * 0.7072
+    lo_x = np.zeros(n_poly, np.int64)
+    lo_y = np.zeros(n_poly, np.int64)
+    w = np.zeros(n_poly, np.int64)
+    h = np.zeros(n_poly, np.int64)
+    total = 0
+    for p in range(n_poly):
+        if not (bbox[p, 0] <= bbox[p, 2]):
+            continue
+        x0 = max(int(np.floor((bbox[p, 0] - origin[0]) / cell)) - 1, 0)
+        x1 = min(int(np.floor((bbox[p, 2] - origin[0]) / cell)) + 1, nx - 1)
+        y0 = max(int(np.floor((bbox[p, 1] - origin[1]) / cell)) - 1, 0)
+        y1 = min(int(np.floor((bbox[p, 3] - origin[1]) / cell)) + 1, ny - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        lo_x[p], lo_y[p], w[p], h[p] = x0, y0, x1 - x0 + 1, y1 - y0 + 1
+        total += w[p] * h[p]
+    rec_cell = np.empty(total, np.int64)
+    rec_poly = np.empty(total, np.int64)
+    rec_inside = np.empty(total, np.bool_)
+    n_rec = 0
+    xs = np.empty(edges.shape[0] + 1)
+    for p in range(n_poly):
+        if w[p] == 0:
+            continue
+        status = np.zeros((h[p], w[p]), np.uint8)  # 1 inside, 2 boundary
+        for e in range(edge_start[p], edge_start[p + 1]):
+            ax, ay, bx, by = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+            length = np.hypot(bx - ax, by - ay)
+            pieces = max(1, int(np.ceil(length / (4.0 * cell))))
+            for k in range(pieces):
+                sx, sy = ax + (bx - ax) * k / pieces, ay + (by - ay) * k / pieces
+                tx, ty = ax + (bx - ax) * (k + 1) / pieces, ay + (by - ay) * (k + 1) / pieces
+                dx, dy = tx - sx, ty - sy
+                den = dx * dx + dy * dy
+                cx0 = int(np.floor((min(sx, tx) - origin[0]) / cell)) - 1
+                cx1 = int(np.floor((max(sx, tx) - origin[0]) / cell)) + 1
+                cy0 = int(np.floor((min(sy, ty) - origin[1]) / cell)) - 1
+                cy1 = int(np.floor((max(sy, ty) - origin[1]) / cell)) + 1
+                for cy in range(max(cy0, lo_y[p]), min(cy1, lo_y[p] + h[p] - 1) + 1):
+                    py = origin[1] + (cy + 0.5) * cell
+                    for cx in range(max(cx0, lo_x[p]), min(cx1, lo_x[p] + w[p] - 1) + 1):
+                        px = origin[0] + (cx + 0.5) * cell
+                        t = ((px - sx) * dx + (py - sy) * dy) / den if den > 0 else 0.0
+                        t = min(1.0, max(0.0, t))
+                        if np.hypot(px - (sx + t * dx), py - (sy + t * dy)) <= half_diag:
+                            status[cy - lo_y[p], cx - lo_x[p]] = 2
+        for r in range(h[p]):
+            yc = origin[1] + (lo_y[p] + r + 0.5) * cell
+            m = 0
+            for e in range(edge_start[p], edge_start[p + 1]):
+                y1, y2 = edges[e, 1], edges[e, 3]
+                if min(y1, y2) <= yc < max(y1, y2):  # half-open: each vertex counted once
+                    x1, x2 = edges[e, 0], edges[e, 2]
+                    xs[m] = x1 + (yc - y1) * (x2 - x1) / (y2 - y1)
+                    m += 1
+            row = np.sort(xs[:m])
+            for i in range(0, m - 1, 2):
+                c0 = max(int(np.ceil((row[i] - origin[0]) / cell - 0.5)), lo_x[p])
+                c1 = min(int(np.floor((row[i + 1] - origin[0]) / cell - 0.5)), lo_x[p] + w[p] - 1)
+                for c in range(c0, c1 + 1):
+                    if status[r, c - lo_x[p]] == 0:
+                        status[r, c - lo_x[p]] = 1
+        for r in range(h[p]):
+            for c in range(w[p]):
+                if status[r, c] != 0:
+                    rec_cell[n_rec] = (lo_y[p] + r) * nx + lo_x[p] + c
+                    rec_poly[n_rec] = p
+                    rec_inside[n_rec] = status[r, c] == 1
+                    n_rec += 1
+    n_cells = nx * ny
+    cell_start = np.zeros(n_cells + 1, np.int64)
+    for i in range(n_rec):
+        cell_start[rec_cell[i] + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    pair_poly = np.empty(n_rec, np.int64)
+    pair_inside = np.empty(n_rec, np.bool_)
+    union = np.zeros(n_cells, np.uint8)
+    for i in range(n_rec):  # stable counting sort: polygons stay ascending within a cell
+        c = rec_cell[i]
+        j = fill[c]
+        fill[c] += 1
+        pair_poly[j] = rec_poly[i]
+        pair_inside[j] = rec_inside[i]
+        if rec_inside[i]:
+            union[c] = 1
+        elif union[c] == 0:
+            union[c] = 2
+    return cell_start, pair_poly, pair_inside, union
+
+
+@numba.njit(cache=True)
+def _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny) -> bool:
     """Strict containment of (x, y) in polygon p: crossing number over the edges of the point's row band
     (all of p's edges outside the grid rows); a point on an edge is outside."""
     row = int(np.floor((y - origin[1]) / cell))
     if 0 <= row < ny:
         key = p * ny + row
-        lo = np.searchsorted(band_key, key, side="left")
-        hi = np.searchsorted(band_key, key, side="right")
+        lo, hi = band_start[key], band_start[key + 1]
     else:
         lo, hi = edge_start[p], edge_start[p + 1]
     odd = False
@@ -241,7 +275,7 @@ def _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny) -> b
 
 
 @numba.njit(cache=True)
-def _pairs_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+def _pairs_kernel(points, edges, edge_start, band_start, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
                   pair_inside, bbox, out_pt, out_poly) -> int:
     """Counts (and, if out arrays are sized, writes) all (point, polygon) strict-containment pairs."""
     write = out_pt.shape[0] > 0
@@ -254,14 +288,14 @@ def _pairs_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, 
             c = iy * nx + ix
             for j in range(cell_start[c], cell_start[c + 1]):
                 p = pair_poly[j]
-                if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
                     if write:
                         out_pt[n], out_poly[n] = q, p
                     n += 1
         else:
             for p in range(bbox.shape[0]):
                 if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
-                    if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                    if _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
                         if write:
                             out_pt[n], out_poly[n] = q, p
                         n += 1
@@ -269,7 +303,7 @@ def _pairs_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, 
 
 
 @numba.njit(cache=True)
-def _any_of_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+def _any_of_kernel(points, edges, edge_start, band_start, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
                    pair_inside, bbox, subset) -> np.ndarray:
     out = np.zeros(points.shape[0], dtype=np.bool_)
     for q in range(points.shape[0]):
@@ -280,13 +314,13 @@ def _any_of_kernel(points, edges, edge_start, band_key, band_edge, origin, cell,
             c = iy * nx + ix
             for j in range(cell_start[c], cell_start[c + 1]):
                 p = pair_poly[j]
-                if subset[p] and (pair_inside[j] or _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny)):
+                if subset[p] and (pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny)):
                     out[q] = True
                     break
         else:
             for p in range(bbox.shape[0]):
                 if subset[p] and bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
-                    if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                    if _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
                         out[q] = True
                         break
     return out
@@ -307,7 +341,7 @@ def _record(seen, counts, m, p) -> int:
 
 
 @numba.njit(cache=True)
-def _corner_kernel(corners, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+def _corner_kernel(corners, edges, edge_start, band_start, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
                    pair_inside, bbox):
     nq = corners.shape[0]
     touched = np.zeros(nq, dtype=np.int64)
@@ -324,12 +358,12 @@ def _corner_kernel(corners, edges, edge_start, band_key, band_edge, origin, cell
                 c = iy * nx + ix
                 for j in range(cell_start[c], cell_start[c + 1]):
                     p = pair_poly[j]
-                    if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                    if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
                         m = _record(seen, counts, m, p)
             else:  # outside the grid: every polygon whose bounding box holds the point
                 for p in range(bbox.shape[0]):
                     if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
-                        if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                        if _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
                             m = _record(seen, counts, m, p)
         touched[q] = m
         for i in range(m):
@@ -339,7 +373,7 @@ def _corner_kernel(corners, edges, edge_start, band_key, band_edge, origin, cell
 
 
 @numba.njit(cache=True)
-def _any_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
+def _any_kernel(points, edges, edge_start, band_start, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
                 pair_inside, bbox, union) -> np.ndarray:
     out = np.zeros(points.shape[0], dtype=np.bool_)
     for q in range(points.shape[0]):
@@ -353,13 +387,13 @@ def _any_kernel(points, edges, edge_start, band_key, band_edge, origin, cell, nx
                 out[q] = True
             elif status == 2:
                 for j in range(cell_start[c], cell_start[c + 1]):
-                    if _pip(x, y, pair_poly[j], edges, edge_start, band_key, band_edge, origin, cell, ny):
+                    if _pip(x, y, pair_poly[j], edges, edge_start, band_start, band_edge, origin, cell, ny):
                         out[q] = True
                         break
         else:
             for p in range(bbox.shape[0]):
                 if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
-                    if _pip(x, y, p, edges, edge_start, band_key, band_edge, origin, cell, ny):
+                    if _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
                         out[q] = True
                         break
     return out
@@ -407,41 +441,54 @@ class PolylineIndex:
         start = np.searchsorted(cells, np.arange(nx * ny + 1)).astype(np.int64)
         return cls(pts, progress, float(threshold), origin, float(cell), int(nx), int(ny), start, segs)
 
-    def _segment_distance(self, p: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distances of points p (Q, 2) to segments ``seg`` (Q,), and the segment parameter t in [0, 1]."""
-        a, b = self.points[seg], self.points[seg + 1]
-        d = b - a
-        t = np.clip(np.einsum("qc,qc->q", p - a, d) / np.einsum("qc,qc->q", d, d), 0.0, 1.0)
-        return np.hypot(*(p - (a + t[:, None] * d)).T), t
-
     def beyond(self, points: np.ndarray) -> np.ndarray:
         """(Q,) bool: distance from each point (Q, 2) to the polyline > threshold."""
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        ix = np.floor((points[:, 0] - self.origin[0]) / self.cell).astype(np.int64)
-        iy = np.floor((points[:, 1] - self.origin[1]) / self.cell).astype(np.int64)
-        ok = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
-        cells = np.where(ok, iy * self.nx + ix, 0)
-        start = np.where(ok, self.cell_start[cells], 0)
-        stop = np.where(ok, self.cell_start[cells + 1], 0)
-        q, pos = _expand_ranges(start, stop - start)
-        out = np.ones(len(points), dtype=bool)
-        if len(q):
-            dist, _ = self._segment_distance(points[q], self.cell_seg[pos])
-            close = np.zeros(len(points), dtype=bool)
-            close[q[dist <= self.threshold]] = True
-            out &= ~close
-        return out
+        points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
+        return _beyond_kernel(points, self.points, self.threshold, self.origin, self.cell, self.nx, self.ny,
+                              self.cell_start, self.cell_seg)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """(Q,) arc length of the nearest polyline point (first nearest segment on ties), metres."""
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        ns = len(self.points) - 1
-        if ns < 1:
-            return np.zeros(len(points))
-        q = np.repeat(np.arange(len(points)), ns)
-        seg = np.tile(np.arange(ns), len(points))
-        dist, t = self._segment_distance(points[q], seg)
-        dist, t = dist.reshape(-1, ns), t.reshape(-1, ns)
-        best = np.argmin(dist, axis=1)
-        seg_len = np.diff(self.progress)
-        return self.progress[best] + t[np.arange(len(points)), best] * seg_len[best]
+        points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
+        return _project_kernel(points, self.points, self.progress)
+
+
+@numba.njit(cache=True)
+def _segment_distance(px, py, pts, s) -> tuple[float, float]:
+    """Distance of (px, py) to segment s of the polyline and the segment parameter in [0, 1]."""
+    ax, ay = pts[s, 0], pts[s, 1]
+    dx, dy = pts[s + 1, 0] - ax, pts[s + 1, 1] - ay
+    t = min(1.0, max(0.0, ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)))
+    return math.hypot(px - (ax + t * dx), py - (ay + t * dy)), t
+
+
+@numba.njit(cache=True)
+def _beyond_kernel(points, pts, threshold, origin, cell, nx, ny, cell_start, cell_seg) -> np.ndarray:
+    out = np.ones(points.shape[0], dtype=np.bool_)
+    for q in range(points.shape[0]):
+        x, y = points[q, 0], points[q, 1]
+        ix = int(np.floor((x - origin[0]) / cell))
+        iy = int(np.floor((y - origin[1]) / cell))
+        if not (0 <= ix < nx and 0 <= iy < ny):
+            continue
+        c = iy * nx + ix
+        for j in range(cell_start[c], cell_start[c + 1]):
+            if _segment_distance(x, y, pts, cell_seg[j])[0] <= threshold:
+                out[q] = False
+                break
+    return out
+
+
+@numba.njit(cache=True)
+def _project_kernel(points, pts, progress) -> np.ndarray:
+    out = np.zeros(points.shape[0])
+    ns = pts.shape[0] - 1
+    for q in range(points.shape[0]):
+        best, best_s, best_t = np.inf, 0, 0.0
+        for s in range(ns):
+            d, t = _segment_distance(points[q, 0], points[q, 1], pts, s)
+            if d < best:
+                best, best_s, best_t = d, s, t
+        if ns >= 1:
+            out[q] = progress[best_s] + best_t * (progress[best_s + 1] - progress[best_s])
+    return out

@@ -38,6 +38,7 @@ class Observation:
         is_agent: (N,) bool, vehicle / pedestrian / bicycle (else a static object).
         speed: (N,) speed of the first-occurrence record (0 for static objects), m/s.
         velocity: (N, 2) vx, vy of the first-occurrence record (0 for static objects), m/s.
+        bounds_lo / bounds_hi: (N, 2) bounding box of each object's boxes over all steps (prefilter), m.
     """
 
     ids: np.ndarray
@@ -48,6 +49,8 @@ class Observation:
     is_agent: np.ndarray
     speed: np.ndarray
     velocity: np.ndarray
+    bounds_lo: np.ndarray
+    bounds_hi: np.ndarray
 
     @property
     def num_steps(self) -> int:
@@ -109,6 +112,8 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
         is_agent=is_agent,
         speed=speed,
         velocity=velocity,
+        bounds_lo=np.where(present[..., None], np.stack([x, y], -1), np.inf).min(axis=1) - np.hypot(half_l, half_w)[:, None],
+        bounds_hi=np.where(present[..., None], np.stack([x, y], -1), -np.inf).max(axis=1) + np.hypot(half_l, half_w)[:, None],
     ).select(seen_any)
     if log_replay and len(obs.ids):
         ego0 = ego_geometry.ego_coords(np.zeros(3))[:4]

@@ -65,13 +65,6 @@ def _swept_boxes_meet(elo, ehi, alo, ahi) -> bool:
     return elo[0] <= ahi[0] and ehi[0] >= alo[0] and elo[1] <= ahi[1] and ehi[1] >= alo[1]
 
 
-def _agent_bounds(obs: Observation, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    c, pres = obs.centroids[:, :steps], obs.present[:, :steps]
-    lo = np.where(pres[..., None], c, np.inf).min(axis=1) - obs.radius[:, None]
-    hi = np.where(pres[..., None], c, -np.inf).max(axis=1) + obs.radius[:, None]
-    return lo, hi
-
-
 @numba.njit(cache=True)
 def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is_agent, speed, elo, ehi, alo, ahi,
                stopped, behind_deg, static_score, reach):
@@ -79,16 +72,20 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
     n_obj = corners.shape[0]
     out = np.ones(k)
     ignore = np.zeros(n_obj, dtype=np.bool_)
-    near = np.zeros(n_obj, dtype=np.bool_)
+    near = np.empty(n_obj, dtype=np.int64)
     bumper = np.empty((2, 2))
     for r in range(k):
         ignore[:] = False
+        n_near = 0
         for n in range(n_obj):
-            near[n] = _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n])
+            if _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n]):
+                near[n_near] = n
+                n_near += 1
         for t in range(t_n):
             ex, ey = coords[r, t, 4, 0], coords[r, t, 4, 1]
-            for n in range(n_obj):
-                if not near[n] or ignore[n] or not present[n, t]:
+            for i in range(n_near):
+                n = near[i]
+                if ignore[n] or not present[n, t]:
                     continue
                 lim = reach + radius[n]
                 if (ex - cent[n, t, 0]) ** 2 + (ey - cent[n, t, 1]) ** 2 > lim * lim:
@@ -121,12 +118,15 @@ def _ttc_kernel(states, coords, risky, corners, cent, present, radius, elo, ehi,
     n_obj, n_steps = corners.shape[0], corners.shape[1]
     out = np.ones(k)
     ignore = np.zeros(n_obj, dtype=np.bool_)
-    near = np.zeros(n_obj, dtype=np.bool_)
+    near = np.empty(n_obj, dtype=np.int64)
     box = np.empty((4, 2))
     for r in range(k):
         ignore[:] = False
+        n_near = 0
         for n in range(n_obj):
-            near[n] = _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n])
+            if _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n]):
+                near[n_near] = n
+                n_near += 1
         done = False
         for t in range(last_step + 1):
             st = states[r, t]
@@ -143,8 +143,9 @@ def _ttc_kernel(states, coords, risky, corners, cent, present, radius, elo, ehi,
                     box[p, 0] = coords[r, t, p, 0] + d * ch
                     box[p, 1] = coords[r, t, p, 1] + d * sh
                 ex, ey = coords[r, t, 4, 0] + d * ch, coords[r, t, 4, 1] + d * sh
-                for n in range(n_obj):
-                    if not near[n] or ignore[n] or not present[n, s]:
+                for i in range(n_near):
+                    n = near[i]
+                    if ignore[n] or not present[n, s]:
                         continue
                     lim = reach + radius[n]
                     if (ex - cent[n, s, 0]) ** 2 + (ey - cent[n, s, 1]) ** 2 > lim * lim:
@@ -172,11 +173,10 @@ def no_at_fault_collisions(
     if len(obs.ids) == 0:
         return np.ones(k)
     center = coords[:, :, CENTER]
-    alo, ahi = _agent_bounds(obs, t)
     return _nc_kernel(
         states, coords, areas.multiple_lanes | areas.non_drivable, obs.corners, obs.centroids, obs.present,
         obs.radius, obs.is_agent, obs.speed, center.min(axis=1) - _EGO_REACH, center.max(axis=1) + _EGO_REACH,
-        alo, ahi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
+        obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
     )
 
 
@@ -192,11 +192,10 @@ def time_to_collision(
     margin = speed.max(axis=1) * config.dt * offsets.max()
     center = coords[:, : last_step + 1, CENTER]
     reach = _EGO_REACH + margin[:, None]
-    alo, ahi = _agent_bounds(obs, min(obs.num_steps, last_step + 1 + int(offsets.max())))
     risky = areas.multiple_lanes | areas.non_drivable | areas.rear_in_intersection
     return _ttc_kernel(
         states, coords, risky, obs.corners, obs.centroids, obs.present, obs.radius,
-        center.min(axis=1) - reach, center.max(axis=1) + reach, alo, ahi, last_step, offsets, config.dt,
+        center.min(axis=1) - reach, center.max(axis=1) + reach, obs.bounds_lo, obs.bounds_hi, last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )
 
@@ -205,6 +204,8 @@ def traffic_light_compliance(coords: np.ndarray, red: RedLights) -> np.ndarray:
     """(K,) TLC in {0, 1}: 0 if the ego box touches an active red-light polygon at any step."""
     k, t = coords.shape[:2]
     tlc = np.ones(k)
+    if not red.rings:
+        return tlc
     corners = coords[:, :, :4]
     lo, hi = corners.min(axis=2), corners.max(axis=2)  # (K, T, 2)
     for j, ring in enumerate(red.rings):
