@@ -66,37 +66,37 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
     n = len(agents)
     last_frame = (num_steps - 1) // KEYFRAME_STRIDE
     frames = AGENT_T0_INDEX + KEYFRAME_STRIDE * np.arange(last_frame + 1)
-    frame_times = KEYFRAME_STRIDE * np.arange(last_frame + 1)
+    nf = len(frames)
+    poses = agents.poses[:, frames] if n else np.zeros((0, nf, 3))
+    sighted = (agents.valid[:, frames] if n else np.zeros((0, nf), bool)) & np.isfinite(poses).all(axis=2)
+    count = sighted.sum(axis=1)
+    seen_any = count > 0
+    fidx = np.arange(nf)
+    prev = np.maximum.accumulate(np.where(sighted, fidx, -1), axis=1)  # last sighting <= frame
+    nxt = np.minimum.accumulate(np.where(sighted, fidx, nf)[:, ::-1], axis=1)[:, ::-1]  # first sighting >= frame
     steps = np.arange(num_steps)
-    x = np.full((n, num_steps), np.nan)
-    y = np.full((n, num_steps), np.nan)
-    h = np.full((n, num_steps), np.nan)
-    present = np.zeros((n, num_steps), dtype=bool)
-    speed = np.zeros(n)
-    velocity = np.zeros((n, 2))
-    seen_any = np.zeros(n, dtype=bool)
-    valid = agents.valid[:, frames] if n else np.zeros((0, len(frames)), bool)
-    poses = agents.poses[:, frames] if n else np.zeros((0, len(frames), 3))
-    for i in range(n):
-        sighted = np.flatnonzero(valid[i] & np.isfinite(poses[i]).all(axis=1))
-        if len(sighted) == 0:
-            continue
-        seen_any[i] = True
-        p = poses[i, sighted]
-        first = sighted[0]
-        velocity[i] = agents.velocities[i, frames[first], :2]
-        speed[i] = float(np.hypot(*velocity[i]))
-        if len(sighted) == 1:
-            x[i], y[i], h[i] = p[0]
-            present[i] = True
-            continue
-        t = frame_times[sighted]
-        mask = (steps >= t[0]) & (steps <= t[-1])
-        s = steps[mask]
-        x[i, mask] = np.interp(s, t, p[:, 0])
-        y[i, mask] = np.interp(s, t, p[:, 1])
-        h[i, mask] = wrap_angle(np.interp(s, t, np.unwrap(p[:, 2])))
-        present[i] = mask
+    lo = prev[:, steps // KEYFRAME_STRIDE]  # (N, S)
+    hi = nxt[:, (steps + KEYFRAME_STRIDE - 1) // KEYFRAME_STRIDE]
+    present = (lo >= 0) & (hi < nf)
+    lo_c, hi_c = np.clip(lo, 0, nf - 1), np.clip(hi, 0, nf - 1)
+    span = KEYFRAME_STRIDE * (hi_c - lo_c)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(span > 0, (steps[None, :] - KEYFRAME_STRIDE * lo_c) / np.maximum(span, 1), 0.0)
+    rows = np.arange(n)[:, None]
+    p_lo, p_hi = poses[rows, lo_c], poses[rows, hi_c]  # (N, S, 3)
+    x = p_lo[..., 0] + w * (p_hi[..., 0] - p_lo[..., 0])
+    y = p_lo[..., 1] + w * (p_hi[..., 1] - p_lo[..., 1])
+    h = wrap_angle(p_lo[..., 2] + w * wrap_angle(p_hi[..., 2] - p_lo[..., 2]))
+    single = count == 1  # seen in exactly one keyframe: that box at every step
+    if single.any():
+        only = np.argmax(sighted[single], axis=1)
+        p1 = poses[np.flatnonzero(single), only]
+        x[single], y[single], h[single] = p1[:, 0:1], p1[:, 1:2], p1[:, 2:3]
+        present[single] = True
+    x, y, h = (np.where(present, a, np.nan) for a in (x, y, h))
+    first = np.argmax(sighted, axis=1) if n else np.zeros(0, np.int64)
+    velocity = agents.velocities[np.arange(n), frames[first], :2] if n else np.zeros((0, 2))
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
     is_agent = np.isin(agents.types.astype(str), AGENT_TYPES) if n else np.zeros(0, bool)
     speed = np.where(is_agent, speed, 0.0)
     velocity = np.where(is_agent[:, None], velocity, 0.0)

@@ -56,26 +56,25 @@ def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, pr
     return progress[nearest][on_path], np.maximum(v_along[on_path], 0.0), obs.radius[at0][on_path]
 
 
-def _idm_profiles(s0: float, v0: float, targets: np.ndarray, lead_s, lead_v, lead_half, config: ScorerConfig) -> np.ndarray:
-    """(P, 41) IDM progress for P target speeds behind constant-velocity lead objects."""
-    s = np.full(len(targets), s0)
+def _idm_profiles(s0: np.ndarray, v0: float, targets: np.ndarray, lead_s: np.ndarray, lead_v: np.ndarray,
+                  lead_half: np.ndarray, config: ScorerConfig) -> np.ndarray:
+    """(P, 41) IDM progress of P proposals (start s0 (P,), target speeds (P,)) behind constant-velocity
+    lead objects (P, M) (padded with lead_s = inf)."""
+    s = s0.astype(np.float64).copy()
     v = np.full(len(targets), v0)
     out = [s.copy()]
     root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
+    rows = np.arange(len(s))
     for i in range(NUM_STEPS):
-        t = i * DT
         accel = config.pdm_accel_max * (1.0 - (v / targets) ** IDM_EXPONENT)
-        if len(lead_s):
-            obj_s = lead_s + lead_v * t - lead_half  # rear of each object
-            gap = obj_s[None, :] - (s[:, None] + FRONT_LENGTH)
-            ahead = obj_s[None, :] > s[:, None]
-            gap_m = np.where(ahead, gap, np.inf)
+        if lead_s.shape[1]:
+            obj_s = lead_s + lead_v * (i * DT) - lead_half  # rear of each object
+            gap_m = np.where(obj_s > s[:, None], obj_s - (s[:, None] + FRONT_LENGTH), np.inf)
             j = np.argmin(gap_m, axis=1)
-            g = np.maximum(gap_m[np.arange(len(s)), j], 1e-3)
-            has = np.isfinite(gap_m[np.arange(len(s)), j])
-            dv = v - lead_v[j]
-            s_star = config.pdm_min_gap + v * config.pdm_headway + v * dv / root
-            interact = np.where(has, (np.maximum(s_star, 0.0) / g) ** 2, 0.0)
+            gap = gap_m[rows, j]
+            has = np.isfinite(gap)
+            s_star = config.pdm_min_gap + v * config.pdm_headway + v * (v - lead_v[rows, j]) / root
+            interact = np.where(has, (np.maximum(s_star, 0.0) / np.maximum(np.where(has, gap, 1.0), 1e-3)) ** 2, 0.0)
             accel = accel - config.pdm_accel_max * interact
         accel = np.clip(accel, -config.pdm_decel_max, config.pdm_accel_max)
         s = s + v * DT
@@ -89,18 +88,28 @@ def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
     base = ctx.centerline.points
     heading, _ = _path_geometry(base)
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-    targets = config.pdm_fallback_target_speed * np.asarray(config.pdm_speed_fractions, dtype=np.float64)
+    fractions = np.asarray(config.pdm_speed_fractions, dtype=np.float64)
     v0 = float(np.hypot(ctx.start[VX], ctx.start[VY]))
-    proposals = []
+    paths, starts, leads = [], [], []
     for offset in config.pdm_lateral_offsets:
         pts = base + offset * normal
         h, prog = _path_geometry(pts)
         d = pts - ctx.start[None, :2]
-        s0 = float(prog[np.argmin(np.hypot(d[:, 0], d[:, 1]))])
-        lead = _lead_objects(ctx, pts, h, prog)
-        profile = _idm_profiles(s0, v0, targets, *lead, config)
-        proposals.append(_sample(pts, h, prog, profile))
-    return np.concatenate(proposals, axis=0)
+        paths.append((pts, h, prog))
+        starts.append(float(prog[np.argmin(np.hypot(d[:, 0], d[:, 1]))]))
+        leads.append(_lead_objects(ctx, pts, h, prog))
+    n_f, m = len(fractions), max(len(lead[0]) for lead in leads)
+    lead_s = np.full((len(paths) * n_f, m), np.inf)
+    lead_v, lead_half = np.zeros_like(lead_s), np.zeros_like(lead_s)
+    for i, (ls, lv, lh) in enumerate(leads):
+        lead_s[i * n_f : (i + 1) * n_f, : len(ls)] = ls
+        lead_v[i * n_f : (i + 1) * n_f, : len(ls)] = lv
+        lead_half[i * n_f : (i + 1) * n_f, : len(ls)] = lh
+    targets = np.tile(config.pdm_fallback_target_speed * fractions, len(paths))
+    profile = _idm_profiles(np.repeat(starts, n_f), v0, targets, lead_s, lead_v, lead_half, config)
+    return np.concatenate(
+        [_sample(pts, h, prog, profile[i * n_f : (i + 1) * n_f]) for i, (pts, h, prog) in enumerate(paths)], axis=0
+    )
 
 
 def pdm_closed_path(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
