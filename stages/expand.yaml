@@ -13,3 +13,4 @@ scale_initial_noise: true           # also scale the initial latent (noise_scale
 inter_intents: [straight, left, right, unknown]  # intents tried in challenging scenes
 challenging_tokens_file: ''         # text file of challenging scene tokens (one a line), used with or instead of the filter stage
 batch_groups: 32                    # (scene, intent) groups per planner call
+threads: 0                          # torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)

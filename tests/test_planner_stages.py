@@ -19,7 +19,7 @@ from fte_pipeline.scene.codec import arrow_to_poses
 
 PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2}
 TINY_TRAIN = {"epochs": 2, "d_model": 16, "num_heads": 2, "num_layers": 1, "num_agents": 4, "num_lanes": 4, "batch_size": 16,
-              "warmup_steps": 2, "train_stride_s": 0.0}
+              "warmup_steps": 2, "train_stride_s": 0.0, "threads": 1}
 
 
 def _rows(run, stage="expand"):

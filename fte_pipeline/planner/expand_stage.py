@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import torch
 
 from fte_pipeline.planner.interface import Planner, load_planner, sample_seeds
 from fte_pipeline.planner.train_stage import CHECKPOINT_NAME
@@ -62,6 +63,7 @@ class ExpandConfig:
     inter_intents: list[str] = field(default_factory=lambda: ["straight", "left", "right", "unknown"], metadata={"help": "intents tried in challenging scenes"})
     challenging_tokens_file: str = field(default="", metadata={"help": "text file of challenging scene tokens (one a line), used with or instead of the filter stage"})
     batch_groups: int = field(default=32, metadata={"help": "(scene, intent) groups per planner call"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)"})
 
 
 @functools.lru_cache(maxsize=4)
@@ -129,6 +131,8 @@ class ExpandStage(Stage):
         )
 
     def run_shard(self, task: ShardTask, config: ExpandConfig, ctx: RunContext) -> ShardResult:
+        if config.threads > 0:
+            torch.set_num_threads(config.threads)
         source = str(task.input_path("ingest"))
         scenes = list(read_scenes(source))
         challenging: set[str] = set()

@@ -35,6 +35,7 @@ class TrainSettings:
     warmup_steps: int = 100
     agent_dropout: float = 0.1
     noisings: int = 4
+    keep_best: bool = True
     seed: int = 0
 
 
@@ -94,8 +95,9 @@ def train_denoiser(
 ) -> dict[str, Any]:
     """Trains ``model`` in place on stacked features (``stack_features`` output incl. ``target``).
 
-    Stops after ``settings.epochs`` epochs or at the first epoch end past ``max_minutes``.
-    Returns the history: per-epoch ``train_loss`` / ``val_loss``, ``steps``, ``seconds``, ``stopped_by``.
+    Stops after ``settings.epochs`` epochs or at the first epoch end past ``max_minutes``. With
+    ``keep_best`` and validation data the weights of the epoch with the lowest validation loss are kept.
+    Returns the history: per-epoch ``train_loss`` / ``val_loss``, ``best_epoch``, ``steps``, ``seconds``, ``stopped_by``.
     """
     torch.manual_seed(settings.seed)
     model.to(device).train()
@@ -120,7 +122,8 @@ def train_denoiser(
         frac = (step - settings.warmup_steps) / max(1, total_steps - settings.warmup_steps)
         return 1e-5 + 0.5 * (settings.lr - 1e-5) * (1 + math.cos(math.pi * min(frac, 1.0)))
 
-    history: dict[str, Any] = {"train_loss": [], "val_loss": [], "steps": 0, "stopped_by": "epochs"}
+    history: dict[str, Any] = {"train_loss": [], "val_loss": [], "steps": 0, "stopped_by": "epochs", "best_epoch": None}
+    best: dict[str, torch.Tensor] | None = None
     start = time.perf_counter()
     step = 0
     bar = progress(range(settings.epochs), settings.epochs)
@@ -148,11 +151,16 @@ def train_denoiser(
         history["train_loss"].append(float(np.mean(losses)))
         if val_data is not None:
             history["val_loss"].append(evaluate(model, val_data, val_x0, settings.seed + 1, settings.noisings))
+            if settings.keep_best and history["val_loss"][-1] <= min(history["val_loss"]):
+                history["best_epoch"] = len(history["val_loss"])
+                best = {k: v.detach().clone() for k, v in model.state_dict().items()}
         if hasattr(bar, "set_postfix"):
             bar.set_postfix(loss=f"{history['train_loss'][-1]:.4f}", val=f"{history['val_loss'][-1]:.4f}" if history["val_loss"] else "-")
         if time.perf_counter() - start > settings.max_minutes * 60 and len(history["train_loss"]) < settings.epochs:
             history["stopped_by"] = "max_minutes"
             break
+    if best is not None:
+        model.load_state_dict(best)
     history["steps"] = step
     history["epochs_run"] = len(history["train_loss"])
     history["seconds"] = round(time.perf_counter() - start, 3)

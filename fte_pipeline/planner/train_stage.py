@@ -34,17 +34,18 @@ CHECKPOINT_NAME = "planner.pt"
 
 @dataclass
 class TrainPlannerConfig:
-    epochs: int = field(default=60, metadata={"help": "training epochs over the (augmented) training scenes"})
+    epochs: int = field(default=40, metadata={"help": "training epochs over the (augmented) training scenes"})
     max_minutes: float = field(
         default=4.0, metadata={"help": "wall-clock bound: stop at the first epoch end past this (then the result depends on machine speed)"}
     )
-    batch_size: int = field(default=128, metadata={"help": "training batch size (scenes)"})
+    batch_size: int = field(default=64, metadata={"help": "training batch size (scenes)"})
     lr: float = field(default=1e-3, metadata={"help": "AdamW peak learning rate (linear warmup, cosine decay)"})
     weight_decay: float = field(default=1e-4, metadata={"help": "AdamW weight decay"})
     warmup_steps: int = field(default=100, metadata={"help": "linear learning-rate warmup steps"})
     val_fraction: float = field(default=0.2, metadata={"help": "share of logs held out for validation (at least one log when there are two or more)"})
     mirror: bool = field(default=True, metadata={"help": "add each training scene mirrored about the ego x axis (left <-> right command)"})
     agent_dropout: float = field(default=0.1, metadata={"help": "probability of hiding each agent token in a training example"})
+    keep_best: bool = field(default=True, metadata={"help": "keep the weights of the epoch with the lowest validation loss (early stopping)"})
     noisings: int = field(default=4, metadata={"help": "(timestep, noise) draws per scene per step; one scene encoding serves them all"})
     normalization: str = field(default="navsim", metadata={"help": "trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)"})
     d_model: int = field(default=128, metadata={"help": "token width"})
@@ -61,7 +62,7 @@ class TrainPlannerConfig:
         default=0.1,
         metadata={"help": "re-cut training windows from the ingest stage's sources at this stride, seconds (0: train on the run's ingest scenes as they are)"},
     )
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)"})
 
     def feature_config(self) -> FeatureConfig:
         return FeatureConfig(self.num_agents, self.num_lanes, self.lane_points, self.lane_piece_length, self.radius)
@@ -70,7 +71,7 @@ class TrainPlannerConfig:
         return ModelConfig(self.d_model, self.num_heads, self.num_layers, self.scene_layers, self.ffn_mult)
 
     def settings(self, seed: int) -> TrainSettings:
-        return TrainSettings(self.epochs, self.max_minutes, self.batch_size, self.lr, self.weight_decay, self.warmup_steps, self.agent_dropout, self.noisings, seed)
+        return TrainSettings(self.epochs, self.max_minutes, self.batch_size, self.lr, self.weight_decay, self.warmup_steps, self.agent_dropout, self.noisings, self.keep_best, seed)
 
 
 def split_logs(log_ids: list[str], val_fraction: float, seed: int) -> tuple[set[str], set[str]]:
@@ -169,7 +170,7 @@ class TrainPlannerStage(Stage):
             "device": ctx.device,
             **history,
         }
-        meta = {k: summary[k] for k in ("train_logs", "val_logs", "num_train_examples", "num_val_scenes", "seed", "epochs_run", "stopped_by")}
+        meta = {k: summary[k] for k in ("train_logs", "val_logs", "num_train_examples", "num_val_scenes", "seed", "epochs_run", "stopped_by", "best_epoch")}
         meta["final_train_loss"] = history["train_loss"][-1]
         meta["final_val_loss"] = history["val_loss"][-1] if history["val_loss"] else float("nan")
         out = Path(ctx.stage_dir)
