@@ -148,7 +148,7 @@ def _object_sentence(w: _Writer, meta: MetaBehaviour, o: SceneObject, count: int
             lead += f" about {_metres(o.distance)} ahead" if o.side != "center" else f" about {_metres(o.distance)} away"
         return f"{lead}, {effect}."
     if o.agent_type == "pedestrian":
-        action = w.pick("is crossing ahead", "is stepping into the path", "walks across the path") if o.motion == "crossing" or o.side == "center" else "is walking close to the path"
+        action = w.pick("is crossing toward the path", "is stepping into the path", "walks across the path") if o.motion == "crossing" or o.side == "center" else "is walking close to the path"
         return f"{article} pedestrian {where} {action}, {effect}." if count == 1 else f"{article} pedestrians {where} are near the path, {effect}."
     if o.agent_type == "bicycle":
         ride = "crossing the path" if o.motion == "crossing" else "riding in the same direction" if o.motion == "same_direction" else "nearby"

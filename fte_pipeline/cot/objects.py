@@ -275,8 +275,9 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
     out: list[SceneObject] = []
     near_s = (s_hi >= -hl - NEARBY_BEHIND) & (s_lo <= path.length + hl + NEARBY_AHEAD)
     for i in np.flatnonzero(valid.any(axis=1)):
-        kind = types[i]
+        kind = str(types[i])
         v = valid[i]
+        f = int(np.argmax(v))  # first observed step (t0 for almost every object)
         g = np.where(v, gap[i], np.inf)
         g_path = g.copy()
         g_path[PATH_STEPS:] = np.inf
@@ -284,8 +285,7 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
         parked = kind == "vehicle" and bool(static[i]) and (scene.map.num_lanes == 0 or lane_dist[i] > PARKED_OFF_CENTER)
         if kind == "vehicle":
             enters = bool(np.any(v & (gap[i] <= VEHICLE_MARGIN) & within_s[i] & ahead[i]))
-            f0 = int(np.argmax(v))
-            following = bool(s_hi[i, f0] < ego_s[0, f0] - hl and gap[i, f0] <= VEHICLE_MARGIN)
+            following = bool(s_hi[i, f] < ego_s[0, f] - hl and gap[i, f] <= VEHICLE_MARGIN)
             conflict = enters and not parked and not following
             near = bool(np.any((g_path <= NEARBY_GAP) & near_s[i]))
             if conflict:
@@ -314,14 +314,13 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
         if not classes:
             continue
         k = int(np.argmin(np.where(near_s[i], g, np.inf)))
-        f = int(np.argmax(v))
         out.append(
             SceneObject(
                 track_id=str(agents.ids[i]),
                 agent_type=kind,
-                noun=vehicle_noun(float(agents.sizes[i, 0])) if kind == "vehicle" else "pedestrian" if kind == "pedestrian" else "cyclist" if kind == "bicycle" else _STATIC_NOUNS[kind],
+                noun=_noun(kind, float(agents.sizes[i, 0])),
                 classes=tuple(c for c in CRITICAL_OBJECT_CLASSES if c in classes),
-                motion=_motion(kind, parked, bool(static[i]), conflict, agents.velocities[i, steps][v], center.heading[i][v], center.lateral[i][v]),
+                motion=_motion(kind, parked, bool(static[i]), agents.velocities[i, steps][v], center.heading[i][v], center.lateral[i][v]),
                 side="center" if gap[i, f] <= 0.0 else "left" if center.lateral[i, f] > 0 else "right",
                 longitudinal=_longitudinal(float(s_lo[i, f]), float(s_hi[i, f]), float(ego_s[0, f]), hl, path.length),
                 in_ego_lane=bool(poses[i, f, 0] > 0 and ego_lane_offset[i] < LANE_HALF_WIDTH),
@@ -336,7 +335,14 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
     return out
 
 
-def _motion(kind: str, parked: bool, static: bool, conflict: bool, vel: np.ndarray, path_heading: np.ndarray, lateral: np.ndarray) -> str:
+def _noun(kind: str, length: float) -> str:
+    if kind == "vehicle":
+        return vehicle_noun(length)
+    return {"pedestrian": "pedestrian", "bicycle": "cyclist"}.get(kind) or _STATIC_NOUNS[kind]
+
+
+def _motion(kind: str, parked: bool, static: bool, vel: np.ndarray, path_heading: np.ndarray, lateral: np.ndarray) -> str:
+    """The object's motion word from its (k, 2) observed velocities, path headings and lateral offsets."""
     if kind not in ("vehicle", "pedestrian", "bicycle"):
         return "static"
     if parked:
