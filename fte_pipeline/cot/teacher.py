@@ -92,11 +92,18 @@ def draw_trajectory(camera: Camera, poses: np.ndarray) -> bytes:
 
 
 def _object_line(o: SceneObject) -> str:
-    where = {"center": "in the path", "left": "left of the path", "right": "right of the path"}[o.side]
+    where = {"center": "in line with the path", "left": "left of the path", "right": "right of the path"}[o.side]
+    along = {"ahead": f"about {o.distance:.0f} m ahead", "alongside": "beside the ego", "behind": "behind the ego",
+             "beyond": f"about {o.distance:.0f} m ahead, beyond the end of the planned path"}[o.longitudinal]
     motion = {"parked": "parked beside the road", "stopped": "stopped", "static": "static", "same_direction": "moving in the same direction",
-              "oncoming": "oncoming", "crossing": "crossing the path", "walking": "walking"}[o.motion]
-    conflict = "enters the ego's swept path" if o.conflict else f"stays {o.gap:.1f} m clear of the ego's swept path"
-    return f"   - {o.noun}, {o.longitudinal} {where}, about {o.distance:.0f} m ahead along the path, {motion}, {conflict} (supports: {', '.join(o.classes)})"
+              "oncoming": "oncoming", "crossing": "moving across the ego's direction", "walking": "walking"}[o.motion]
+    if o.conflict:
+        relation = "enters the ego's swept path"
+    elif o.gap > 0:
+        relation = f"stays {o.gap:.1f} m clear of the ego's swept path"
+    else:
+        relation = "does not meet the ego's swept path in time"
+    return f"   - {o.noun}, {along}, {where}, {motion}, {relation} (supports: {', '.join(o.classes)})"
 
 
 def teacher_prompt(item: TeacherItem) -> str:
@@ -113,7 +120,8 @@ def teacher_prompt(item: TeacherItem) -> str:
         if m.light_state is not None:
             facts.append(f"   - a traffic light controls a lane of the path; state: {m.light_state.replace('_', ' ')}")
         if m.intersection_distance is not None:
-            facts.append(f"   - the path enters an intersection about {m.intersection_distance:.0f} m ahead")
+            facts.append("   - the ego is inside an intersection" if m.intersection_distance <= 0.5
+                         else f"   - the path enters an intersection about {m.intersection_distance:.0f} m ahead")
         if m.crosswalk_distance is not None:
             facts.append(f"   - the path crosses a crosswalk about {m.crosswalk_distance:.0f} m ahead")
     image_line = (
@@ -125,11 +133,13 @@ def teacher_prompt(item: TeacherItem) -> str:
         "Input:\n" + image_line
         + f"- High-level intent: {INTENT_TEXT.get(item.intent, 'unknown')}\n"
         + f"- 1.5-second past trajectory (3 steps at 2 Hz): {history_text(scene.ego.history_poses)}\n"
-        + f"- Current speed: {kin.start_speed:.1f} m/s\n"
+        + f"- Current speed: {kin.start_speed:.1f} m/s; speed over the last planned second: {kin.end_speed:.1f} m/s; "
+        + f"heading change over the plan: {kin.heading_change:+.2f} rad\n"
         + f"- Planned 4-second future trajectory (8 steps at 2 Hz) with speeds: {future}\n"
         + "Each trajectory point format: (x:float, y:float, heading:float), x forward, y left, metres and radians.\n"
         + "- Facts from the HD map and the tracked objects, relative to the ego box swept along the planned trajectory:\n"
         + ("\n".join(facts) if facts else "   - no tracked object or map condition is close to the path") + "\n"
+        + f"- Geometric reference labels (override them if the image shows otherwise): speed {item.meta.speed}, command {item.meta.command}\n"
         + "\nTask 1: Critical Objects and Conditions Detection\n"
         + "Decide whether at least one critical instance of each class could influence this trajectory (no omissions). "
         + _CLASS_HELP + ' Output "yes" or "no" for every class: ' + ", ".join(CRITICAL_OBJECT_CLASSES) + ".\n"
