@@ -88,11 +88,11 @@ def _plots(out: Path, scales: list[float], rows: list[dict], bev: list[tuple[Sce
     fig.savefig(out / "bev_samples.png", dpi=90)
     plt.close(fig)
     scene, per_intent = intents
-    colors = {"left": "#1f77b4", "straight": "#2ca02c", "right": "#d62728", "unknown": "#7f7f7f"}
+    colors = {"left": "#1f77b4", "straight": "#2ca02c", "right": "#9467bd", "unknown": "#7f7f7f"}
     fig, ax = plt.subplots(figsize=(5, 5))
     traj = np.concatenate(list(per_intent.values()))
     cols = [colors[i] for i, v in per_intent.items() for _ in range(len(v))]
-    plot_scene(scene, traj, ax=ax, colors=cols, title=f"{scene.token}: intents left/straight/right/unknown = blue/green/red/grey")
+    plot_scene(scene, traj, ax=ax, colors=cols, title=f"{scene.token}: intents left/straight/right/unknown = blue/green/purple/grey")
     fig.tight_layout()
     fig.savefig(out / "bev_intents.png", dpi=90)
     plt.close(fig)

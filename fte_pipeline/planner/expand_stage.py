@@ -67,8 +67,17 @@ class ExpandConfig:
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_planner(spec: str, checkpoint: str, device: str, options: tuple[tuple[str, Any], ...]) -> Planner:
+def _cached_planner(spec: str, checkpoint: str, stamp: tuple[int, int], device: str, options: tuple[tuple[str, Any], ...]) -> Planner:
+    """One planner per process and (spec, checkpoint file version ``stamp``, device, sampler options)."""
     return load_planner(spec, checkpoint, device, **dict(options))
+
+
+def _file_stamp(path: str) -> tuple[int, int]:
+    p = Path(path)
+    if not path or not p.is_file():
+        return (0, 0)
+    st = p.stat()
+    return (st.st_mtime_ns, st.st_size)
 
 
 def _read_tokens_file(path: str) -> set[str]:
@@ -147,7 +156,8 @@ class ExpandStage(Stage):
                 jobs.append((scene, own, "intra", config.k))
             if scene.token in challenging and config.k_inter:
                 jobs += [(scene, intent, "inter", config.k_inter) for intent in config.inter_intents if intent != own]
-        planner = _cached_planner(config.planner, self.checkpoint_path(config, ctx), ctx.device, self._sampler_options(config))
+        ckpt = self.checkpoint_path(config, ctx)
+        planner = _cached_planner(config.planner, ckpt, _file_stamp(ckpt), ctx.device, self._sampler_options(config))
         failures: list[Failure] = []
         failed_tokens: set[str] = set()
         columns: dict[str, list] = {name: [] for name in CANDIDATE_SCHEMA.names if name != "poses"}
