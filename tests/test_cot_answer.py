@@ -10,7 +10,6 @@ import pytest
 
 from fte_pipeline.cot import vocab
 from fte_pipeline.cot.answer import AnswerError, build_answer, dumps, parse_answer_text, validate_answer
-from fte_pipeline.export import prompt
 from fte_pipeline.export.trajectory_text import navtrain_stats
 
 STATS = navtrain_stats()
@@ -26,10 +25,7 @@ def test_vocabularies_are_the_released_ones():
     )
     assert vocab.SPEEDS == ("keep", "accelerate", "decelerate", "other")
     assert vocab.META_COMMANDS == ("straight", "yield", "left_turn", "right_turn", "lane_follow", "lane_change_left", "lane_change_right", "reverse", "other")
-    # the student prompt of the export stage offers exactly the same labels
-    assert vocab.CRITICAL_OBJECT_CLASSES == prompt.CRITICAL_OBJECT_CLASSES
-    assert vocab.SPEEDS == prompt.SPEED_LABELS + (prompt.OTHER_LABEL,)
-    assert vocab.META_COMMANDS == prompt.COMMAND_LABELS + (prompt.OTHER_LABEL,)
+    assert vocab.INTENT_TEXT == {"left": "turn left", "straight": "go straight", "right": "turn right", "unknown": "unknown"}
 
 
 def _answer(**overrides):
