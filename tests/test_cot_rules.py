@@ -69,7 +69,7 @@ def test_answers_on_real_scenes_are_valid_grounded_and_triple_free(scenes):
         # the eval parser scans the whole answer: the only triples it finds are the 8 trajectory tuples
         assert len(find_numeric_triples(text)) == 8
         np.testing.assert_allclose(parse_trajectory(text) * STATS.std + STATS.mean, scene.ego.future_poses, atol=0.005 * STATS.std.max() + 1e-9)
-        assert 60 <= len(expl.split()) <= 120
+        assert 70 <= len(expl.split()) <= 120
         for o in d.facts.objects[:2]:
             assert o.noun.split()[-1] in expl, (scene.token, o.noun, expl)
         # every yes class is supported by an object or a map fact, and no object of a "no" class is described

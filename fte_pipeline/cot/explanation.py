@@ -227,6 +227,9 @@ def _fillers(w: _Writer, meta: MetaBehaviour) -> list[str]:
                           f"Its heading swings slightly to the {'left' if k.heading_change > 0 else 'right'} with the road."))
     out.append(w.pick("The motion stays smooth, without harsh steering or braking.", "Steering and speed changes remain gentle for comfort.",
                       "The ego keeps the motion comfortable and predictable for others."))
+    out.append(w.pick(f"By the end of the four seconds it is moving at about {_speed(k.end_speed)}.", f"It finishes the horizon at roughly {_speed(k.end_speed)}.")
+               if k.end_speed >= 0.5 else "By the end of the four seconds it is standing still.")
+    out.append(w.pick("The plan keeps the ego's intention clear to the surrounding traffic.", "This leaves the surrounding traffic a clear picture of what the ego will do."))
     return out
 
 

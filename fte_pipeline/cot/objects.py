@@ -11,16 +11,17 @@ Rules (each class is "yes" when at least one object or map fact supports it):
 * ``conflicting_vehicle``: a vehicle whose box enters the corridor (within ``VEHICLE_MARGIN``) ahead of
   the ego box's rear at the same time step, except a parked vehicle (scenery beside the path) and a
   vehicle following in the corridor behind the ego when first seen (a cut-in from behind does count).
-* ``nearby_vehicle``: any other vehicle within ``NEARBY_GAP`` laterally of the corridor over 0-4 s and
-  longitudinally between ``NEARBY_BEHIND`` behind the ego and ``NEARBY_AHEAD`` beyond the path end;
-  parked vehicles beside the path count here.
+* ``nearby_vehicle``: any other vehicle within ``NEARBY_GAP`` laterally of the corridor at a step of 0-4 s
+  where it is not behind the ego box and not more than ``NEARBY_AHEAD`` beyond the path end (vehicles
+  that only ever trail the ego do not count); parked vehicles beside the path count here.
 * ``door_opening_vehicle``: a parked vehicle within ``DOOR_GAP`` of the corridor (a door opened on it
   would reach the path).
 * ``conflicting_pedestrian``: a pedestrian who enters the corridor (within ``PEDESTRIAN_MARGIN``) ahead
   of the ego or crosses the path's centre line inside its extent.
 * ``cyclist``: a bicycle that enters or crosses the corridor ahead, or rides within ``CYCLIST_GAP`` of it.
-* ``construction``: traffic cones, barriers and construction-zone signs within ``CONSTRUCTION_GAP``.
-* ``road_hazard``: generic static obstacles within ``HAZARD_GAP`` of the corridor.
+* ``construction``: traffic cones, barriers and construction-zone signs within ``CONSTRUCTION_GAP``
+  (same longitudinal window).
+* ``road_hazard``: generic static obstacles within ``HAZARD_GAP`` of the corridor (same window).
 * ``traffic_element``: a traffic light controls a lane the path drives in, or the swept corridor
   crosses a crosswalk or enters an intersection (lanes flagged as intersection or an intersection area).
 * ``weather_condition``, ``emergency_vehicle``, ``animal``, ``special_vehicle``: never "yes" here; the
@@ -49,8 +50,7 @@ CYCLIST_GAP = 2.0
 CONSTRUCTION_GAP = 3.0
 HAZARD_GAP = 1.5
 DOOR_GAP = 1.0
-#: Longitudinal window (metres) around the swept path for nearby objects.
-NEARBY_BEHIND = 5.0
+#: How far beyond the end of the swept path nearby objects still count (metres).
 NEARBY_AHEAD = 10.0
 #: Half a lane width (metres), for "in the ego's lane".
 LANE_HALF_WIDTH = 1.75
@@ -273,7 +273,8 @@ def _objects(scene: Scene, path: SweptPath) -> list[SceneObject]:
     lane_dist = _lane_center_distance(scene, first_xy)
     ego_lane_offset = _start_lane_offset(scene, path, first_xy)
     out: list[SceneObject] = []
-    near_s = (s_hi >= -hl - NEARBY_BEHIND) & (s_lo <= path.length + hl + NEARBY_AHEAD)
+    # "near" steps: not behind the ego box at that time and not past the path end + NEARBY_AHEAD
+    near_s = ahead & (s_lo <= path.length + hl + NEARBY_AHEAD)
     for i in np.flatnonzero(valid.any(axis=1)):
         kind = str(types[i])
         v = valid[i]
