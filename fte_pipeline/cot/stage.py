@@ -160,6 +160,8 @@ class CotStage(Stage):
         """Teacher answers for ``work`` (base row, poses, rules result); failures appended to ``failures``."""
         from fte_pipeline.vlm.base import get_backend
 
+        if not work:
+            return [], []
         backend = get_backend(config.backend, **config.options())
         try:
             teacher = Teacher(backend, config.max_attempts, config.max_tokens, config.temperature)
