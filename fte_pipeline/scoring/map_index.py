@@ -252,7 +252,7 @@ def _rasterize(edges, edge_start, bbox, origin, cell, nx, ny):
     return cell_start, pair_poly, pair_inside, union
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny) -> bool:
     """Strict containment of (x, y) in polygon p: crossing number over the edges of the point's row band
     (all of p's edges outside the grid rows); a point on an edge is outside."""
@@ -326,7 +326,7 @@ def _any_of_kernel(points, edges, edge_start, band_start, band_edge, origin, cel
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _record(seen, counts, m, p) -> int:
     """Adds one corner hit on polygon p to the (seen, counts) list of length m; returns the new length."""
     for i in range(m):
@@ -453,7 +453,7 @@ class PolylineIndex:
         return _project_kernel(points, self.points, self.progress)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _segment_distance(px, py, pts, s) -> tuple[float, float]:
     """Distance of (px, py) to segment s of the polyline and the segment parameter in [0, 1]."""
     ax, ay = pts[s, 0], pts[s, 1]

@@ -3,7 +3,8 @@
 NC and TTC are compiled (numba) loops in NAVSIM's exact order - time, projection, object - with the
 per-proposal ignore lists of the official scorer, over all proposals; a per (proposal, object) swept
 bounding-box test and a per-step centre-distance test skip pairs that cannot touch before the exact
-separating-axis test (touching counts as intersecting, like shapely ``intersects``).
+separating-axis test on the rectangles' edge directions (touching counts as intersecting, like shapely
+``intersects``).
 """
 
 from __future__ import annotations
@@ -24,11 +25,12 @@ FL, FR, CENTER = ego_geometry.FRONT_LEFT, ego_geometry.FRONT_RIGHT, ego_geometry
 _EGO_REACH = ego_geometry.CIRCUMRADIUS
 
 
-@numba.njit(cache=True)
-def _separated_on_axes(a, na, b, nb, axes_of, n_axes_of) -> bool:
-    """True if some edge normal of ring ``axes_of`` (first n_axes_of points) separates a and b strictly."""
-    for i in range(n_axes_of):
-        j = (i + 1) % n_axes_of
+@numba.njit(cache=True, inline="always")
+def _separated_on_axes(a, na, b, nb, axes_of, n_axes) -> bool:
+    """True if the normal of one of the first ``n_axes`` edges of ring ``axes_of`` strictly separates a and b."""
+    n_pts = axes_of.shape[0]
+    for i in range(n_axes):
+        j = (i + 1) % n_pts
         ax = -(axes_of[j, 1] - axes_of[i, 1])
         ay = axes_of[j, 0] - axes_of[i, 0]
         amin, amax = np.inf, -np.inf
@@ -44,13 +46,19 @@ def _separated_on_axes(a, na, b, nb, axes_of, n_axes_of) -> bool:
     return False
 
 
-@numba.njit(cache=True)
-def _intersects(a, na, b, nb) -> bool:
-    """Closed convex rings a (na points) and b (nb points) intersect (SAT; a 2-point ring is a segment)."""
-    return not (_separated_on_axes(a, na, b, nb, a, na) or _separated_on_axes(a, na, b, nb, b, nb))
+@numba.njit(cache=True, inline="always")
+def _rects_intersect(a, b) -> bool:
+    """Closed rectangles a, b (4, 2) (corners in ring order) intersect: SAT on their 2 + 2 edge directions."""
+    return not (_separated_on_axes(a, 4, b, 4, a, 2) or _separated_on_axes(a, 4, b, 4, b, 2))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
+def _segment_meets_rect(seg, rect) -> bool:
+    """Closed segment seg (2, 2) meets rectangle rect (4, 2): SAT on the rectangle's 2 axes + the segment normal."""
+    return not (_separated_on_axes(seg, 2, rect, 4, rect, 2) or _separated_on_axes(seg, 2, rect, 4, seg, 1))
+
+
+@numba.njit(cache=True, inline="always")
 def _angle_deg(x, y, h, cx, cy) -> float:
     vx, vy = cx - x, cy - y
     norm = math.hypot(vx, vy)
@@ -60,13 +68,25 @@ def _angle_deg(x, y, h, cx, cy) -> float:
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
-@numba.njit(cache=True)
-def _swept_boxes_meet(elo, ehi, alo, ahi) -> bool:
-    return elo[0] <= ahi[0] and ehi[0] >= alo[0] and elo[1] <= ahi[1] and ehi[1] >= alo[1]
+@numba.njit(cache=True, inline="always")
+def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
+    """Writes the objects whose swept bounding box comes within ``margin`` of proposal r's box centres over
+    steps 0..t_end-1 into ``near``; returns their count."""
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for t in range(t_end):
+        cx, cy = coords[r, t, 4, 0], coords[r, t, 4, 1]
+        x0, y0, x1, y1 = min(x0, cx), min(y0, cy), max(x1, cx), max(y1, cy)
+    x0, y0, x1, y1 = x0 - margin, y0 - margin, x1 + margin, y1 + margin
+    m = 0
+    for n in range(alo.shape[0]):
+        if x0 <= ahi[n, 0] and x1 >= alo[n, 0] and y0 <= ahi[n, 1] and y1 >= alo[n, 1]:
+            near[m] = n
+            m += 1
+    return m
 
 
 @numba.njit(cache=True)
-def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is_agent, speed, elo, ehi, alo, ahi,
+def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is_agent, speed, alo, ahi,
                stopped, behind_deg, static_score, reach):
     k, t_n = states.shape[0], states.shape[1]
     n_obj = corners.shape[0]
@@ -76,11 +96,7 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
     bumper = np.empty((2, 2))
     for r in range(k):
         ignore[:] = False
-        n_near = 0
-        for n in range(n_obj):
-            if _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n]):
-                near[n_near] = n
-                n_near += 1
+        n_near = _near_objects(coords, r, t_n, reach, alo, ahi, near)
         for t in range(t_n):
             ex, ey = coords[r, t, 4, 0], coords[r, t, 4, 1]
             for i in range(n_near):
@@ -90,7 +106,7 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
                 lim = reach + radius[n]
                 if (ex - cent[n, t, 0]) ** 2 + (ey - cent[n, t, 1]) ** 2 > lim * lim:
                     continue
-                if not _intersects(coords[r, t], 4, corners[n, t], 4):
+                if not _rects_intersect(coords[r, t], corners[n, t]):
                     continue
                 st = states[r, t]
                 if math.hypot(st[3], st[4]) <= stopped:  # STOPPED_EGO
@@ -103,7 +119,7 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
                 else:
                     bumper[0] = coords[r, t, 0]
                     bumper[1] = coords[r, t, 3]
-                    at_fault = _intersects(bumper, 2, corners[n, t], 4) or lateral_fault[r, t]  # FRONT / LATERAL
+                    at_fault = _segment_meets_rect(bumper, corners[n, t]) or lateral_fault[r, t]  # FRONT / LATERAL
                 if at_fault:
                     out[r] = min(out[r], 0.0 if is_agent[n] else static_score)
                 else:
@@ -112,7 +128,7 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
 
 
 @numba.njit(cache=True)
-def _ttc_kernel(states, coords, risky, corners, cent, present, radius, elo, ehi, alo, ahi, last_step, offsets, dt,
+def _ttc_kernel(states, coords, risky, corners, cent, present, radius, alo, ahi, last_step, offsets, dt,
                 stopped, ahead_deg, behind_deg, reach):
     k = states.shape[0]
     n_obj, n_steps = corners.shape[0], corners.shape[1]
@@ -120,20 +136,22 @@ def _ttc_kernel(states, coords, risky, corners, cent, present, radius, elo, ehi,
     ignore = np.zeros(n_obj, dtype=np.bool_)
     near = np.empty(n_obj, dtype=np.int64)
     box = np.empty((4, 2))
+    f_max = 0
+    for f in offsets:
+        f_max = max(f_max, f)
     for r in range(k):
         ignore[:] = False
-        n_near = 0
-        for n in range(n_obj):
-            if _swept_boxes_meet(elo[r], ehi[r], alo[n], ahi[n]):
-                near[n_near] = n
-                n_near += 1
+        v_max = 0.0
+        for t in range(last_step + 1):
+            v_max = max(v_max, math.hypot(states[r, t, 3], states[r, t, 4]))
+        n_near = _near_objects(coords, r, last_step + 1, reach + v_max * dt * f_max, alo, ahi, near)
         done = False
         for t in range(last_step + 1):
-            st = states[r, t]
-            v = math.hypot(st[3], st[4])
+            x, y, h = states[r, t, 0], states[r, t, 1], states[r, t, 2]
+            v = math.hypot(states[r, t, 3], states[r, t, 4])
             if v < stopped:
                 continue
-            ch, sh = math.cos(st[2]), math.sin(st[2])
+            ch, sh = math.cos(h), math.sin(h)
             for f in offsets:
                 s = t + f
                 if s >= n_steps:
@@ -150,9 +168,9 @@ def _ttc_kernel(states, coords, risky, corners, cent, present, radius, elo, ehi,
                     lim = reach + radius[n]
                     if (ex - cent[n, s, 0]) ** 2 + (ey - cent[n, s, 1]) ** 2 > lim * lim:
                         continue
-                    if not _intersects(box, 4, corners[n, s], 4):
+                    if not _rects_intersect(box, corners[n, s]):
                         continue
-                    ang = _angle_deg(st[0], st[1], st[2], cent[n, s, 0], cent[n, s, 1])
+                    ang = _angle_deg(x, y, h, cent[n, s, 0], cent[n, s, 1])
                     if ang < ahead_deg or (risky[r, t] and not ang > behind_deg):
                         out[r] = 0.0
                         done = True
@@ -172,11 +190,9 @@ def no_at_fault_collisions(
     k, t = states.shape[:2]
     if len(obs.ids) == 0:
         return np.ones(k)
-    center = coords[:, :, CENTER]
     return _nc_kernel(
         states, coords, areas.multiple_lanes | areas.non_drivable, obs.corners, obs.centroids, obs.present,
-        obs.radius, obs.is_agent, obs.speed, center.min(axis=1) - _EGO_REACH, center.max(axis=1) + _EGO_REACH,
-        obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
+        obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
     )
 
 
@@ -188,14 +204,10 @@ def time_to_collision(
     if len(obs.ids) == 0:
         return np.ones(k)
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
-    speed = np.hypot(states[:, : last_step + 1, 3], states[:, : last_step + 1, 4])
-    margin = speed.max(axis=1) * config.dt * offsets.max()
-    center = coords[:, : last_step + 1, CENTER]
-    reach = _EGO_REACH + margin[:, None]
     risky = areas.multiple_lanes | areas.non_drivable | areas.rear_in_intersection
     return _ttc_kernel(
         states, coords, risky, obs.corners, obs.centroids, obs.present, obs.radius,
-        center.min(axis=1) - reach, center.max(axis=1) + reach, obs.bounds_lo, obs.bounds_hi, last_step, offsets, config.dt,
+        obs.bounds_lo, obs.bounds_hi, last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )
 
