@@ -67,4 +67,4 @@ class ScorerConfig:
     pdm_headway: float = _f(1.5, "IDM headway time, s")
     pdm_accel_max: float = _f(1.5, "IDM max acceleration, m/s^2")
     pdm_decel_max: float = _f(3.0, "IDM max deceleration, m/s^2")
-    pdm_cache_size: int = _f(256, "scenes whose precomputed structures / references are kept (LRU)")
+    pdm_cache_size: int = _f(64, "scenes whose precomputed structures / references are kept (LRU, ~4.5 MB each)")

@@ -67,18 +67,19 @@ class PolygonIndex:
     @classmethod
     def build(cls, polygons: list[list[np.ndarray]], cell: float = 0.5) -> "PolygonIndex":
         """``polygons[p]`` = [shell ring, hole rings...], each (n, 2) with n >= 3 (shorter rings are dropped)."""
-        edge_list, owner = [], []
-        for p, rings in enumerate(polygons):
-            for ring in rings:
-                ring = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
-                if len(ring) < 3:
-                    continue
-                nxt = np.roll(ring, -1, axis=0)
-                edge_list.append(np.concatenate([ring, nxt], axis=1))
-                owner.append(np.full(len(ring), p, dtype=np.int64))
+        rings = [(p, np.asarray(r, dtype=np.float64).reshape(-1, 2)) for p, group in enumerate(polygons) for r in group]
+        rings = [(p, r) for p, r in rings if len(r) >= 3]
         num = len(polygons)
-        edges = np.concatenate(edge_list) if edge_list else np.zeros((0, 4))
-        edge_poly = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)
+        if rings:
+            pts = np.concatenate([r for _, r in rings])
+            sizes = np.array([len(r) for _, r in rings], dtype=np.int64)
+            first = np.cumsum(sizes) - sizes
+            nxt = np.arange(len(pts)) + 1
+            nxt[first + sizes - 1] = first  # each ring closes on its first point
+            edges = np.concatenate([pts, pts[nxt]], axis=1)
+            edge_poly = np.repeat(np.array([p for p, _ in rings], dtype=np.int64), sizes)
+        else:
+            edges, edge_poly = np.zeros((0, 4)), np.zeros(0, dtype=np.int64)
         bbox = np.full((num, 4), np.nan)
         if len(edges):
             for j, fn in enumerate((np.minimum, np.minimum, np.maximum, np.maximum)):
@@ -117,12 +118,13 @@ class PolygonIndex:
         key = self.edge_poly[owner] * self.ny + rows
         order = np.argsort(key, kind="stable")
         counts = np.bincount(key, minlength=self.num_polygons * self.ny)
-        self.band_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        self.band_edge = owner[order]
+        self.band_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        self.band_edge = owner[order].astype(np.int32)
 
     def _build_cells(self) -> None:
         self.cell_start, self.pair_poly, self.pair_inside, self.union = _rasterize(
-            self.edges, self.edge_start, self.bbox, self.origin, self.cell, self.nx, self.ny
+            self.edges, self.edge_start, self.band_start, self.band_edge, self.bbox, self.origin, self.cell, self.nx,
+            self.ny,
         )
 
 
@@ -154,7 +156,7 @@ class PolygonIndex:
 
 
 @numba.njit(cache=True)
-def _rasterize(edges, edge_start, bbox, origin, cell, nx, ny):
+def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx, ny):
     """Per polygon, classifies the grid cells of its bounding box: boundary (an edge passes within the
     cell's circumcircle) or inside (centre inside by scanline parity, no boundary); returns the records
     sorted by cell then polygon: (cell_start (nx*ny+1,), pair_poly, pair_inside, union (nx*ny,) uint8)."""
@@ -209,7 +211,9 @@ def _rasterize(edges, edge_start, bbox, origin, cell, nx, ny):
         for r in range(h[p]):
             yc = origin[1] + (lo_y[p] + r + 0.5) * cell
             m = 0
-            for e in range(edge_start[p], edge_start[p + 1]):
+            key = p * ny + lo_y[p] + r  # only edges overlapping this grid row can cross its centre line
+            for i in range(band_start[key], band_start[key + 1]):
+                e = band_edge[i]
                 y1, y2 = edges[e, 1], edges[e, 3]
                 if min(y1, y2) <= yc < max(y1, y2):  # half-open: each vertex counted once
                     x1, x2 = edges[e, 0], edges[e, 2]
@@ -230,13 +234,13 @@ def _rasterize(edges, edge_start, bbox, origin, cell, nx, ny):
                     rec_inside[n_rec] = status[r, c] == 1
                     n_rec += 1
     n_cells = nx * ny
-    cell_start = np.zeros(n_cells + 1, np.int64)
+    cell_start = np.zeros(n_cells + 1, np.int32)
     for i in range(n_rec):
         cell_start[rec_cell[i] + 1] += 1
     for c in range(n_cells):
         cell_start[c + 1] += cell_start[c]
     fill = cell_start[:-1].copy()
-    pair_poly = np.empty(n_rec, np.int64)
+    pair_poly = np.empty(n_rec, np.int32)
     pair_inside = np.empty(n_rec, np.bool_)
     union = np.zeros(n_cells, np.uint8)
     for i in range(n_rec):  # stable counting sort: polygons stay ascending within a cell
