@@ -11,7 +11,6 @@ Rows with NaN/inf or absurd poses get ``valid=False``, every score 0 and the rea
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -32,13 +31,6 @@ SCORE_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", 
 MAX_ABS_COORD = 1000.0
 
 
-@dataclass
-class _Reference:
-    """A simulated reference rollout's raw metrics (scalars)."""
-
-    metrics: dict[str, float]
-
-
 class _LRU(OrderedDict):
     def get_or(self, key, size: int, make):
         if key in self:
@@ -52,8 +44,7 @@ class _LRU(OrderedDict):
 
 
 _CONTEXTS: _LRU = _LRU()
-_REFERENCES: _LRU = _LRU()
-_HUMAN: _LRU = _LRU()
+_BASELINES: _LRU = _LRU()
 
 
 def scene_context(scene: Scene, config: ScorerConfig | None = None) -> SceneContext:
@@ -69,18 +60,29 @@ def simulate_candidates(scene: Scene, candidates: np.ndarray, config: ScorerConf
     return simulate_poses(np.asarray(candidates, dtype=np.float64), ctx.start)
 
 
-def _reference_metrics(scene: Scene, ctx: SceneContext, config: ScorerConfig, reference: np.ndarray | None) -> _Reference:
-    """Raw metrics of the simulated EP reference (PDM-Closed ones cached per scene token)."""
+def _baselines(scene: Scene, ctx: SceneContext, config: ScorerConfig, need_pdm_closed: bool) -> dict[str, dict]:
+    """Raw metrics (scalars) of the per-scene baseline rollouts, simulated and scored together and cached per
+    (token, config): "pdm_closed" (the EP reference) and "human" (the logged future, for the penalty filter);
+    both scored without history (HC 1), as NAVSIM does."""
+    key = (scene.token, config)
+    cached = _BASELINES.get_or(key, config.pdm_cache_size, dict)
+    missing = [name for name, need in (("pdm_closed", need_pdm_closed), ("human", config.human_penalty_filter))
+               if need and name not in cached]
+    if missing:
+        from fte_pipeline.scoring.pdm_closed import pdm_closed_path
 
-    def evaluate(path: np.ndarray) -> _Reference:
-        m = raw_metrics(ctx, simulate(path[None], ctx.start), config, use_history=False)
-        return _Reference({k: float(v[0]) for k, v in m.items()})
+        human = np.asarray(scene.ego.future_poses, dtype=np.float64)[None]
+        paths = [pdm_closed_path(ctx, config) if name == "pdm_closed" else interpolate_poses(human, ctx.start[:3])[0]
+                 for name in missing]
+        m = raw_metrics(ctx, simulate(np.stack(paths), ctx.start), config, use_history=False)
+        for i, name in enumerate(missing):
+            cached[name] = {k: float(v[i]) for k, v in m.items()}
+    return cached
 
-    if reference is not None:
-        return evaluate(interpolate_poses(reference[None], ctx.start[:3])[0])
-    from fte_pipeline.scoring.pdm_closed import pdm_closed_path
 
-    return _REFERENCES.get_or((scene.token, config), config.pdm_cache_size, lambda: evaluate(pdm_closed_path(ctx, config)))
+def _given_reference(ctx: SceneContext, config: ScorerConfig, reference: np.ndarray) -> dict[str, float]:
+    states = simulate_poses(reference[None], ctx.start)
+    return {k: float(v[0]) for k, v in raw_metrics(ctx, states, config, use_history=False).items()}
 
 
 def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
@@ -93,8 +95,7 @@ def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
     return finite & ~absurd, errors
 
 
-def _columns(raw: dict[str, np.ndarray], ref: _Reference, config: ScorerConfig, human: dict[str, float] | None) -> dict:
-    r = ref.metrics
+def _columns(raw: dict[str, np.ndarray], r: dict[str, float], config: ScorerConfig, human: dict[str, float] | None) -> dict:
     mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
     ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
     cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
@@ -107,17 +108,6 @@ def _columns(raw: dict[str, np.ndarray], ref: _Reference, config: ScorerConfig, 
         cols = aggregate.apply_human_filter(cols, human)
     cols["epdms"] = aggregate.epdms(cols, config)
     return cols
-
-
-def _human_metrics(scene: Scene, ctx: SceneContext, config: ScorerConfig) -> dict[str, float]:
-    """The logged human future scored alone (no history => HC 1, EP self-normalised), HEAD columns."""
-
-    def make():
-        states = simulate_poses(np.asarray(scene.ego.future_poses, dtype=np.float64)[None], ctx.start)
-        raw = raw_metrics(ctx, states, config, use_history=False)
-        return {k: float(v[0]) for k, v in raw.items()}
-
-    return _HUMAN.get_or((scene.token, config), config.pdm_cache_size, make)
 
 
 def score_trajectories(
@@ -156,8 +146,9 @@ def score_trajectories(
     data["ec"] = np.full(k, np.nan if previous_states is None else 0.0)
     good = np.flatnonzero(valid)
     if len(good):
-        ref = _reference_metrics(scene, ctx, config, reference)
-        human = _human_metrics(scene, ctx, config) if config.human_penalty_filter else None
+        base = _baselines(scene, ctx, config, need_pdm_closed=reference is None)
+        ref = base["pdm_closed"] if reference is None else _given_reference(ctx, config, reference)
+        human = base["human"] if config.human_penalty_filter else None
         states = simulate_poses(cand[good], ctx.start)
         prev = None if previous_states is None else (np.asarray(previous_states, dtype=np.float64)[good], previous_dt)
         raw = raw_metrics(ctx, states, config, use_history=True, previous=prev)

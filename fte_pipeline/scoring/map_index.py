@@ -206,7 +206,8 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
                         px = origin[0] + (cx + 0.5) * cell
                         t = ((px - sx) * dx + (py - sy) * dy) / den if den > 0 else 0.0
                         t = min(1.0, max(0.0, t))
-                        if np.hypot(px - (sx + t * dx), py - (sy + t * dy)) <= half_diag:
+                        ex, ey = px - (sx + t * dx), py - (sy + t * dy)
+                        if ex * ex + ey * ey <= half_diag * half_diag:
                             status[cy - lo_y[p], cx - lo_x[p]] = 2
         for r in range(h[p]):
             yc = origin[1] + (lo_y[p] + r + 0.5) * cell
@@ -219,10 +220,16 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
                     x1, x2 = edges[e, 0], edges[e, 2]
                     xs[m] = x1 + (yc - y1) * (x2 - x1) / (y2 - y1)
                     m += 1
-            row = np.sort(xs[:m])
+            for i in range(1, m):  # insertion sort of the few crossings
+                v = xs[i]
+                j = i - 1
+                while j >= 0 and xs[j] > v:
+                    xs[j + 1] = xs[j]
+                    j -= 1
+                xs[j + 1] = v
             for i in range(0, m - 1, 2):
-                c0 = max(int(np.ceil((row[i] - origin[0]) / cell - 0.5)), lo_x[p])
-                c1 = min(int(np.floor((row[i + 1] - origin[0]) / cell - 0.5)), lo_x[p] + w[p] - 1)
+                c0 = max(int(np.ceil((xs[i] - origin[0]) / cell - 0.5)), lo_x[p])
+                c1 = min(int(np.floor((xs[i + 1] - origin[0]) / cell - 0.5)), lo_x[p] + w[p] - 1)
                 for c in range(c0, c1 + 1):
                     if status[r, c - lo_x[p]] == 0:
                         status[r, c - lo_x[p]] = 1

@@ -10,6 +10,7 @@ best proposal's simulated poses are the reference path.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from fte_pipeline.geometry.se2 import wrap_angle
@@ -56,31 +57,40 @@ def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, pr
     return progress[nearest][on_path], np.maximum(v_along[on_path], 0.0), obs.radius[at0][on_path]
 
 
+@numba.njit(cache=True)
+def _idm_kernel(s0, v0, targets, lead_s, lead_v, lead_half, accel_max, decel_max, min_gap, headway):
+    """(P, 41) IDM progress (Euler, 0.1 s) of P proposals behind constant-velocity lead objects (P, M)."""
+    n_p, n_m = lead_s.shape
+    out = np.empty((n_p, NUM_STEPS + 1))
+    root = 2.0 * np.sqrt(accel_max * decel_max)
+    for p in range(n_p):
+        s, v = s0[p], v0
+        out[p, 0] = s
+        for i in range(NUM_STEPS):
+            accel = accel_max * (1.0 - (v / targets[p]) ** IDM_EXPONENT)
+            gap, lead = np.inf, -1
+            for m in range(n_m):
+                rear = lead_s[p, m] + lead_v[p, m] * (i * DT) - lead_half[p, m]
+                if rear > s and rear - (s + FRONT_LENGTH) < gap:
+                    gap, lead = rear - (s + FRONT_LENGTH), m
+            if lead >= 0:
+                s_star = max(min_gap + v * headway + v * (v - lead_v[p, lead]) / root, 0.0)
+                accel -= accel_max * (s_star / max(gap, 1e-3)) ** 2
+            accel = min(max(accel, -decel_max), accel_max)
+            s = s + v * DT
+            v = max(v + accel * DT, 0.0)
+            out[p, i + 1] = s
+    return out
+
+
 def _idm_profiles(s0: np.ndarray, v0: float, targets: np.ndarray, lead_s: np.ndarray, lead_v: np.ndarray,
                   lead_half: np.ndarray, config: ScorerConfig) -> np.ndarray:
     """(P, 41) IDM progress of P proposals (start s0 (P,), target speeds (P,)) behind constant-velocity
     lead objects (P, M) (padded with lead_s = inf)."""
-    s = s0.astype(np.float64).copy()
-    v = np.full(len(targets), v0)
-    out = [s.copy()]
-    root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
-    rows = np.arange(len(s))
-    for i in range(NUM_STEPS):
-        accel = config.pdm_accel_max * (1.0 - (v / targets) ** IDM_EXPONENT)
-        if lead_s.shape[1]:
-            obj_s = lead_s + lead_v * (i * DT) - lead_half  # rear of each object
-            gap_m = np.where(obj_s > s[:, None], obj_s - (s[:, None] + FRONT_LENGTH), np.inf)
-            j = np.argmin(gap_m, axis=1)
-            gap = gap_m[rows, j]
-            has = np.isfinite(gap)
-            s_star = config.pdm_min_gap + v * config.pdm_headway + v * (v - lead_v[rows, j]) / root
-            interact = np.where(has, (np.maximum(s_star, 0.0) / np.maximum(np.where(has, gap, 1.0), 1e-3)) ** 2, 0.0)
-            accel = accel - config.pdm_accel_max * interact
-        accel = np.clip(accel, -config.pdm_decel_max, config.pdm_accel_max)
-        s = s + v * DT
-        v = np.maximum(v + accel * DT, 0.0)
-        out.append(s.copy())
-    return np.stack(out, axis=1)
+    return _idm_kernel(
+        np.asarray(s0, dtype=np.float64), float(v0), np.asarray(targets, dtype=np.float64), lead_s, lead_v, lead_half,
+        config.pdm_accel_max, config.pdm_decel_max, config.pdm_min_gap, config.pdm_headway,
+    )
 
 
 def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
@@ -116,7 +126,7 @@ def pdm_closed_path(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
     """(41, 3) poses of the best simulated PDM-Closed proposal (the EP reference path)."""
     proposals = pdm_closed_proposals(ctx, config)
     states = simulate(proposals, ctx.start)
-    m = raw_metrics(ctx, states, config, use_history=False)
+    m = raw_metrics(ctx, states, config, use_history=False, with_v1=False)
     mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
     z = float(np.max(m["progress"] * mult))
     ep = np.clip(m["progress"] / z, 0.0, 1.0) if z > config.progress_distance_threshold else np.ones(len(mult))

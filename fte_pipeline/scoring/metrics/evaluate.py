@@ -16,26 +16,28 @@ def raw_metrics(
     config: ScorerConfig,
     use_history: bool = True,
     previous: tuple[np.ndarray, float] | None = None,
+    with_v1: bool = True,
 ) -> dict[str, np.ndarray]:
-    """(K,) arrays from (K, 41, 11) states: HEAD ``nc, dac, ddc, tlc, ttc, lk, hc, ec, progress`` and
-    v1.1 ``nc_v1, ddc_v1, ttc_v1, c``. ``previous`` = (states of the previous frame (K, 41, 11), dt s) for EC."""
+    """(K,) arrays from (K, 41, 11) states: HEAD ``nc, dac, ddc, tlc, ttc, lk, hc, ec, progress`` and, if
+    ``with_v1``, v1.1 ``nc_v1, ddc_v1, ttc_v1, c``. ``previous`` = (previous-frame states (K, 41, 11), dt s) for EC."""
     coords = ego_coords(states)
     areas = area.ego_areas(ctx, coords, states)
     out = {
         "nc": collision.no_at_fault_collisions(states, coords, areas, ctx.obs_v2, config),
-        "nc_v1": collision.no_at_fault_collisions(states, coords, areas, ctx.obs_v1, config),
         "dac": area.drivable_area_compliance(areas),
         "ddc": area.driving_direction_compliance(coords, areas, config, head=True),
-        "ddc_v1": area.driving_direction_compliance(coords, areas, config, head=False),
         "tlc": collision.traffic_light_compliance(coords, ctx.red_lights),
         "ttc": collision.time_to_collision(states, coords, areas, ctx.obs_v2, config.ttc_last_step_v2, config),
-        "ttc_v1": collision.time_to_collision(states, coords, areas, ctx.obs_v1, config.ttc_last_step_v1, config),
         "lk": area.lane_keeping(ctx, coords, areas, config),
-        "c": comfort.comfort_v1(states),
         "hc": comfort.history_comfort(states, ctx.history if use_history else None),
         "ec": np.full(len(states), np.nan),
         "progress": area.raw_progress(ctx, coords),
     }
+    if with_v1:
+        out["nc_v1"] = collision.no_at_fault_collisions(states, coords, areas, ctx.obs_v1, config)
+        out["ddc_v1"] = area.driving_direction_compliance(coords, areas, config, head=False)
+        out["ttc_v1"] = collision.time_to_collision(states, coords, areas, ctx.obs_v1, config.ttc_last_step_v1, config)
+        out["c"] = comfort.comfort_v1(states)
     if previous is not None:
         out["ec"] = comfort.extended_comfort(states, previous[0], previous[1], config)
     return out
