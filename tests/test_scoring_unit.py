@@ -152,3 +152,37 @@ def test_human_scores_perfect_on_empty_road_and_pdm_closed_reference():
     assert 0.5 < human.ep < 1.0  # PDM-Closed accelerates towards 15 m/s, the 10 m/s human does not
     slow = _one(scene, straight(3.0), ScorerConfig())
     assert 0.0 < slow.ep < 0.6  # PDM-Closed keeps ~10-15 m/s, so crawling earns little progress
+
+
+def test_observation_keyframe_rules():
+    from fte_pipeline.scoring.observation import build_observation
+
+    valid_once = np.zeros(66, bool)
+    valid_once[15 + 30] = True  # seen in exactly one 2 Hz frame (t = 3.0 s)
+    valid_late = np.zeros(66, bool)
+    valid_late[15 + 20 : 15 + 31] = True  # seen at 2.0 .. 3.0 s
+    valid_off_key = np.zeros(66, bool)
+    valid_off_key[15 + 21 : 15 + 24] = True  # only between keyframes: invisible to NAVSIM's 2 Hz observation
+    scene = make_scene("1000000000000010", agents=[
+        dict(type="vehicle", **agent_track(30.0, 3.5, 5.0, valid=valid_once)),
+        dict(type="vehicle", **agent_track(30.0, 7.0, 5.0, valid=valid_late)),
+        dict(type="vehicle", **agent_track(30.0, -5.0, 5.0, valid=valid_off_key)),
+    ])
+    obs = build_observation(scene, 51, log_replay=False)
+    assert list(obs.ids) == ["a0", "a1"]
+    assert obs.present[0].all() and np.allclose(obs.centroids[0, :, 0], 30.0 + 5.0 * 3.0)  # frozen box
+    assert obs.present[1].tolist() == [20 <= s <= 30 for s in range(51)]
+    np.testing.assert_allclose(obs.centroids[1, 20:31, 0], 30.0 + 5.0 * np.arange(20, 31) * 0.1)
+
+
+def test_log_replay_drops_t0_overlaps_only_for_head():
+    parked = dict(type="vehicle", **agent_track(1.5, 0.5, 0.0))  # overlaps the ego box at t0
+    row = _one(make_scene("1000000000000011", agents=[parked]), straight(10.0))
+    assert row.nc_v1 == 0.0 and row.pdms == 0.0  # v1.1 keeps it: a stopped track hit by the ego is at fault
+    assert row.nc == 1.0  # HEAD's LogReplay policy removed it
+
+
+def test_ddc_intersection_exclusion_is_head_only():
+    square = np.array([[-10.0, -1.75], [60.0, -1.75], [60.0, 8.75], [-10.0, 8.75]])
+    row = _one(make_scene("1000000000000012", intersection=square), straight(10.0, lateral=5.8))
+    assert row.ddc_v1 == 0.0 and row.ddc == 1.0
