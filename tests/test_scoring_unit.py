@@ -78,8 +78,9 @@ def test_lingering_between_lanes_fails_lane_keeping():
     traj = straight(10.0, lateral=1.75)
     row = _one(scene, traj)
     states = simulate_candidates(scene, traj[None])
-    areas = area.ego_areas(scene_context(scene, NO_FILTER), ego_coords(states), states)
-    assert row.lk == 0.0 and areas.multiple_lanes[0, -10:].all()
+    ctx, coords = scene_context(scene, NO_FILTER), ego_coords(states)
+    multiple = area.multiple_lanes(ctx, coords, area.ego_areas(ctx, coords, states))
+    assert row.lk == 0.0 and multiple[0, -10:].all()
     assert _one(scene, straight(10.0)).lk == 1.0
 
 

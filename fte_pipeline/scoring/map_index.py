@@ -129,30 +129,31 @@ class PolygonIndex:
 
 
     # ---------------------------------------------------------------------------------------------
-    def _arrays(self):
+    def arrays(self) -> tuple:
+        """The index arrays, in the order the compiled kernels (e.g. ``box_membership``) take them."""
         return (self.edges, self.edge_start, self.band_start, self.band_edge, self.origin, self.cell, self.nx, self.ny,
                 self.cell_start, self.pair_poly, self.pair_inside, self.bbox)
 
     def contains_pairs(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """All (point index, polygon index) pairs with the point strictly inside; points (Q, 2)."""
         points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
-        count = _pairs_kernel(points, *self._arrays(), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        count = _pairs_kernel(points, *self.arrays(), np.zeros(0, np.int64), np.zeros(0, np.int64))
         pt, poly = np.empty(count, np.int64), np.empty(count, np.int64)
-        _pairs_kernel(points, *self._arrays(), pt, poly)
+        _pairs_kernel(points, *self.arrays(), pt, poly)
         return pt, poly
 
     def contains_any(self, points: np.ndarray, subset: np.ndarray | None = None) -> np.ndarray:
         """(Q,) bool: point strictly inside at least one polygon (of ``subset``, a (P,) mask); points (Q, 2)."""
         points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
         if subset is None:
-            return _any_kernel(points, *self._arrays(), self.union)
-        return _any_of_kernel(points, *self._arrays(), np.asarray(subset, dtype=np.bool_))
+            return _any_kernel(points, *self.arrays(), self.union)
+        return _any_of_kernel(points, *self.arrays(), np.asarray(subset, dtype=np.bool_))
 
     def corner_membership(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For (Q, 4, 2) box corners: (Q,) number of polygons holding >= 1 corner and (Q,) whether one
         polygon holds all 4 (strict interior)."""
         corners = np.ascontiguousarray(np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2))
-        return _corner_kernel(corners, *self._arrays())
+        return _corner_kernel(corners, self.arrays())
 
 
 @numba.njit(cache=True)
@@ -351,35 +352,43 @@ def _record(seen, counts, m, p) -> int:
     return m
 
 
+@numba.njit(cache=True, inline="always")
+def box_membership(boxes, q, seen, counts, arrays) -> tuple[int, bool]:
+    """For the 4 corners boxes[q, 0..3] (boxes (Q, >= 4, 2)): the number of polygons holding >= 1 corner and
+    whether one holds all 4. ``seen`` / ``counts`` are scratch int64 arrays; ``arrays`` = PolygonIndex.arrays()."""
+    edges, edge_start, band_start, band_edge, origin, cell, nx, ny, cell_start, pair_poly, pair_inside, bbox = arrays
+    m = 0
+    for k in range(4):
+        x, y = boxes[q, k, 0], boxes[q, k, 1]
+        ix = int(np.floor((x - origin[0]) / cell))
+        iy = int(np.floor((y - origin[1]) / cell))
+        if 0 <= ix < nx and 0 <= iy < ny:
+            c = iy * nx + ix
+            for j in range(cell_start[c], cell_start[c + 1]):
+                p = pair_poly[j]
+                if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
+                    m = _record(seen, counts, m, p)
+        else:  # outside the grid: every polygon whose bounding box holds the point
+            for p in range(bbox.shape[0]):
+                if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
+                    if _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
+                        m = _record(seen, counts, m, p)
+    full = False
+    for i in range(m):
+        if counts[i] == 4:
+            full = True
+    return m, full
+
+
 @numba.njit(cache=True)
-def _corner_kernel(corners, edges, edge_start, band_start, band_edge, origin, cell, nx, ny, cell_start, pair_poly,
-                   pair_inside, bbox):
-    nq = corners.shape[0]
+def _corner_kernel(boxes, arrays):
+    nq = boxes.shape[0]
     touched = np.zeros(nq, dtype=np.int64)
     full = np.zeros(nq, dtype=np.bool_)
     seen = np.empty(256, dtype=np.int64)
     counts = np.empty(256, dtype=np.int64)
     for q in range(nq):
-        m = 0
-        for k in range(4):
-            x, y = corners[q, k, 0], corners[q, k, 1]
-            ix = int(np.floor((x - origin[0]) / cell))
-            iy = int(np.floor((y - origin[1]) / cell))
-            if 0 <= ix < nx and 0 <= iy < ny:
-                c = iy * nx + ix
-                for j in range(cell_start[c], cell_start[c + 1]):
-                    p = pair_poly[j]
-                    if pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
-                        m = _record(seen, counts, m, p)
-            else:  # outside the grid: every polygon whose bounding box holds the point
-                for p in range(bbox.shape[0]):
-                    if bbox[p, 0] <= x <= bbox[p, 2] and bbox[p, 1] <= y <= bbox[p, 3]:
-                        if _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny):
-                            m = _record(seen, counts, m, p)
-        touched[q] = m
-        for i in range(m):
-            if counts[i] == 4:
-                full[q] = True
+        touched[q], full[q] = box_membership(boxes, q, seen, counts, arrays)
     return touched, full
 
 

@@ -13,9 +13,13 @@ from fte_pipeline.scoring.ego_geometry import CENTER
 
 @dataclass
 class EgoAreas:
-    """Per (proposal, step) flags (K, T) bool."""
+    """Per (proposal, step) flags (K, T) bool.
 
-    multiple_lanes: np.ndarray
+    The multiple-lanes flag only matters where NC / TTC judge a contact, so it is evaluated lazily by their
+    kernels: ``multi_memo`` (K, T) int8 holds -1 (not evaluated yet), 0 or 1; :func:`multiple_lanes` fills it all.
+    """
+
+    multi_memo: np.ndarray
     non_drivable: np.ndarray
     oncoming: np.ndarray
     center_in_intersection: np.ndarray
@@ -25,22 +29,27 @@ class EgoAreas:
 def ego_areas(ctx: SceneContext, coords: np.ndarray, states: np.ndarray) -> EgoAreas:
     """Flags from (K, T, 5, 2) ego box coords and (K, T, 11) states."""
     k, t = coords.shape[:2]
-    kt = k * t
     corners = coords[:, :, :4]
     non_drivable = ~ctx.drivable.contains_any(corners.reshape(-1, 2)).reshape(k, t, 4).all(axis=2)
-    touched, full = ctx.lanes.corner_membership(corners.reshape(kt, 4, 2))
-    multiple = (touched > 1) & ~full
     center = coords[:, :, CENTER].reshape(-1, 2)
     in_route = ctx.lanes.contains_any(center, ctx.lane_on_route)
     center_int = ctx.intersections.contains_any(center)
     rear_int = ctx.intersections.contains_any(states[..., :2].reshape(-1, 2))
     return EgoAreas(
-        multiple_lanes=multiple.reshape(k, t),
+        multi_memo=np.full((k, t), -1, dtype=np.int8),
         non_drivable=non_drivable,
         oncoming=~in_route.reshape(k, t),
         center_in_intersection=center_int.reshape(k, t),
         rear_in_intersection=rear_int.reshape(k, t),
     )
+
+
+def multiple_lanes(ctx: SceneContext, coords: np.ndarray, areas: EgoAreas) -> np.ndarray:
+    """(K, T) bool: more than one lane polygon holds a corner and none holds all 4 (fills ``multi_memo``)."""
+    k, t = coords.shape[:2]
+    touched, full = ctx.lanes.corner_membership(coords[:, :, :4].reshape(k * t, 4, 2))
+    areas.multi_memo[:] = ((touched > 1) & ~full).reshape(k, t)
+    return areas.multi_memo == 1
 
 
 def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:

@@ -17,7 +17,9 @@ import numpy as np
 from fte_pipeline.scoring import ego_geometry
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights
+from fte_pipeline.scoring.map_index import PolygonIndex
 from fte_pipeline.scoring.metrics.area import EgoAreas
+from fte_pipeline.scoring.map_index import box_membership
 from fte_pipeline.scoring.metrics.geometry import polygon_intersects_boxes
 from fte_pipeline.scoring.observation import Observation
 
@@ -59,6 +61,16 @@ def _segment_meets_rect(seg, rect) -> bool:
 
 
 @numba.njit(cache=True, inline="always")
+def _multiple_lanes(coords, r, t, memo, seen, counts, lanes) -> bool:
+    """Lazily evaluated MULTIPLE_LANES flag of proposal r at step t (memoised in ``memo``)."""
+    if memo[r, t] < 0:
+        boxes = coords.reshape(coords.shape[0] * coords.shape[1], coords.shape[2], 2)
+        touched, full = box_membership(boxes, r * coords.shape[1] + t, seen, counts, lanes)
+        memo[r, t] = 1 if (touched > 1 and not full) else 0
+    return memo[r, t] == 1
+
+
+@numba.njit(cache=True, inline="always")
 def _angle_deg(x, y, h, cx, cy) -> float:
     vx, vy = cx - x, cy - y
     norm = math.hypot(vx, vy)
@@ -86,7 +98,7 @@ def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
 
 
 @numba.njit(cache=True)
-def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is_agent, speed, alo, ahi,
+def _nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present, radius, is_agent, speed, alo, ahi,
                stopped, behind_deg, static_score, reach):
     k, t_n = states.shape[0], states.shape[1]
     n_obj = corners.shape[0]
@@ -94,6 +106,8 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
     ignore = np.zeros(n_obj, dtype=np.bool_)
     near = np.empty(n_obj, dtype=np.int64)
     bumper = np.empty((2, 2))
+    seen = np.empty(256, dtype=np.int64)
+    counts = np.empty(256, dtype=np.int64)
     for r in range(k):
         ignore[:] = False
         n_near = _near_objects(coords, r, t_n, reach, alo, ahi, near)
@@ -119,7 +133,11 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
                 else:
                     bumper[0] = coords[r, t, 0]
                     bumper[1] = coords[r, t, 3]
-                    at_fault = _segment_meets_rect(bumper, corners[n, t]) or lateral_fault[r, t]  # FRONT / LATERAL
+                    at_fault = (  # ACTIVE_FRONT, or ACTIVE_LATERAL while in multiple lanes / off the drivable area
+                        _segment_meets_rect(bumper, corners[n, t])
+                        or non_drivable[r, t]
+                        or _multiple_lanes(coords, r, t, memo, seen, counts, lanes)
+                    )
                 if at_fault:
                     out[r] = min(out[r], 0.0 if is_agent[n] else static_score)
                 else:
@@ -128,14 +146,16 @@ def _nc_kernel(states, coords, lateral_fault, corners, cent, present, radius, is
 
 
 @numba.njit(cache=True)
-def _ttc_kernel(states, coords, risky, corners, cent, present, radius, alo, ahi, last_step, offsets, dt,
-                stopped, ahead_deg, behind_deg, reach):
+def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes, corners, cent, present, radius, alo,
+                ahi, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
     k = states.shape[0]
     n_obj, n_steps = corners.shape[0], corners.shape[1]
     out = np.ones(k)
     ignore = np.zeros(n_obj, dtype=np.bool_)
     near = np.empty(n_obj, dtype=np.int64)
     box = np.empty((4, 2))
+    seen = np.empty(256, dtype=np.int64)
+    counts = np.empty(256, dtype=np.int64)
     f_max = 0
     for f in offsets:
         f_max = max(f_max, f)
@@ -171,7 +191,10 @@ def _ttc_kernel(states, coords, risky, corners, cent, present, radius, alo, ahi,
                     if not _rects_intersect(box, corners[n, s]):
                         continue
                     ang = _angle_deg(x, y, h, cent[n, s, 0], cent[n, s, 1])
-                    if ang < ahead_deg or (risky[r, t] and not ang > behind_deg):
+                    if ang < ahead_deg or (not ang > behind_deg and (
+                        non_drivable[r, t] or rear_in_intersection[r, t]
+                        or _multiple_lanes(coords, r, t, memo, seen, counts, lanes)
+                    )):
                         out[r] = 0.0
                         done = True
                         break
@@ -184,29 +207,29 @@ def _ttc_kernel(states, coords, risky, corners, cent, present, radius, alo, ahi,
 
 
 def no_at_fault_collisions(
-    states: np.ndarray, coords: np.ndarray, areas: EgoAreas, obs: Observation, config: ScorerConfig
+    states: np.ndarray, coords: np.ndarray, areas: EgoAreas, obs: Observation, lanes: PolygonIndex, config: ScorerConfig
 ) -> np.ndarray:
     """(K,) NC in {0, 0.5, 1} over steps 0..T-1 against ``obs`` (its first T steps)."""
     k, t = states.shape[:2]
     if len(obs.ids) == 0:
         return np.ones(k)
     return _nc_kernel(
-        states, coords, areas.multiple_lanes | areas.non_drivable, obs.corners, obs.centroids, obs.present,
+        states, coords, areas.non_drivable, areas.multi_memo, lanes.arrays(), obs.corners, obs.centroids, obs.present,
         obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
     )
 
 
 def time_to_collision(
-    states: np.ndarray, coords: np.ndarray, areas: EgoAreas, obs: Observation, last_step: int, config: ScorerConfig
+    states: np.ndarray, coords: np.ndarray, areas: EgoAreas, obs: Observation, lanes: PolygonIndex, last_step: int,
+    config: ScorerConfig,
 ) -> np.ndarray:
     """(K,) TTC in {0, 1}: loop t = 0..last_step, projections ``config.ttc_future_steps`` (0.1 s steps)."""
     k = states.shape[0]
     if len(obs.ids) == 0:
         return np.ones(k)
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
-    risky = areas.multiple_lanes | areas.non_drivable | areas.rear_in_intersection
     return _ttc_kernel(
-        states, coords, risky, obs.corners, obs.centroids, obs.present, obs.radius,
+        states, coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(), obs.corners, obs.centroids, obs.present, obs.radius,
         obs.bounds_lo, obs.bounds_hi, last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )
