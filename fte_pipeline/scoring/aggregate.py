@@ -10,7 +10,9 @@ from fte_pipeline.scoring.config import ScorerConfig
 FILTERED_COLUMNS = ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc", "ec")
 
 
-def ego_progress_v2(raw: np.ndarray, mult: np.ndarray, ref_raw: float, ref_mult: float, config: ScorerConfig) -> np.ndarray:
+def ego_progress_v2(
+    raw: np.ndarray, mult: np.ndarray, ref_raw: float, ref_mult: float, config: ScorerConfig
+) -> np.ndarray:
     """(K,) HEAD EP: pairwise with the reference, Z = max(raw * NC*DAC*DDC*TLC), clip(raw / Z, 0, 1) if Z > 5 m."""
     z = np.maximum(raw * mult, ref_raw * ref_mult)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -18,7 +20,9 @@ def ego_progress_v2(raw: np.ndarray, mult: np.ndarray, ref_raw: float, ref_mult:
     return np.where(z > config.progress_distance_threshold, ep, 1.0)
 
 
-def ego_progress_v1(raw: np.ndarray, mult: np.ndarray, ref_raw: float, ref_mult: float, config: ScorerConfig) -> np.ndarray:
+def ego_progress_v1(
+    raw: np.ndarray, mult: np.ndarray, ref_raw: float, ref_mult: float, config: ScorerConfig
+) -> np.ndarray:
     """(K,) v1.1 EP: masked = raw * NC*DAC; masked / max(masked, reference) if that max > 5 m else 1 (0 if masked out)."""
     masked = raw * mult
     z = np.maximum(masked, ref_raw * ref_mult)
@@ -27,7 +31,9 @@ def ego_progress_v1(raw: np.ndarray, mult: np.ndarray, ref_raw: float, ref_mult:
     return np.where(z > config.progress_distance_threshold, ep, np.where(mult == 0, 0.0, 1.0))
 
 
-def pdms_v1(nc: np.ndarray, dac: np.ndarray, ep: np.ndarray, ttc: np.ndarray, c: np.ndarray, config: ScorerConfig) -> np.ndarray:
+def pdms_v1(
+    nc: np.ndarray, dac: np.ndarray, ep: np.ndarray, ttc: np.ndarray, c: np.ndarray, config: ScorerConfig
+) -> np.ndarray:
     """(K,) PDMS v1.1 = NC * DAC * (5 EP + 5 TTC + 2 C) / 12."""
     w = config.weight_ep + config.weight_ttc + config.weight_c
     return nc * dac * (config.weight_ep * ep + config.weight_ttc * ttc + config.weight_c * c) / w

@@ -87,7 +87,8 @@ def _given_reference(ctx: SceneContext, config: ScorerConfig, reference: np.ndar
 
 def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
     finite = np.isfinite(candidates).all(axis=(1, 2))
-    absurd = np.abs(np.nan_to_num(candidates[..., :2], nan=0.0, posinf=0.0, neginf=0.0)).max(axis=(1, 2)) > MAX_ABS_COORD
+    xy = np.nan_to_num(candidates[..., :2], nan=0.0, posinf=0.0, neginf=0.0)
+    absurd = np.abs(xy).max(axis=(1, 2)) > MAX_ABS_COORD
     errors = [
         "" if f and not a else ("non-finite pose value (NaN/inf)" if not f else f"pose beyond {MAX_ABS_COORD:g} m")
         for f, a in zip(finite, absurd)
@@ -95,7 +96,10 @@ def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
     return finite & ~absurd, errors
 
 
-def _columns(raw: dict[str, np.ndarray], r: dict[str, float], config: ScorerConfig, human: dict[str, float] | None) -> dict:
+def _columns(
+    raw: dict[str, np.ndarray], r: dict[str, float], config: ScorerConfig, human: dict[str, float] | None
+) -> dict[str, np.ndarray]:
+    """Score columns of the candidates from their raw metrics, the reference's (r) and the human's."""
     mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
     ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
     cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
@@ -136,9 +140,13 @@ def score_trajectories(
     if reference is not None:
         reference = np.asarray(reference, dtype=np.float64)
         if reference.shape != (NUM_FUTURE, 3) or not np.isfinite(reference).all():
-            raise ValueError(f"scene {scene.token}: reference must be a finite ({NUM_FUTURE}, 3) array, got {reference.shape}")
+            raise ValueError(
+                f"scene {scene.token}: reference must be a finite ({NUM_FUTURE}, 3) array, got {reference.shape}"
+            )
     if previous_states is not None and np.shape(previous_states) != (len(cand), 41, 11):
-        raise ValueError(f"scene {scene.token}: previous_states must be ({len(cand)}, 41, 11), got {np.shape(previous_states)}")
+        raise ValueError(
+            f"scene {scene.token}: previous_states must be ({len(cand)}, 41, 11), got {np.shape(previous_states)}"
+        )
     ctx = scene_context(scene, config)
     valid, errors = _validate_rows(cand)
     k = len(cand)

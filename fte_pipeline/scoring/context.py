@@ -135,7 +135,9 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     drivable_idx = m.areas_of(*DRIVABLE_LAYERS)
     drivable_idx = [i for i in drivable_idx if len(m.area_polygons[int(i)]) >= 3]
     if not drivable_idx:
-        raise ScoringInputError(scene.token, "map has no drivable-area polygon (ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE)")
+        raise ScoringInputError(
+            scene.token, "map has no drivable-area polygon (ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE)"
+        )
     centerline = np.asarray(scene.route.centerline, dtype=np.float64).reshape(-1, 3)
     if len(centerline) < 2 or not np.isfinite(centerline).all():
         raise ScoringInputError(scene.token, "route has no centerline (need >= 2 finite points)")

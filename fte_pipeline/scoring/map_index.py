@@ -326,7 +326,9 @@ def _any_of_kernel(points, edges, edge_start, band_start, band_edge, origin, cel
             c = iy * nx + ix
             for j in range(cell_start[c], cell_start[c + 1]):
                 p = pair_poly[j]
-                if subset[p] and (pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny)):
+                if subset[p] and (
+                    pair_inside[j] or _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny)
+                ):
                     out[q] = True
                     break
         else:

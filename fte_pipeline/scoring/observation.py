@@ -103,17 +103,18 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
     half_l = np.abs(agents.sizes[:, 0]) / 2 if n else np.zeros(0)
     half_w = np.abs(agents.sizes[:, 1]) / 2 if n else np.zeros(0)
     corners = ego_geometry.box_corners(x, y, h, half_l[:, None], half_w[:, None])
+    centres, radius = np.stack([x, y], axis=-1), np.hypot(half_l, half_w)
     obs = Observation(
         ids=np.asarray(agents.ids),
         corners=corners,
-        centroids=np.stack([x, y], axis=-1),
+        centroids=centres,
         present=present,
-        radius=np.hypot(half_l, half_w),
+        radius=radius,
         is_agent=is_agent,
         speed=speed,
         velocity=velocity,
-        bounds_lo=np.where(present[..., None], np.stack([x, y], -1), np.inf).min(axis=1) - np.hypot(half_l, half_w)[:, None],
-        bounds_hi=np.where(present[..., None], np.stack([x, y], -1), -np.inf).max(axis=1) + np.hypot(half_l, half_w)[:, None],
+        bounds_lo=np.where(present[..., None], centres, np.inf).min(axis=1) - radius[:, None],
+        bounds_hi=np.where(present[..., None], centres, -np.inf).max(axis=1) + radius[:, None],
     ).select(seen_any)
     if log_replay and len(obs.ids):
         ego0 = ego_geometry.ego_coords(np.zeros(3))[:4]

@@ -69,7 +69,8 @@ def driving_direction_compliance(coords: np.ndarray, areas: EgoAreas, config: Sc
     idx = np.arange(step.shape[1])
     window = csum[:, idx + 1] - csum[:, np.maximum(idx - h, 0)]
     worst = window.max(axis=1)
-    return np.where(worst < config.ddc_compliance_threshold, 1.0, np.where(worst < config.ddc_violation_threshold, 0.5, 0.0))
+    half = np.where(worst < config.ddc_violation_threshold, 0.5, 0.0)
+    return np.where(worst < config.ddc_compliance_threshold, 1.0, half)
 
 
 def raw_progress(ctx: SceneContext, coords: np.ndarray) -> np.ndarray:

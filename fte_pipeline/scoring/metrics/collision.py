@@ -215,7 +215,8 @@ def no_at_fault_collisions(
         return np.ones(k)
     return _nc_kernel(
         states, coords, areas.non_drivable, areas.multi_memo, lanes.arrays(), obs.corners, obs.centroids, obs.present,
-        obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed, config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
+        obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed,
+        config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
     )
 
 
@@ -229,7 +230,8 @@ def time_to_collision(
         return np.ones(k)
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
     return _ttc_kernel(
-        states, coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(), obs.corners, obs.centroids, obs.present, obs.radius,
+        states, coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(),
+        obs.corners, obs.centroids, obs.present, obs.radius,
         obs.bounds_lo, obs.bounds_hi, last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )

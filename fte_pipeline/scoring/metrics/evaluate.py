@@ -27,7 +27,9 @@ def raw_metrics(
         "dac": area.drivable_area_compliance(areas),
         "ddc": area.driving_direction_compliance(coords, areas, config, head=True),
         "tlc": collision.traffic_light_compliance(coords, ctx.red_lights),
-        "ttc": collision.time_to_collision(states, coords, areas, ctx.obs_v2, ctx.lanes, config.ttc_last_step_v2, config),
+        "ttc": collision.time_to_collision(
+            states, coords, areas, ctx.obs_v2, ctx.lanes, config.ttc_last_step_v2, config
+        ),
         "lk": area.lane_keeping(ctx, coords, areas, config),
         "hc": comfort.history_comfort(states, ctx.history if use_history else None),
         "ec": np.full(len(states), np.nan),
@@ -36,7 +38,9 @@ def raw_metrics(
     if with_v1:
         out["nc_v1"] = collision.no_at_fault_collisions(states, coords, areas, ctx.obs_v1, ctx.lanes, config)
         out["ddc_v1"] = area.driving_direction_compliance(coords, areas, config, head=False)
-        out["ttc_v1"] = collision.time_to_collision(states, coords, areas, ctx.obs_v1, ctx.lanes, config.ttc_last_step_v1, config)
+        out["ttc_v1"] = collision.time_to_collision(
+            states, coords, areas, ctx.obs_v1, ctx.lanes, config.ttc_last_step_v1, config
+        )
         out["c"] = comfort.comfort_v1(states)
     if previous is not None:
         out["ec"] = comfort.extended_comfort(states, previous[0], previous[1], config)

@@ -28,7 +28,8 @@ def segments_intersect(p1, p2, q1, q2) -> np.ndarray:
     """(...,) closed segments p1-p2 and q1-q2 (each (..., 2)) intersect (touching included)."""
 
     def orient(a, b, c):
-        return np.sign((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
+        cross = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+        return np.sign(cross)
 
     def on_seg(a, b, c):  # c collinear with a-b: inside its bbox
         return (
