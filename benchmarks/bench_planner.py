@@ -108,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=32)
     ap.add_argument("--noise-scales", type=float, nargs="+", default=[1.0, 1.5, 2.0])
     ap.add_argument("--no-pdms", action="store_true", help="skip PDM scoring")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra train-planner options, e.g. d_model=96")
     args = ap.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     train_opts = {"max_minutes": args.max_minutes, "threads": args.threads}
     if args.epochs:
         train_opts["epochs"] = args.epochs
+    train_opts.update(item.split("=", 1) for item in args.set)
     start = time.perf_counter()
     trained = run_stage("train-planner", run, train_opts, device=args.device, show_progress=False)
     train_s = time.perf_counter() - start

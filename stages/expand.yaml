@@ -4,7 +4,7 @@ planner: ''                         # 'module:Class' of another planner (see pla
 checkpoint: ''                      # planner checkpoint; empty: <run>/train-planner/planner.pt
 k: 32                               # intra-intent samples per scene (scene's own command)
 k_inter: 32                         # inter-intent samples per alternative intent of a challenging scene
-noise_scales: [1.0]                 # noise-std multipliers; every scale is sampled
+noise_scales: [1.0, 1.5]            # noise-std multipliers; every scale is sampled
 num_steps: 5                        # DDIM steps (leading spacing over T=100)
 eta: 1.0                            # DDIM eta (1.0 as in ReCogDrive)
 noise_clip: 1.0                     # clamp each injected standard normal draw to +-this before scaling (0: no clamp)

@@ -1,15 +1,15 @@
 # train-planner: diffusion planner training (values equal TrainPlannerConfig defaults).
 # Demo size: trains in about 2-3 minutes on 2 CPU cores. Scale up for navtrain on a GPU with e.g.
 #   fte train-planner --device cuda --epochs 200 --max-minutes 600 --batch-size 512 --d-model 256 --num-layers 6
-epochs: 40                          # training epochs over the (augmented) training scenes
+epochs: 60                          # training epochs over the (augmented) training scenes
 max_minutes: 4.0                    # wall-clock bound: stop at the first epoch end past this (then the result depends on machine speed)
 batch_size: 64                      # training batch size (scenes)
 lr: 0.001                           # AdamW peak learning rate (linear warmup, cosine decay)
-weight_decay: 0.0001                # AdamW weight decay
+weight_decay: 0.05                  # AdamW weight decay
 warmup_steps: 100                   # linear learning-rate warmup steps
 val_fraction: 0.2                   # share of logs held out for validation (at least one log when there are two or more)
 mirror: true                        # add each training scene mirrored about the ego x axis (left <-> right command)
-agent_dropout: 0.1                  # probability of hiding each agent token in a training example
+agent_dropout: 0.3                  # probability of hiding each agent token in a training example
 keep_best: true                     # keep the weights of the epoch with the lowest validation loss (early stopping)
 noisings: 4                         # (timestep, noise) draws per scene per step; one scene encoding serves them all
 normalization: navsim               # trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)

@@ -54,7 +54,7 @@ class ExpandConfig:
     checkpoint: str = field(default="", metadata={"help": f"planner checkpoint; empty: <run>/train-planner/{CHECKPOINT_NAME}"})
     k: int = field(default=32, metadata={"help": "intra-intent samples per scene (scene's own command)"})
     k_inter: int = field(default=32, metadata={"help": "inter-intent samples per alternative intent of a challenging scene"})
-    noise_scales: list[float] = field(default_factory=lambda: [1.0], metadata={"help": "noise-std multipliers; every scale is sampled"})
+    noise_scales: list[float] = field(default_factory=lambda: [1.0, 1.5], metadata={"help": "noise-std multipliers; every scale is sampled"})
     num_steps: int = field(default=5, metadata={"help": "DDIM steps (leading spacing over T=100)"})
     eta: float = field(default=1.0, metadata={"help": "DDIM eta (1.0 as in ReCogDrive)"})
     noise_clip: float = field(default=1.0, metadata={"help": "clamp each injected standard normal draw to +-this before scaling (0: no clamp)"})

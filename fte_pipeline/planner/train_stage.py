@@ -34,17 +34,17 @@ CHECKPOINT_NAME = "planner.pt"
 
 @dataclass
 class TrainPlannerConfig:
-    epochs: int = field(default=40, metadata={"help": "training epochs over the (augmented) training scenes"})
+    epochs: int = field(default=60, metadata={"help": "training epochs over the (augmented) training scenes"})
     max_minutes: float = field(
         default=4.0, metadata={"help": "wall-clock bound: stop at the first epoch end past this (then the result depends on machine speed)"}
     )
     batch_size: int = field(default=64, metadata={"help": "training batch size (scenes)"})
     lr: float = field(default=1e-3, metadata={"help": "AdamW peak learning rate (linear warmup, cosine decay)"})
-    weight_decay: float = field(default=1e-4, metadata={"help": "AdamW weight decay"})
+    weight_decay: float = field(default=0.05, metadata={"help": "AdamW weight decay"})
     warmup_steps: int = field(default=100, metadata={"help": "linear learning-rate warmup steps"})
     val_fraction: float = field(default=0.2, metadata={"help": "share of logs held out for validation (at least one log when there are two or more)"})
     mirror: bool = field(default=True, metadata={"help": "add each training scene mirrored about the ego x axis (left <-> right command)"})
-    agent_dropout: float = field(default=0.1, metadata={"help": "probability of hiding each agent token in a training example"})
+    agent_dropout: float = field(default=0.3, metadata={"help": "probability of hiding each agent token in a training example"})
     keep_best: bool = field(default=True, metadata={"help": "keep the weights of the epoch with the lowest validation loss (early stopping)"})
     noisings: int = field(default=4, metadata={"help": "(timestep, noise) draws per scene per step; one scene encoding serves them all"})
     normalization: str = field(default="navsim", metadata={"help": "trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)"})
