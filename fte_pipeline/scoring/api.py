@@ -10,6 +10,7 @@ Rows with NaN/inf or absurd poses get ``valid=False``, every score 0 and the rea
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 
 import numpy as np
@@ -32,14 +33,22 @@ MAX_ABS_COORD = 1000.0
 
 
 class _LRU(OrderedDict):
+    """Bounded cache; lookups and inserts are locked (a value may be computed twice by racing threads)."""
+
+    def __init__(self):
+        super().__init__()
+        self._lock = threading.Lock()
+
     def get_or(self, key, size: int, make):
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
+        with self._lock:
+            if key in self:
+                self.move_to_end(key)
+                return self[key]
         value = make()
-        self[key] = value
-        while len(self) > max(size, 1):
-            self.popitem(last=False)
+        with self._lock:
+            value = self.setdefault(key, value)
+            while len(self) > max(size, 1):
+                self.popitem(last=False)
         return value
 
 
