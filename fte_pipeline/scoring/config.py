@@ -56,7 +56,7 @@ class ScorerConfig:
     ec_max_rms_yaw_rate: float = _f(0.1, "EC bound on RMS yaw-rate difference, rad/s")
     ec_max_rms_yaw_accel: float = _f(0.1, "EC bound on RMS yaw-acceleration difference, rad/s^2")
     # --- map index -----------------------------------------------------------------------------------
-    map_cell_size: float = _f(0.5, "map index grid cell size, m (affects speed only, never results)")
+    map_cell_size: float = _f(1.0, "map index grid cell size, m (affects speed and memory only, never results)")
     # --- PDM-Closed ----------------------------------------------------------------------------------
     pdm_fallback_target_speed: float = _f(
         15.0, "PDM-Closed target speed when the map has no speed limit (NAVSIM fallback_target_velocity), m/s"
