@@ -1,5 +1,8 @@
 """Vectorised scorer vs the slow reference path (reference_scorer.py) on random candidates.
 
+The reference computes comfort straight from scipy's savgol_filter, geometry with shapely, NC / TTC with the
+official loop structure, and the LQR with explicit matrices and pinv, so it shares no hot-path code.
+
 Budget-limited: the shapely reference costs ~0.2 s per rollout, so metrics are compared on a few
 hundred rollouts (real AV2 scenes when data/sample is present, plus a busy synthetic scene); the LQR
 simulation and the map index are compared on thousands.
@@ -108,4 +111,6 @@ def test_metrics_match_reference(which):
             np.testing.assert_array_equal(fast[name], [r[name] for r in slow], err_msg=f"{scene.token} {name}")
         np.testing.assert_allclose(fast["progress"], [r["progress"] for r in slow], atol=1e-6, rtol=0)
     if which == "busy":  # the random set must exercise the interesting branches
-        assert {0.0, 1.0} <= set(fast["nc"]) and 0.0 in fast["ttc"] and 0.0 in fast["dac"]
+        assert {0.0, 0.5, 1.0} <= set(fast["nc"]) and 0.0 in fast["ttc"]
+        for name in ("dac", "ddc", "tlc", "lk", "c", "hc"):
+            assert {0.0, 1.0} <= set(fast[name]), name

@@ -15,7 +15,8 @@ from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, MapLayer, Scene
 from fte_pipeline.scoring import ego_geometry, simulation as sim
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext, route_lane_set
-from fte_pipeline.scoring.metrics import comfort
+from fte_pipeline.scoring.metrics import comfort as fast_comfort
+from scipy.signal import savgol_filter
 from fte_pipeline.scoring.observation import Observation
 
 
@@ -95,6 +96,39 @@ def simulate_one(ref: np.ndarray, start: np.ndarray) -> np.ndarray:
         new[sim.AX] = a_new
         states.append(new)
     return np.array(states)
+
+
+# ---------------------------------------------------------------------------------------------- comfort
+def _sg(x: np.ndarray, window: int, poly: int, deriv: int = 0) -> np.ndarray:
+    return savgol_filter(x, min(window, len(x)), poly, deriv=deriv, delta=0.1)
+
+
+def _comfortable_ref(seq: np.ndarray, v1: bool) -> float:
+    """v1.1 C (``v1``) or HEAD HC of one (n, 11) state sequence, straight from scipy's savgol_filter."""
+    n = len(seq)
+    ax, ay = seq[:, sim.AX], seq[:, sim.AY]
+    heading = seq[:, sim.HEADING].copy()
+    for i in range(1, n):  # nuPlan phase_unwrap: remove whole turns between consecutive samples
+        heading[i:] -= 2 * np.pi * np.round((seq[i, sim.HEADING] - seq[i - 1, sim.HEADING]) / (2 * np.pi))
+    if v1:
+        lon, lat = _sg(ax, n, 2), _sg(ay, n, 2)
+        jerk = _sg(_sg(np.hypot(ax, ay), 8, 2), n, 2, 1)
+        lon_jerk = _sg(_sg(ax, 8, 2), n, 2, 1)
+    else:
+        ax_c = ax + ego_geometry.REAR_AXLE_TO_CENTER * (seq[:, sim.YAW_RATE] ** 2 + seq[:, sim.YAW_ACCEL])
+        lon, lat = _sg(ax_c, 8, 2), _sg(ay, 8, 2)
+        jerk = _sg(_sg(np.hypot(ax, ay), 8, 2), 15, 2, 1)
+        lon_jerk = _sg(_sg(ax_c, 8, 2), 15, 2, 1)
+    checks = [
+        (np.round(lon, 8), fast_comfort.MIN_LON_ACCEL, fast_comfort.MAX_LON_ACCEL),
+        (np.abs(np.round(lat, 8)), None, fast_comfort.MAX_ABS_LAT_ACCEL),
+        (np.abs(np.round(jerk, 8)), None, fast_comfort.MAX_ABS_MAG_JERK),
+        (np.abs(np.round(lon_jerk, 8)), None, fast_comfort.MAX_ABS_LON_JERK),
+        (np.abs(np.round(_sg(heading, 5, 3, 2), 8)), None, fast_comfort.MAX_ABS_YAW_ACCEL),
+        (np.abs(np.round(_sg(heading, 5, 2, 1), 8)), None, fast_comfort.MAX_ABS_YAW_RATE),
+    ]
+    ok = all((lo is None or (v > lo).all()) and (v < hi).all() for v, lo, hi in checks)
+    return float(ok)
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -234,8 +268,8 @@ def reference_raw_metrics(scene: Scene, ctx: SceneContext, states: np.ndarray, c
             break
     out["lk"] = lk
     out["progress"] = max(0.0, line.project(Point(coords[-1, 4])) - line.project(Point(coords[0, 4])))
-    out["c"] = float(comfort.comfort_v1(states[None])[0])
-    out["hc"] = float(comfort.history_comfort(states[None], ctx.history if use_history else None)[0])
+    out["c"] = _comfortable_ref(states, v1=True)
+    out["hc"] = 1.0 if not use_history else _comfortable_ref(np.concatenate([ctx.history, states]), v1=False)
     return out
 
 
