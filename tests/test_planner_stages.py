@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -113,3 +114,20 @@ def test_train_planner_stage_then_expand_with_its_checkpoint(tmp_path):
     zero = df[df.noise_scale == 0.0]
     assert all(len({tuple(p) for p in g.poses}) == 1 for _, g in zero.groupby("token"))
     assert torch.isfinite(torch.tensor(np.stack(df.poses.to_numpy()))).all()
+
+
+SAMPLE_AV2 = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
+
+
+@pytest.mark.skipif(not SAMPLE_AV2.is_dir(), reason="bundled sample data/sample/av2 missing")
+def test_train_planner_recuts_finer_windows_from_the_ingest_sources(tmp_path):
+    run = tmp_path / "run"
+    ingest = run_stage("ingest", run, {"sources": [{"type": "av2", "root": str(SAMPLE_AV2)}], "camera_windows": False}, show_progress=False)
+    assert ingest["status"] == "complete"
+    opts = {**TINY_TRAIN, "epochs": 1, "train_stride_s": 0.1, "val_fraction": 0.0, "mirror": False}
+    m = run_stage("train-planner", run, opts, show_progress=False)
+    assert m["status"] == "complete", m
+    fine = run_stage("ingest", run / "train-planner" / "windows", show_progress=False, options={**ingest["config"], "stride_s": 0.1})
+    assert all(s.get("skipped") for s in fine["shards"].values())  # the stage's own re-cut, reused
+    summary = json.loads((run / "train-planner" / "training.json").read_text())
+    assert summary["num_train_examples"] == fine["num_rows"] >= 4 * ingest["num_rows"]
