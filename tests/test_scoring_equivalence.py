@@ -3,9 +3,9 @@
 The reference computes comfort straight from scipy's savgol_filter, geometry with shapely, NC / TTC with the
 official loop structure, and the LQR with explicit matrices and pinv, so it shares no hot-path code.
 
-Budget-limited: the shapely reference costs ~0.2 s per rollout, so metrics are compared on a few
-hundred rollouts (real AV2 scenes when data/sample is present, plus a busy synthetic scene); the LQR
-simulation and the map index are compared on thousands.
+Budget-limited: the shapely reference costs ~0.1 s per rollout, so metrics are compared on 250 rollouts
+(3 real AV2 scenes when data/sample is present, plus a busy synthetic scene), the map index on 23,000
+points; docs/scoring.md reports a larger offline run (2,940 rollouts).
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def test_simulation_matches_matrix_reference():
     scene = _busy_scene()
     ctx = scene_context(scene)
     cands = _random_candidates(scene, 40, rng)
-    ref = sim.interpolate_poses(cands, ctx.start[:3])
+    ref = sim.interpolate_poses(cands, ctx.start[:3])  # LQR: 40 rollouts (the matrix reference is slow)
     fast = sim.simulate(ref, ctx.start)
     slow = np.array([simulate_one(r, ctx.start) for r in ref])
     np.testing.assert_allclose(fast, slow, atol=1e-6, rtol=0)
@@ -101,7 +101,7 @@ def test_metrics_match_reference(which):
     scenes = [_busy_scene()] if which == "busy" else _real_scenes(3)
     if not scenes:
         pytest.skip("data/sample/av2 not present")
-    per_scene = 40 if which == "busy" else 20
+    per_scene = 100 if which == "busy" else 50
     for scene in scenes:
         ctx = scene_context(scene, config)
         states = sim.simulate_poses(_random_candidates(scene, per_scene, rng), ctx.start)
