@@ -13,9 +13,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, AGENT_TYPES, Scene
 from fte_pipeline.scoring import ego_geometry
 from fte_pipeline.scoring.metrics.geometry import convex_intersects
@@ -60,62 +60,86 @@ class Observation:
         return Observation(*(getattr(self, f)[keep] for f in self.__dataclass_fields__))
 
 
+@numba.njit(cache=True)
+def _interpolate_tracks(poses, sighted, num_steps, half_l, half_w):
+    """Per track, boxes on the 0.1 s grid from its 2 Hz keyframe sightings (see the module docstring).
+
+    poses (N, F, 3) keyframe box centres / headings, sighted (N, F); returns corners (N, S, 4, 2) and
+    centres (N, S, 2) (NaN where absent), present (N, S) and the (N, 2) bounds of each track's boxes.
+    """
+    n, nf = sighted.shape
+    corners = np.full((n, num_steps, 4, 2), np.nan)
+    centres = np.full((n, num_steps, 2), np.nan)
+    present = np.zeros((n, num_steps), dtype=np.bool_)
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    radius = np.hypot(half_l, half_w)
+    for i in range(n):
+        count = 0
+        for f in range(nf):
+            count += sighted[i, f]
+        for s in range(num_steps):
+            f_lo, f_hi = s // KEYFRAME_STRIDE, (s + KEYFRAME_STRIDE - 1) // KEYFRAME_STRIDE
+            if count == 1:  # seen in exactly one keyframe: that box at every step
+                a = 0
+                while not sighted[i, a]:
+                    a += 1
+                b = a
+                w = 0.0
+            else:
+                a = f_lo
+                while a >= 0 and not sighted[i, a]:
+                    a -= 1
+                b = f_hi
+                while b < nf and not sighted[i, b]:
+                    b += 1
+                if a < 0 or b >= nf:
+                    continue
+                w = (s - KEYFRAME_STRIDE * a) / (KEYFRAME_STRIDE * (b - a)) if b > a else 0.0
+            x = poses[i, a, 0] + w * (poses[i, b, 0] - poses[i, a, 0])
+            y = poses[i, a, 1] + w * (poses[i, b, 1] - poses[i, a, 1])
+            dh = ((poses[i, b, 2] - poses[i, a, 2]) + np.pi) % (2.0 * np.pi) - np.pi
+            h = ((poses[i, a, 2] + w * dh) + np.pi) % (2.0 * np.pi) - np.pi
+            present[i, s] = True
+            centres[i, s, 0], centres[i, s, 1] = x, y
+            c, sn = np.cos(h), np.sin(h)
+            fx, fy, lx, ly = c * half_l[i], sn * half_l[i], -sn * half_w[i], c * half_w[i]
+            corners[i, s, 0, 0], corners[i, s, 0, 1] = x + fx + lx, y + fy + ly
+            corners[i, s, 1, 0], corners[i, s, 1, 1] = x - fx + lx, y - fy + ly
+            corners[i, s, 2, 0], corners[i, s, 2, 1] = x - fx - lx, y - fy - ly
+            corners[i, s, 3, 0], corners[i, s, 3, 1] = x + fx - lx, y + fy - ly
+            lo[i, 0], lo[i, 1] = min(lo[i, 0], x - radius[i]), min(lo[i, 1], y - radius[i])
+            hi[i, 0], hi[i, 1] = max(hi[i, 0], x + radius[i]), max(hi[i, 1], y + radius[i])
+    return corners, centres, present, lo, hi
+
+
 def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observation:
     """The observation over ``num_steps`` 0.1 s steps from t0 (51: v1.1, 41: HEAD with ``log_replay``)."""
     agents = scene.agents
-    n = len(agents)
-    last_frame = (num_steps - 1) // KEYFRAME_STRIDE
-    frames = AGENT_T0_INDEX + KEYFRAME_STRIDE * np.arange(last_frame + 1)
-    nf = len(frames)
-    poses = agents.poses[:, frames] if n else np.zeros((0, nf, 3))
-    sighted = (agents.valid[:, frames] if n else np.zeros((0, nf), bool)) & np.isfinite(poses).all(axis=2)
-    count = sighted.sum(axis=1)
-    seen_any = count > 0
-    fidx = np.arange(nf)
-    prev = np.maximum.accumulate(np.where(sighted, fidx, -1), axis=1)  # last sighting <= frame
-    nxt = np.minimum.accumulate(np.where(sighted, fidx, nf)[:, ::-1], axis=1)[:, ::-1]  # first sighting >= frame
-    steps = np.arange(num_steps)
-    lo = prev[:, steps // KEYFRAME_STRIDE]  # (N, S)
-    hi = nxt[:, (steps + KEYFRAME_STRIDE - 1) // KEYFRAME_STRIDE]
-    present = (lo >= 0) & (hi < nf)
-    lo_c, hi_c = np.clip(lo, 0, nf - 1), np.clip(hi, 0, nf - 1)
-    span = KEYFRAME_STRIDE * (hi_c - lo_c)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(span > 0, (steps[None, :] - KEYFRAME_STRIDE * lo_c) / np.maximum(span, 1), 0.0)
-    rows = np.arange(n)[:, None]
-    p_lo, p_hi = poses[rows, lo_c], poses[rows, hi_c]  # (N, S, 3)
-    x = p_lo[..., 0] + w * (p_hi[..., 0] - p_lo[..., 0])
-    y = p_lo[..., 1] + w * (p_hi[..., 1] - p_lo[..., 1])
-    h = wrap_angle(p_lo[..., 2] + w * wrap_angle(p_hi[..., 2] - p_lo[..., 2]))
-    single = count == 1  # seen in exactly one keyframe: that box at every step
-    if single.any():
-        only = np.argmax(sighted[single], axis=1)
-        p1 = poses[np.flatnonzero(single), only]
-        x[single], y[single], h[single] = p1[:, 0:1], p1[:, 1:2], p1[:, 2:3]
-        present[single] = True
-    x, y, h = (np.where(present, a, np.nan) for a in (x, y, h))
-    first = np.argmax(sighted, axis=1) if n else np.zeros(0, np.int64)
-    velocity = agents.velocities[np.arange(n), frames[first], :2] if n else np.zeros((0, 2))
-    speed = np.hypot(velocity[:, 0], velocity[:, 1])
-    is_agent = np.isin(agents.types.astype(str), AGENT_TYPES) if n else np.zeros(0, bool)
-    speed = np.where(is_agent, speed, 0.0)
+    frames = AGENT_T0_INDEX + KEYFRAME_STRIDE * np.arange((num_steps - 1) // KEYFRAME_STRIDE + 1)
+    poses = agents.poses[:, frames].reshape(len(agents), len(frames), 3)
+    sighted = agents.valid[:, frames].reshape(poses.shape[:2]) & np.isfinite(poses).all(axis=2)
+    seen = np.flatnonzero(sighted.any(axis=1))
+    poses, sighted = np.ascontiguousarray(poses[seen]), np.ascontiguousarray(sighted[seen])
+    half_l = np.abs(agents.sizes[seen, 0]) / 2
+    half_w = np.abs(agents.sizes[seen, 1]) / 2
+    corners, centres, present, lo, hi = _interpolate_tracks(poses, sighted, num_steps, half_l, half_w)
+    is_agent = np.isin(agents.types[seen].astype(str), AGENT_TYPES)
+    first = np.argmax(sighted, axis=1)
+    velocity = agents.velocities[seen, frames[first], :2].reshape(len(seen), 2)
     velocity = np.where(is_agent[:, None], velocity, 0.0)
-    half_l = np.abs(agents.sizes[:, 0]) / 2 if n else np.zeros(0)
-    half_w = np.abs(agents.sizes[:, 1]) / 2 if n else np.zeros(0)
-    corners = ego_geometry.box_corners(x, y, h, half_l[:, None], half_w[:, None])
-    centres, radius = np.stack([x, y], axis=-1), np.hypot(half_l, half_w)
     obs = Observation(
-        ids=np.asarray(agents.ids),
+        ids=np.asarray(agents.ids)[seen],
         corners=corners,
         centroids=centres,
         present=present,
-        radius=radius,
+        radius=np.hypot(half_l, half_w),
         is_agent=is_agent,
-        speed=speed,
+        speed=np.hypot(velocity[:, 0], velocity[:, 1]),
         velocity=velocity,
-        bounds_lo=np.where(present[..., None], centres, np.inf).min(axis=1) - radius[:, None],
-        bounds_hi=np.where(present[..., None], centres, -np.inf).max(axis=1) + radius[:, None],
-    ).select(seen_any)
+        bounds_lo=lo,
+        bounds_hi=hi,
+    )
     if log_replay and len(obs.ids):
         ego0 = ego_geometry.ego_coords(np.zeros(3))[:4]
         at_t0 = obs.present[:, 0]
