@@ -5,9 +5,10 @@
 2. For every held-out scene (0.5 s windows), k = 32 samples with the scene's own command at each noise
    scale: Quality (minADE / minFDE to the GT), Diversity (mean pairwise ADE / FDE), and the share of
    samples with PDMS > 0.95 (fte_pipeline.scoring.api.score_trajectories, when importable).
-3. Throughput: sampled trajectories per second (features + noise + 5 DDIM steps) for batches of 32
+3. Command switching: mean final pose of the samples for each of the four intents (noise scale 1.0).
+4. Throughput: sampled trajectories per second (features + noise + 5 DDIM steps) for batches of 32
    scenes x 32 samples on ``--device``.
-4. Pictures in runs/<run>/bench/: diversity against noise scale, BEV of the 32 samples for a few scenes,
+5. Pictures in runs/<run>/bench/: diversity against noise scale, BEV of the 32 samples for a few scenes,
    and one scene's samples for all four intents.
 
 Last line: ``samples_per_s=<float> minFDE32=<float> pFDE32=<float>`` (noise scale 1.0).
@@ -154,6 +155,13 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['noise_scale']:>6.2f} {r['min_ade']:>7.3f} {r['min_fde']:>7.3f} {r['mean_pade']:>7.3f} {r['mean_pfde']:>7.3f} "
               f"{r['share_pdms_gt_0.95']:>10.3f} {r['mean_pdms']:>9.3f}  ({r['scored_scenes']} scored)")
+    for intent in COMMANDS:  # command switching: where the samples end for each intent, over all held-out scenes
+        ends = np.concatenate([
+            planner.sample(scenes[i : i + 32], [intent] * len(scenes[i : i + 32]), args.k, 1.0,
+                           np.stack([sample_seeds(0, s.token, intent, 1.0, args.k) for s in scenes[i : i + 32]]))[:, :, -1]
+            for i in range(0, len(scenes), 32)
+        ])
+        print(f"intent {intent:>8}: final x {ends[..., 0].mean():6.2f} m, y {ends[..., 1].mean():6.2f} m, heading {ends[..., 2].mean():6.3f} rad (mean)")
     speed = _throughput(planner, scenes, args.k, repeats=3)
     out = run / "bench"
     out.mkdir(parents=True, exist_ok=True)
