@@ -10,6 +10,7 @@ warmup_steps: 100                   # linear learning-rate warmup steps
 val_fraction: 0.2                   # share of logs held out for validation (at least one log when there are two or more)
 mirror: true                        # add each training scene mirrored about the ego x axis (left <-> right command)
 agent_dropout: 0.3                  # probability of hiding each agent token in a training example
+command_dropout: 0.1                # probability of replacing a training example's command by 'unknown'
 keep_best: true                     # keep the weights of the epoch with the lowest validation loss (early stopping)
 noisings: 4                         # (timestep, noise) draws per scene per step; one scene encoding serves them all
 normalization: navsim               # trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)

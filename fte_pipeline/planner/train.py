@@ -1,7 +1,8 @@
 """Training loop of the denoiser: eps-prediction MSE on the cosine schedule (T = 100).
 
 x0 is the normalised (8, 3) logged future; t ~ Uniform{0..99}; x_t = sqrt(a_t) x0 + sqrt(1 - a_t) eps;
-loss = mean((eps_hat - eps)^2). AdamW with linear warmup and cosine decay, gradient-norm clip 1.0.
+loss = mean((eps_hat - eps)^2). Augmentations per step: agent-token dropout and command dropout (the
+command replaced by "unknown", so that intent means "no command", as in NAVSIM). AdamW with linear warmup and cosine decay, gradient-norm clip 1.0.
 Validation uses fixed timesteps and noise (seeded), so its loss curve is comparable across epochs.
 """
 
@@ -19,8 +20,10 @@ import torch
 from fte_pipeline.planner.model import TrajectoryDenoiser
 from fte_pipeline.planner.normalization import TrajectoryNormalizer
 from fte_pipeline.planner.schedule import NUM_TRAIN_TIMESTEPS, cosine_alphas_cumprod, q_sample
+from fte_pipeline.scene.datatypes import COMMANDS
 
 SCENE_KEYS = ("ego", "agents", "agent_mask", "lanes", "lane_mask")
+UNKNOWN = COMMANDS.index("unknown")
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,7 @@ class TrainSettings:
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     agent_dropout: float = 0.1
+    command_dropout: float = 0.1
     noisings: int = 4
     keep_best: bool = True
     seed: int = 0
@@ -137,6 +141,9 @@ def train_denoiser(
                 keep = torch.rand(batch["agent_mask"].shape, generator=gen).to(device) >= settings.agent_dropout
                 batch["agent_mask"] = batch["agent_mask"] & keep
                 batch["agents"] = batch["agents"] * batch["agent_mask"][..., None]
+            if settings.command_dropout > 0:  # teaches "unknown" as the command-free marginal
+                drop = torch.rand(idx.numel(), generator=gen).to(device) < settings.command_dropout
+                batch["command"] = torch.where(drop, torch.full_like(batch["command"], UNKNOWN), batch["command"])
             t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (idx.numel(), settings.noisings), generator=gen).to(device)
             eps = torch.randn((idx.numel(), settings.noisings, *x0.shape[1:]), generator=gen).to(device)
             for group in opt.param_groups:

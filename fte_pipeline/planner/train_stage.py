@@ -45,6 +45,7 @@ class TrainPlannerConfig:
     val_fraction: float = field(default=0.2, metadata={"help": "share of logs held out for validation (at least one log when there are two or more)"})
     mirror: bool = field(default=True, metadata={"help": "add each training scene mirrored about the ego x axis (left <-> right command)"})
     agent_dropout: float = field(default=0.3, metadata={"help": "probability of hiding each agent token in a training example"})
+    command_dropout: float = field(default=0.1, metadata={"help": "probability of replacing a training example's command by 'unknown'"})
     keep_best: bool = field(default=True, metadata={"help": "keep the weights of the epoch with the lowest validation loss (early stopping)"})
     noisings: int = field(default=4, metadata={"help": "(timestep, noise) draws per scene per step; one scene encoding serves them all"})
     normalization: str = field(default="navsim", metadata={"help": "trajectory box: 'navsim' (ReCogDrive's fixed NAVSIM box) or 'fit' (training data + 10 percent margin)"})
@@ -71,7 +72,7 @@ class TrainPlannerConfig:
         return ModelConfig(self.d_model, self.num_heads, self.num_layers, self.scene_layers, self.ffn_mult)
 
     def settings(self, seed: int) -> TrainSettings:
-        return TrainSettings(self.epochs, self.max_minutes, self.batch_size, self.lr, self.weight_decay, self.warmup_steps, self.agent_dropout, self.noisings, self.keep_best, seed)
+        return TrainSettings(self.epochs, self.max_minutes, self.batch_size, self.lr, self.weight_decay, self.warmup_steps, self.agent_dropout, self.command_dropout, self.noisings, self.keep_best, seed)
 
 
 def split_logs(log_ids: list[str], val_fraction: float, seed: int) -> tuple[set[str], set[str]]:
