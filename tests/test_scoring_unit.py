@@ -187,3 +187,16 @@ def test_ddc_intersection_exclusion_is_head_only():
     square = np.array([[-10.0, -1.75], [60.0, -1.75], [60.0, 8.75], [-10.0, 8.75]])
     row = _one(make_scene("1000000000000012", intersection=square), straight(10.0, lateral=5.8))
     assert row.ddc_v1 == 0.0 and row.ddc == 1.0
+
+
+def test_pdm_closed_stops_for_a_red_light():
+    from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+
+    scene = make_scene("1000000000000013", red_light_lane=True)
+    ctx = scene_context(scene, NO_FILTER)
+    front = ego_coords(pdm_closed_path(ctx, NO_FILTER))[:, [0, 3], 0]
+    assert front.max() < 30.0 < front.max() + 15.0  # stops short of the red connector at x = 30, not far away
+    t = EGO_FUTURE_TIMES
+    stop_short = np.stack([np.minimum(10.0 * t - 1.25 * t**2, 19.5), np.zeros(8), np.zeros(8)], 1)
+    row = _one(scene, stop_short)
+    assert row.tlc == 1.0 and 0.7 < row.ep <= 1.0  # normalised by the compliant reference, not by itself

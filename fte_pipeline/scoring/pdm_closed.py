@@ -42,19 +42,33 @@ def _sample(points: np.ndarray, heading: np.ndarray, progress: np.ndarray, s: np
 
 
 def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, progress: np.ndarray):
-    """Along-path start position (M,), speed (M,) and half length (M,) of objects on the path at t0."""
+    """Along-path start position (M,), speed (M,) and half length (M,) of what IDM must stay behind: objects
+    on the path at t0 and, like NAVSIM's PDM-Closed, red route lane polygons (static, at their first path point)."""
     obs = ctx.obs_v2
     at0 = obs.present[:, 0]
-    if not at0.any():
-        return np.zeros(0), np.zeros(0), np.zeros(0)
-    c = obs.centroids[at0, 0]
-    d = points[None, :, :] - c[:, None, :]
-    nearest = np.argmin(np.hypot(d[..., 0], d[..., 1]), axis=1)
-    dist = np.hypot(*(points[nearest] - c).T)
-    on_path = dist <= ego_geometry.HALF_WIDTH + obs.radius[at0]
-    tangent = np.stack([np.cos(heading[nearest]), np.sin(heading[nearest])], axis=1)
-    v_along = np.einsum("mc,mc->m", obs.velocity[at0], tangent)
-    return progress[nearest][on_path], np.maximum(v_along[on_path], 0.0), obs.radius[at0][on_path]
+    s_obj, v_obj, half = np.zeros(0), np.zeros(0), np.zeros(0)
+    if at0.any():
+        c = obs.centroids[at0, 0]
+        d = points[None, :, :] - c[:, None, :]
+        nearest = np.argmin(np.hypot(d[..., 0], d[..., 1]), axis=1)
+        dist = np.hypot(*(points[nearest] - c).T)
+        on_path = dist <= ego_geometry.HALF_WIDTH + obs.radius[at0]
+        tangent = np.stack([np.cos(heading[nearest]), np.sin(heading[nearest])], axis=1)
+        v_along = np.einsum("mc,mc->m", obs.velocity[at0], tangent)
+        s_obj, v_obj, half = progress[nearest][on_path], np.maximum(v_along[on_path], 0.0), obs.radius[at0][on_path]
+    red = ctx.red_lights
+    stops = []
+    for j, index in enumerate(red.indices):
+        if not red.active[j, 0]:
+            continue
+        inside = np.flatnonzero(index.contains_any(points))
+        if len(inside):
+            stops.append(progress[inside[0]])
+    if stops:
+        s_obj = np.concatenate([s_obj, stops])
+        v_obj = np.concatenate([v_obj, np.zeros(len(stops))])
+        half = np.concatenate([half, np.zeros(len(stops))])
+    return s_obj, v_obj, half
 
 
 @numba.njit(cache=True)
