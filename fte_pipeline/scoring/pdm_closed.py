@@ -3,7 +3,7 @@
 15 proposals = 3 paths (route centerline shifted laterally by ``pdm_lateral_offsets``) x 5 IDM target
 speeds (``pdm_speed_fractions`` x the speed limit; our maps have none, so NAVSIM's fallback 15 m/s is
 used). Each proposal's longitudinal profile comes from IDM behind the nearest object ahead on the path,
-objects forecast at constant velocity from their t0 state. Proposals are LQR-simulated, scored with
+objects forecast at constant velocity from their t0 state, red route lanes (at t0) being static objects. Proposals are LQR-simulated, scored with
 this scorer (HEAD metrics, no history => HC 1, EP normalised over all proposals, EC excluded), and the
 best proposal's simulated poses are the reference path.
 """
