@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 WHEEL_BASE = 3.089
@@ -15,30 +16,24 @@ CIRCUMRADIUS = float(np.hypot(HALF_LENGTH, HALF_WIDTH))
 FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT, CENTER = range(5)
 
 
-def box_corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, half_length, half_width) -> np.ndarray:
-    """(..., 4, 2) FL, RL, RR, FR corners of boxes centred at (x, y) with ``heading``."""
-    c, s = np.cos(heading), np.sin(heading)
-    fx, fy = c * half_length, s * half_length
-    lx, ly = -s * half_width, c * half_width
-    out = np.empty(np.shape(x) + (4, 2))
-    out[..., 0, 0] = x + fx + lx
-    out[..., 0, 1] = y + fy + ly
-    out[..., 1, 0] = x - fx + lx
-    out[..., 1, 1] = y - fy + ly
-    out[..., 2, 0] = x - fx - lx
-    out[..., 2, 1] = y - fy - ly
-    out[..., 3, 0] = x + fx - lx
-    out[..., 3, 1] = y + fy - ly
+@numba.njit(cache=True)
+def _ego_coords(poses: np.ndarray) -> np.ndarray:
+    out = np.empty((poses.shape[0], 5, 2))
+    for i in range(poses.shape[0]):
+        c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+        x, y = poses[i, 0] + REAR_AXLE_TO_CENTER * c, poses[i, 1] + REAR_AXLE_TO_CENTER * s
+        fx, fy, lx, ly = c * HALF_LENGTH, s * HALF_LENGTH, -s * HALF_WIDTH, c * HALF_WIDTH
+        out[i, 0, 0], out[i, 0, 1] = x + fx + lx, y + fy + ly
+        out[i, 1, 0], out[i, 1, 1] = x - fx + lx, y - fy + ly
+        out[i, 2, 0], out[i, 2, 1] = x - fx - lx, y - fy - ly
+        out[i, 3, 0], out[i, 3, 1] = x + fx - lx, y + fy - ly
+        out[i, 4, 0], out[i, 4, 1] = x, y
     return out
 
 
 def ego_coords(states: np.ndarray) -> np.ndarray:
     """(..., 5, 2) FL, RL, RR, FR, CENTER of the ego box from rear-axle poses ``states[..., :3]``."""
-    x, y, h = states[..., 0], states[..., 1], states[..., 2]
-    cx = x + REAR_AXLE_TO_CENTER * np.cos(h)
-    cy = y + REAR_AXLE_TO_CENTER * np.sin(h)
-    out = np.empty(np.shape(x) + (5, 2))
-    out[..., :4, :] = box_corners(cx, cy, h, HALF_LENGTH, HALF_WIDTH)
-    out[..., 4, 0] = cx
-    out[..., 4, 1] = cy
-    return out
+    states = np.asarray(states, dtype=np.float64)
+    lead = states.shape[:-1]
+    poses = np.ascontiguousarray(states[..., :3].reshape(-1, 3))
+    return _ego_coords(poses).reshape(lead + (5, 2))

@@ -506,9 +506,15 @@ def _project_kernel(points, pts, progress) -> np.ndarray:
     out = np.zeros(points.shape[0])
     ns = pts.shape[0] - 1
     for q in range(points.shape[0]):
+        px, py = points[q, 0], points[q, 1]
         best, best_s, best_t = np.inf, 0, 0.0
         for s in range(ns):
-            d, t = _segment_distance(points[q, 0], points[q, 1], pts, s)
+            # the distance to the segment is at least the distance to its bounding box: skip if that is worse
+            gx = max(min(pts[s, 0], pts[s + 1, 0]) - px, px - max(pts[s, 0], pts[s + 1, 0]), 0.0)
+            gy = max(min(pts[s, 1], pts[s + 1, 1]) - py, py - max(pts[s, 1], pts[s + 1, 1]), 0.0)
+            if gx >= best or gy >= best:
+                continue
+            d, t = _segment_distance(px, py, pts, s)
             if d < best:
                 best, best_s, best_t = d, s, t
         if ns >= 1:
