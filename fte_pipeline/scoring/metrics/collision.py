@@ -17,9 +17,8 @@ import numpy as np
 from fte_pipeline.scoring import ego_geometry
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights
-from fte_pipeline.scoring.map_index import PolygonIndex
+from fte_pipeline.scoring.map_index import PolygonIndex, box_membership
 from fte_pipeline.scoring.metrics.area import EgoAreas
-from fte_pipeline.scoring.map_index import box_membership
 from fte_pipeline.scoring.metrics.geometry import polygon_intersects_boxes
 from fte_pipeline.scoring.observation import Observation
 
@@ -86,7 +85,7 @@ def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
     steps 0..t_end-1 into ``near``; returns their count."""
     x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
     for t in range(t_end):
-        cx, cy = coords[r, t, 4, 0], coords[r, t, 4, 1]
+        cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
         x0, y0, x1, y1 = min(x0, cx), min(y0, cy), max(x1, cx), max(y1, cy)
     x0, y0, x1, y1 = x0 - margin, y0 - margin, x1 + margin, y1 + margin
     m = 0
@@ -112,7 +111,7 @@ def _nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present
         ignore[:] = False
         n_near = _near_objects(coords, r, t_n, reach, alo, ahi, near)
         for t in range(t_n):
-            ex, ey = coords[r, t, 4, 0], coords[r, t, 4, 1]
+            ex, ey = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
             for i in range(n_near):
                 n = near[i]
                 if ignore[n] or not present[n, t]:
@@ -131,8 +130,8 @@ def _nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present
                 elif _angle_deg(st[0], st[1], st[2], cent[n, t, 0], cent[n, t, 1]) > behind_deg:  # ACTIVE_REAR
                     at_fault = False
                 else:
-                    bumper[0] = coords[r, t, 0]
-                    bumper[1] = coords[r, t, 3]
+                    bumper[0] = coords[r, t, FL]
+                    bumper[1] = coords[r, t, FR]
                     at_fault = (  # ACTIVE_FRONT, or ACTIVE_LATERAL while in multiple lanes / off the drivable area
                         _segment_meets_rect(bumper, corners[n, t])
                         or non_drivable[r, t]
@@ -180,7 +179,7 @@ def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes,
                 for p in range(4):
                     box[p, 0] = coords[r, t, p, 0] + d * ch
                     box[p, 1] = coords[r, t, p, 1] + d * sh
-                ex, ey = coords[r, t, 4, 0] + d * ch, coords[r, t, 4, 1] + d * sh
+                ex, ey = coords[r, t, CENTER, 0] + d * ch, coords[r, t, CENTER, 1] + d * sh
                 for i in range(n_near):
                     n = near[i]
                     if ignore[n] or not present[n, s]:
