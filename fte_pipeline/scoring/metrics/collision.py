@@ -158,6 +158,17 @@ def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes,
     f_max = 0
     for f in offsets:
         f_max = max(f_max, f)
+    # Per object and step t: bounding box of its boxes over steps t .. t + f_max (a conservative prefilter).
+    win = np.empty((n_obj, last_step + 1, 4))
+    for n in range(n_obj):
+        for t in range(last_step + 1):
+            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+            for s in range(t, min(t + f_max, n_steps - 1) + 1):
+                if present[n, s]:
+                    x0, y0 = min(x0, cent[n, s, 0] - radius[n]), min(y0, cent[n, s, 1] - radius[n])
+                    x1, y1 = max(x1, cent[n, s, 0] + radius[n]), max(y1, cent[n, s, 1] + radius[n])
+            win[n, t, 0], win[n, t, 1], win[n, t, 2], win[n, t, 3] = x0, y0, x1, y1
+    cand = np.empty(n_obj, dtype=np.int64)
     for r in range(k):
         ignore[:] = False
         v_max = 0.0
@@ -171,6 +182,19 @@ def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes,
             if v < stopped:
                 continue
             ch, sh = math.cos(h), math.sin(h)
+            # objects whose window box meets the box swept by the projected ego centre (+ reach) at this t
+            cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
+            ex1, ey1 = cx + v * f_max * dt * ch, cy + v * f_max * dt * sh
+            sx0, sy0 = min(cx, ex1) - reach, min(cy, ey1) - reach
+            sx1, sy1 = max(cx, ex1) + reach, max(cy, ey1) + reach
+            n_cand = 0
+            for i in range(n_near):
+                n = near[i]
+                if sx0 <= win[n, t, 2] and sx1 >= win[n, t, 0] and sy0 <= win[n, t, 3] and sy1 >= win[n, t, 1]:
+                    cand[n_cand] = n
+                    n_cand += 1
+            if n_cand == 0:
+                continue
             for f in offsets:
                 s = t + f
                 if s >= n_steps:
@@ -179,9 +203,9 @@ def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes,
                 for p in range(4):
                     box[p, 0] = coords[r, t, p, 0] + d * ch
                     box[p, 1] = coords[r, t, p, 1] + d * sh
-                ex, ey = coords[r, t, CENTER, 0] + d * ch, coords[r, t, CENTER, 1] + d * sh
-                for i in range(n_near):
-                    n = near[i]
+                ex, ey = cx + d * ch, cy + d * sh
+                for i in range(n_cand):
+                    n = cand[i]
                     if ignore[n] or not present[n, s]:
                         continue
                     lim = reach + radius[n]
