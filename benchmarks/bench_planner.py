@@ -106,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-minutes", type=float, default=3.0, help="training wall-clock bound")
     ap.add_argument("--epochs", type=int, default=None, help="override the train-planner epochs")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="sampling precision of the planner")
     ap.add_argument("--k", type=int, default=32)
     ap.add_argument("--noise-scales", type=float, nargs="+", default=[1.0, 1.5, 2.0])
     ap.add_argument("--no-pdms", action="store_true", help="skip PDM scoring")
@@ -126,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(trained["shards"], indent=2, default=str))
         return 1
     summary = json.loads((run / "train-planner" / "training.json").read_text())
-    planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"), args.device)
+    planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"), args.device, precision=args.precision)
     held_out = set(summary["val_logs"])
     shards = [run / "ingest" / name for name in sorted(ingest["shards"])]
     scenes = [s for p in shards for s in read_scenes(p) if s.log_id in held_out]
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     turn = next((s for s in scenes if s.ego.command_name != "straight"), scenes[0])
     per_intent = {i: planner.sample([turn], [i], 16, 1.0, sample_seeds(0, turn.token, i, 1.0, 16)[None])[0] for i in COMMANDS}
     _plots(out, args.noise_scales, rows, [(scenes[i], first[i]) for i in picks], (turn, per_intent))
-    (out / "results.json").write_text(json.dumps({"rows": rows, "samples_per_s": speed, "device": args.device,
+    (out / "results.json").write_text(json.dumps({"rows": rows, "samples_per_s": speed, "device": args.device, "precision": args.precision,
                                                   "threads": torch.get_num_threads(), "train": {k: summary[k] for k in
                                                   ("epochs_run", "stopped_by", "num_train_examples", "seconds")}}, indent=2) + "\n")
     ref = next((r for r in rows if r["noise_scale"] == 1.0), rows[0])

@@ -13,4 +13,5 @@ scale_initial_noise: true           # also scale the initial latent (noise_scale
 inter_intents: [straight, left, right, unknown]  # intents tried in challenging scenes
 challenging_tokens_file: ''         # text file of challenging scene tokens (one a line), used with or instead of the filter stage
 batch_groups: 32                    # (scene, intent) groups per planner call
+precision: fp32                     # network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)
 threads: 0                          # torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)

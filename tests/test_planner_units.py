@@ -143,3 +143,16 @@ def test_load_planner_module_class():
         load_planner("no_colon", "")
     with pytest.raises(ValueError, match="has no class"):
         load_planner("planner_fixtures:Nope", "")
+
+
+def test_bf16_precision_is_close_to_fp32():
+    fp32 = _planner()
+    bf16 = DiffusionPlanner(fp32.model, fp32.normalizer, DDIMSampler(), precision="bf16")
+    scenes = make_scenes(2)
+    seeds = _seeds(scenes, "left", 1.0, 4)
+    a = fp32.sample(scenes, ["left"] * 2, 4, 1.0, seeds)
+    b = bf16.sample(scenes, ["left"] * 2, 4, 1.0, seeds)
+    assert b.dtype == np.float64 and np.isfinite(b).all()
+    assert 0 < np.abs(a - b).max() < 2.0
+    with pytest.raises(ValueError, match="precision"):
+        DiffusionPlanner(fp32.model, fp32.normalizer, precision="fp16")

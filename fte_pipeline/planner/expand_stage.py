@@ -63,6 +63,7 @@ class ExpandConfig:
     inter_intents: list[str] = field(default_factory=lambda: ["straight", "left", "right", "unknown"], metadata={"help": "intents tried in challenging scenes"})
     challenging_tokens_file: str = field(default="", metadata={"help": "text file of challenging scene tokens (one a line), used with or instead of the filter stage"})
     batch_groups: int = field(default=32, metadata={"help": "(scene, intent) groups per planner call"})
+    precision: str = field(default="fp32", metadata={"help": "network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)"})
 
 
@@ -131,7 +132,8 @@ class ExpandStage(Stage):
         return tasks
 
     def _sampler_options(self, config: ExpandConfig) -> tuple[tuple[str, Any], ...]:
-        return (
+        precision = () if config.planner else (("precision", config.precision),)
+        return precision + (
             ("num_steps", config.num_steps),
             ("eta", config.eta),
             ("noise_clip", config.noise_clip),

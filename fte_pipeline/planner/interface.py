@@ -26,6 +26,8 @@ from fte_pipeline.planner.normalization import TrajectoryNormalizer
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod
 from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
 
+PRECISIONS = ("fp32", "bf16")
+
 
 @runtime_checkable
 class Planner(Protocol):
@@ -71,18 +73,28 @@ def draw_noise(seeds: np.ndarray, num_draws: int, device: str | torch.device = "
 class DiffusionPlanner:
     """Our conditional DDIM trajectory planner (see :mod:`fte_pipeline.planner.model`)."""
 
-    def __init__(self, model: TrajectoryDenoiser, normalizer: TrajectoryNormalizer, sampler: DDIMSampler | None = None, device: str = "cpu"):
+    def __init__(
+        self, model: TrajectoryDenoiser, normalizer: TrajectoryNormalizer, sampler: DDIMSampler | None = None, device: str = "cpu",
+        precision: str = "fp32",
+    ):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.model = model.to(device).eval()
         self.normalizer = normalizer
         self.sampler = sampler or DDIMSampler()
         self.device = device
+        self.precision = precision
         self.alphas_cumprod = cosine_alphas_cumprod()
 
     @classmethod
-    def load(cls, checkpoint: str, device: str = "cpu", **sampler_options: Any) -> "DiffusionPlanner":
-        """From a train-planner checkpoint; ``sampler_options`` are :class:`DDIMSampler` fields."""
+    def load(cls, checkpoint: str, device: str = "cpu", precision: str = "fp32", **sampler_options: Any) -> "DiffusionPlanner":
+        """From a train-planner checkpoint; ``sampler_options`` are :class:`DDIMSampler` fields.
+
+        ``precision`` "bf16" runs the network under bfloat16 autocast (about 1.7x faster on CPUs with
+        AVX512-BF16; trajectories differ from "fp32" by up to a few decimetres).
+        """
         model, normalizer, _ = load_checkpoint(checkpoint, device)
-        return cls(model, normalizer, DDIMSampler(**sampler_options), device)
+        return cls(model, normalizer, DDIMSampler(**sampler_options), device, precision)
 
     def features(self, scenes: Sequence[Scene], intents: Sequence[str]) -> dict[str, torch.Tensor]:
         """Batched model inputs for (scene, intent) pairs; raises FeatureError naming a bad scene."""
@@ -92,15 +104,16 @@ class DiffusionPlanner:
     @torch.inference_mode()
     def sample_features(self, feats: dict[str, torch.Tensor], noise: torch.Tensor, noise_scale: float) -> torch.Tensor:
         """Features of B groups and (B, k, steps + 1, 8, 3) noise -> (B, k, 8, 3) metres/radians (float32)."""
-        ctx = self.model.encode_scene(feats["ego"], feats["agents"], feats["agent_mask"], feats["lanes"], feats["lane_mask"])
         command = feats["command"]
         b = command.shape[0]
+        with torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            ctx = self.model.encode_scene(feats["ego"], feats["agents"], feats["agent_mask"], feats["lanes"], feats["lane_mask"])
 
-        def denoise(x: torch.Tensor, t: int) -> torch.Tensor:
-            return self.model(x, torch.full((b,), t, dtype=torch.long, device=x.device), command, ctx)
+            def denoise(x: torch.Tensor, t: int) -> torch.Tensor:
+                return self.model(x, torch.full((b,), t, dtype=torch.long, device=x.device), command, ctx).float()
 
-        x = self.sampler.sample(denoise, noise, noise_scale, self.alphas_cumprod)
-        return self.normalizer.denormalize(x)
+            x = self.sampler.sample(denoise, noise, noise_scale, self.alphas_cumprod)
+        return self.normalizer.denormalize(x.float())
 
     def sample(self, scenes: Sequence[Scene], intents: Sequence[str], k: int, noise_scale: float, seeds: np.ndarray) -> np.ndarray:
         seeds = np.asarray(seeds, dtype=np.int64)
