@@ -27,7 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from fte_pipeline.planner.interface import Planner, load_planner, sample_seeds
+from fte_pipeline.planner.interface import PRECISIONS, Planner, load_planner, sample_seeds
 from fte_pipeline.planner.train_stage import CHECKPOINT_NAME
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import poses_to_arrow
@@ -118,6 +118,8 @@ class ExpandStage(Stage):
                 raise ValueError(f"expand: inter_intents has {intent!r}; expected names from {COMMANDS}")
         if config.k < 0 or config.k_inter < 0 or not config.noise_scales or any(s < 0 for s in config.noise_scales):
             raise ValueError("expand: k and k_inter must be >= 0 and noise_scales a non-empty list of values >= 0")
+        if config.precision not in PRECISIONS:
+            raise ValueError(f"expand: precision {config.precision!r}; expected one of {PRECISIONS}")
         tasks = super().plan(config, ctx)
         extra = {}
         ckpt = self.checkpoint_path(config, ctx)
