@@ -12,8 +12,8 @@ DDIM step from t to t' (a = a_t, a' = a_t'), eta = 1 by default:
 
 ``noise_scale`` multiplies only the injected noise standard deviation; the mean is unchanged (the
 "scale the std of the Gaussian noise injected in the reverse steps" of Curious-VLA, applied the way
-ReCogDrive's sampler draws it: ``mean + std * z``). With ``scale_initial_noise`` (default) the initial latent x_T = noise_scale * z_T is
-scaled as well, so ``noise_scale = 0`` gives one deterministic trajectory per scene and intent; without
+ReCogDrive's sampler draws it: ``mean + std * z``). With ``scale_initial_noise`` (default) the initial
+latent x_T = noise_scale * z_T is scaled as well, so ``noise_scale = 0`` gives one deterministic trajectory per scene and intent; without
 it, x_T ~ N(0, I) always. Timesteps use "leading" spacing: 5 steps give [80, 60, 40, 20, 0]. After the
 loop x is clamped to +-``x0_clip``.
 """

@@ -1,7 +1,8 @@
 """``fte train-planner``: train the diffusion planner on the ingested scenes (a reduce stage).
 
-Reads every ``ingest`` shard, splits the scenes into train / validation **by log id** (seeded by the
-run seed), encodes them (:mod:`fte_pipeline.planner.features`, plus mirrored copies when ``mirror``),
+Reads every ``ingest`` shard (or, with ``train_stride_s`` > 0, windows re-cut at that finer stride by
+re-running the ingest stage with the run's own ingest configuration into ``<run>/train-planner/windows/``),
+splits the scenes into train / validation **by log id** (seeded by the run seed), encodes them (:mod:`fte_pipeline.planner.features`, plus mirrored copies when ``mirror``),
 trains (:mod:`fte_pipeline.planner.train`) on ``--device`` (cpu by default) and writes the artifacts
 ``planner.pt`` (config + normalization + weights), ``loss_curve.png`` and ``training.json`` (history,
 split, counts). Scenes that cannot be encoded are recorded as failures.
