@@ -2,7 +2,7 @@
 # Demo size: trains in about 2-3 minutes on 2 CPU cores. Scale up for navtrain on a GPU with e.g.
 #   fte train-planner --device cuda --epochs 200 --max-minutes 600 --batch-size 512 --d-model 256 --num-layers 6
 epochs: 60                          # training epochs over the (augmented) training scenes
-max_minutes: 4.0                    # wall-clock bound: stop at the first epoch end past this (then the result depends on machine speed)
+max_minutes: 0.0                    # optional wall-clock bound in minutes, 0 = none (a bound makes the result depend on machine speed)
 batch_size: 64                      # training batch size (scenes)
 lr: 0.001                           # AdamW peak learning rate (linear warmup, cosine decay)
 weight_decay: 0.05                  # AdamW weight decay

@@ -31,7 +31,7 @@ class TrainSettings:
     """Optimisation settings (see TrainPlannerConfig for their documentation)."""
 
     epochs: int = 60
-    max_minutes: float = 4.0
+    max_minutes: float = 0.0
     batch_size: int = 128
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -99,7 +99,7 @@ def train_denoiser(
 ) -> dict[str, Any]:
     """Trains ``model`` in place on stacked features (``stack_features`` output incl. ``target``).
 
-    Stops after ``settings.epochs`` epochs or at the first epoch end past ``max_minutes``. With
+    Stops after ``settings.epochs`` epochs or, when ``max_minutes`` > 0, at the first epoch end past it. With
     ``keep_best`` and validation data the weights of the epoch with the lowest validation loss are kept.
     Returns the history: per-epoch ``train_loss`` / ``val_loss``, ``best_epoch``, ``steps``, ``seconds``, ``stopped_by``.
     """
@@ -163,7 +163,7 @@ def train_denoiser(
                 best = {k: v.detach().clone() for k, v in model.state_dict().items()}
         if hasattr(bar, "set_postfix"):
             bar.set_postfix(loss=f"{history['train_loss'][-1]:.4f}", val=f"{history['val_loss'][-1]:.4f}" if history["val_loss"] else "-")
-        if time.perf_counter() - start > settings.max_minutes * 60 and len(history["train_loss"]) < settings.epochs:
+        if settings.max_minutes > 0 and time.perf_counter() - start > settings.max_minutes * 60 and len(history["train_loss"]) < settings.epochs:
             history["stopped_by"] = "max_minutes"
             break
     if best is not None:

@@ -37,7 +37,8 @@ CHECKPOINT_NAME = "planner.pt"
 class TrainPlannerConfig:
     epochs: int = field(default=60, metadata={"help": "training epochs over the (augmented) training scenes"})
     max_minutes: float = field(
-        default=4.0, metadata={"help": "wall-clock bound: stop at the first epoch end past this (then the result depends on machine speed)"}
+        default=0.0,
+        metadata={"help": "optional wall-clock bound in minutes, 0 = none: stop at the first epoch end past it (the result then depends on machine speed)"},
     )
     batch_size: int = field(default=64, metadata={"help": "training batch size (scenes)"})
     lr: float = field(default=1e-3, metadata={"help": "AdamW peak learning rate (linear warmup, cosine decay)"})
