@@ -10,7 +10,8 @@ import pyarrow.feather as feather
 import pytest
 
 from fte_pipeline.scene.datatypes import OBJECT_TYPES, MapLayer
-from fte_pipeline.sources.av2 import AV2MotionForecastingAdapter, AV2SensorAdapter, finite_difference, load_av2_map
+from fte_pipeline.sources.av2 import AV2MotionForecastingAdapter, AV2SensorAdapter, load_av2_map
+from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
 from fte_pipeline.sources.base import SourceError
 from fte_pipeline.sources.registry import get_adapter
 from fte_pipeline.sources.windowing import cut_windows
@@ -115,11 +116,32 @@ def test_bad_map_json_names_the_file(tmp_path):
     assert err.value.source == str(path) and "lane_segments.1" in err.value.field
 
 
-def test_finite_difference_uses_valid_neighbours_only():
+def test_masked_derivative_uses_valid_neighbours_only():
     x = np.array([[0.0], [1.0], [2.0], [np.nan], [10.0], [12.0]])
     valid = np.array([True, True, True, False, True, True])
-    v = finite_difference(x, valid, dt=1.0)
+    v = masked_derivative(x, valid, dt=1.0)
     np.testing.assert_allclose(v[:, 0], [1.0, 1.0, 1.0, 0.0, 2.0, 2.0])
+    batch = masked_derivative(np.array([[0.0, 1.0, 2.0, 9.0, 4.0, 5.0]])[..., None], valid[None], 0.1)[0, :, 0]
+    np.testing.assert_allclose(batch, [10.0, 10.0, 10.0, 0.0, 10.0, 10.0])
+
+
+def test_ego_dynamics_exact_on_smooth_motion_and_robust_to_jitter():
+    t = np.arange(60) * 0.1
+    heading = 0.3
+    s = 5.0 * t + 0.5 * 1.2 * t**2  # 5 m/s, accelerating at 1.2 m/s^2 along a straight line
+    poses = np.stack([s * np.cos(heading), s * np.sin(heading), np.full_like(t, heading)], axis=1)
+    vel, acc = ego_dynamics(poses)
+    np.testing.assert_allclose(vel[:, 0], 5.0 + 1.2 * t, atol=1e-9)
+    np.testing.assert_allclose(acc[:, 0], 1.2, atol=1e-9)
+    np.testing.assert_allclose(vel[:, 1], 0.0, atol=1e-9)
+    jitter = poses.copy()
+    jitter[::7, 0] += 0.05  # 5 cm localisation jumps: second differences would give +-10 m/s^2
+    _, acc_j = ego_dynamics(jitter)
+    assert np.abs(acc_j[:, 0] - 1.2).max() < 2.5
+    bad = poses.copy()
+    bad[10] = np.nan
+    vel_b, _ = ego_dynamics(bad)
+    assert np.isnan(vel_b[10]).all() and np.isfinite(np.delete(vel_b, 10, axis=0)).all()
 
 
 @pytest.mark.skipif(not SHARED_AV2.is_dir(), reason="../shared/data not available")

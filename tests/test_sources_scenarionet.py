@@ -18,7 +18,7 @@ from fte_pipeline.sources import nuscenes_raster
 from fte_pipeline.sources.base import SourceError
 from fte_pipeline.sources.registry import get_adapter
 from fte_pipeline.sources.safe_pickle import CorruptPickleError
-from fte_pipeline.sources.scenarionet import ScenarioNetAdapter, central_difference
+from fte_pipeline.sources.scenarionet import ScenarioNetAdapter
 from fte_pipeline.sources.windowing import WindowConfig, cut_windows
 
 REPO = Path(__file__).resolve().parents[1]
@@ -115,7 +115,11 @@ def test_recording_contract(sample_recordings):
     speed = np.linalg.norm(np.diff(rec.ego_poses[:, :2], axis=0), axis=1) / 0.1
     assert np.all(rec.ego_velocities[:, 0] > 0)
     assert np.abs(rec.ego_velocities[:, 1]).max() < 0.5
-    np.testing.assert_allclose(rec.ego_velocities[1:-1, 0], 0.5 * (speed[1:] + speed[:-1]), atol=0.05)
+    central = 0.5 * (speed[1:] + speed[:-1])
+    assert np.abs(rec.ego_velocities[1:-1, 0] - central).mean() < 0.3
+    # smoothed derivatives: the raw second differences of these poses spike past 7 m/s^2
+    raw_acc = np.diff(central) / 0.1
+    assert np.abs(raw_acc).max() > 5.0 and np.abs(rec.ego_accelerations[:, 0]).max() < 3.0
 
 
 def test_gt_future_of_moving_ego_goes_forward(sample_scenes):
@@ -317,13 +321,6 @@ def test_malformed_scenarios_raise_source_errors(tmp_path):
     bad_rate["metadata"]["sample_rate"] = 0.2
     with pytest.raises(SourceError, match="sample_rate"):
         _load(tmp_path, bad_rate)
-
-
-def test_central_difference_uses_valid_neighbours_only():
-    x = np.array([[0.0, 1.0, 2.0, 9.0, 4.0, 5.0]])[..., None]
-    valid = np.array([[True, True, True, False, True, True]])
-    v = central_difference(x, valid, 0.1)[0, :, 0]
-    np.testing.assert_allclose(v, [10.0, 10.0, 10.0, 0.0, 10.0, 10.0])
 
 
 # ------------------------------------------------------------------------------ ingest stage

@@ -27,6 +27,7 @@ import pyarrow.parquet as pq
 from fte_pipeline.geometry.se2 import vectors_to_local, wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_DT, MapData, MapLayer
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
+from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
 from fte_pipeline.sources.map_ops import build_map, centerline_from_boundaries, lane_polygon
 
 AV2_LICENSE = "CC BY-NC-SA 4.0 (Argoverse 2 terms of use)"
@@ -126,37 +127,6 @@ def _rotation_matrices(qw, qx, qy, qz) -> np.ndarray:
 
 def _yaw_of_matrix(r: np.ndarray) -> np.ndarray:
     return np.arctan2(r[..., 1, 0], r[..., 0, 0])
-
-
-def finite_difference(values: np.ndarray, valid: np.ndarray, dt: float = AGENT_DT) -> np.ndarray:
-    """Time derivative of (..., T, k) ``values`` on a uniform grid, using only valid neighbours.
-
-    Central difference where both neighbours are valid, one-sided where one is, 0 where none is.
-    """
-    prev_ok = np.zeros_like(valid)
-    next_ok = np.zeros_like(valid)
-    prev_ok[..., 1:] = valid[..., 1:] & valid[..., :-1]
-    next_ok[..., :-1] = valid[..., :-1] & valid[..., 1:]
-    v = np.where(valid[..., None], values, 0.0)
-    fwd = np.zeros_like(v)
-    bwd = np.zeros_like(v)
-    fwd[..., :-1, :] = (v[..., 1:, :] - v[..., :-1, :]) / dt
-    bwd[..., 1:, :] = (v[..., 1:, :] - v[..., :-1, :]) / dt
-    both = (prev_ok & next_ok)[..., None]
-    out = np.where(both, 0.5 * (fwd + bwd), np.where(next_ok[..., None], fwd, np.where(prev_ok[..., None], bwd, 0.0)))
-    return out
-
-
-def ego_dynamics(poses: np.ndarray, dt: float = AGENT_DT) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 2) body-frame velocity and acceleration of (T, 3) global rear-axle poses on a uniform grid."""
-    ok = np.isfinite(poses).all(axis=1)
-    vel_global = finite_difference(poses[:, :2], ok, dt)
-    acc_global = finite_difference(vel_global, ok, dt)
-    heading = np.where(ok, poses[:, 2], 0.0)
-    vel = vectors_to_local(vel_global, heading)
-    acc = vectors_to_local(acc_global, heading)
-    nan = ~ok[:, None]
-    return np.where(nan, np.nan, vel), np.where(nan, np.nan, acc)
 
 
 def _xy(points: list[dict], path: Path, where: str) -> np.ndarray:
@@ -307,7 +277,7 @@ class AV2SensorAdapter(SourceAdapter):
         poses[track_of_row, step] = np.stack([city_t[:, 0], city_t[:, 1], city_yaw], axis=1)
         valid = np.zeros((n, num_steps), dtype=bool)
         valid[track_of_row, step] = True
-        velocities = finite_difference(poses[..., :2], valid & np.isfinite(poses).all(axis=-1))
+        velocities = masked_derivative(poses[..., :2], valid & np.isfinite(poses).all(axis=-1))
         first = np.lexsort((step, track_of_row))
         first_row = first[np.concatenate([[True], np.diff(track_of_row[first]) != 0])]
         sizes = np.stack([ann["length_m"], ann["width_m"], ann["height_m"]], axis=1)[first_row].astype(np.float64)

@@ -23,8 +23,8 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
   (and its CAN-bus pose) is the midpoint of the rear axle, like AV2's ``city_SE3_egovehicle``, so
   those are used as is; Waymo and nuPlan store the box centre, which is moved back by
   ``EgoState.rear_axle_to_center`` (1.461 m, nuPlan's Pacifica; an approximation for Waymo).
-  Velocities and accelerations are central differences of the rear-axle positions, rotated into
-  the ego body frame of each step.
+  Ego velocities and accelerations are Savitzky-Golay derivatives of the rear-axle positions
+  (:func:`fte_pipeline.sources.kinematics.ego_dynamics`), in the ego body frame of each step.
   The last few steps of a nuScenes scenario, where the converter switches from the CAN-bus ego pose
   to interpolated keyframe poses (a jump of 0.2-3 m), are cut (:func:`nuscenes_ego_end`).
 * **Objects**: box centres with ``valid`` masks (invalid steps hold zeros); types mapped to NAVSIM
@@ -60,6 +60,7 @@ from fte_pipeline.geometry.se2 import rotate, wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_DT, EgoState, MapData, MapLayer
 from fte_pipeline.sources import nuscenes_camera, nuscenes_raster
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
+from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
 from fte_pipeline.sources.map_ops import build_map, polygon_rings
 from fte_pipeline.sources.safe_pickle import load_pickle
 
@@ -201,23 +202,6 @@ def _interp_valid(valid: np.ndarray, left: np.ndarray, w: np.ndarray) -> np.ndar
 # --------------------------------------------------------------------------------------------- tracks
 
 
-def central_difference(values: np.ndarray, valid: np.ndarray, dt: float) -> np.ndarray:
-    """(N, T, D) time derivative of (N, T, D) ``values`` using only valid neighbours; 0 where none.
-
-    Each step averages the forward and backward differences that connect two valid steps.
-    """
-    seg = (values[:, 1:] - values[:, :-1]) / dt
-    ok = (valid[:, 1:] & valid[:, :-1]).astype(np.float64)[..., None]
-    total = np.zeros_like(values)
-    count = np.zeros(values.shape[:2] + (1,))
-    total[:, 1:] += seg * ok
-    count[:, 1:] += ok
-    total[:, :-1] += seg * ok
-    count[:, :-1] += ok
-    out = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
-    return np.where(valid[..., None], out, 0.0)
-
-
 def _column(state: dict, key: str, length: int, width: int | None, path: Path, scene: str, track: str) -> np.ndarray:
     value = state.get(key)
     if value is None:
@@ -277,7 +261,7 @@ def _ego_arrays(arrays: dict[str, np.ndarray], dataset: str) -> tuple[np.ndarray
 
     Returns:
         (T, 3) global rear-axle x, y, heading; (T, 2) velocity and (T, 2) acceleration in the body
-        frame of each step (central differences); (3,) length, width, height.
+        frame of each step (``kinematics.ego_dynamics``); (3,) length, width, height.
     """
     heading = wrap_angle(arrays["heading"][0])
     length, width, height = (float(arrays[k][0, 0]) for k in ("length", "width", "height"))
@@ -286,11 +270,9 @@ def _ego_arrays(arrays: dict[str, np.ndarray], dataset: str) -> tuple[np.ndarray
     position = arrays["position"][0]
     if dataset not in REAR_AXLE_EGO_DATASETS:  # box centre -> rear axle
         position = position - EgoState.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], axis=1)
-    always = np.ones((1, len(position)), dtype=bool)
-    velocity = central_difference(position[None], always, AGENT_DT)[0]
-    acceleration = central_difference(velocity[None], always, AGENT_DT)[0]
     poses = np.concatenate([position, heading[:, None]], axis=1)
-    return poses, rotate(velocity, -heading), rotate(acceleration, -heading), np.array([length, width, height])
+    velocity, acceleration = ego_dynamics(poses, AGENT_DT)
+    return poses, velocity, acceleration, np.array([length, width, height])
 
 
 def _object_arrays(arrays: dict[str, np.ndarray], raw_types: list[str], dataset: str) -> dict[str, np.ndarray]:
@@ -301,7 +283,7 @@ def _object_arrays(arrays: dict[str, np.ndarray], raw_types: list[str], dataset:
     sizes = np.stack([_first_valid(arrays[k][1:], valid) for k in ("length", "width", "height")], axis=1)
     poses = np.concatenate([arrays["position"][1:], np.where(valid, wrap_angle(arrays["heading"][1:]), 0.0)[..., None]], axis=2)
     if dataset in DERIVED_VELOCITY_DATASETS:
-        velocities = central_difference(arrays["position"][1:], valid, AGENT_DT)
+        velocities = masked_derivative(arrays["position"][1:], valid, AGENT_DT)
     else:
         velocities = arrays["velocity"][1:]
     return {
