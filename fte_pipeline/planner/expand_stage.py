@@ -30,22 +30,10 @@ import torch
 from fte_pipeline.planner.interface import PRECISIONS, Planner, load_planner, sample_seeds
 from fte_pipeline.planner.train_stage import CHECKPOINT_NAME
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
+from fte_pipeline.scene.candidates import CANDIDATE_SCHEMA
 from fte_pipeline.scene.codec import poses_to_arrow
 from fte_pipeline.scene.datatypes import COMMANDS, Scene
 from fte_pipeline.scene.io import read_scenes
-
-CANDIDATE_SCHEMA = pa.schema(
-    [
-        ("token", pa.string()),
-        ("candidate_id", pa.string()),
-        ("intent", pa.string()),
-        ("kind", pa.string()),
-        ("noise_scale", pa.float64()),
-        ("sample_index", pa.int32()),
-        ("seed", pa.int64()),
-        ("poses", pa.list_(pa.float64(), 24)),
-    ]
-)
 
 
 @dataclass

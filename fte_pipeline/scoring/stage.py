@@ -33,28 +33,17 @@ from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTas
 from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
+from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA
 from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
 
 METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms", "sdr")
 HUMAN_KIND = "human"
 
 SCORES_SCHEMA = pa.schema(
-    [
-        ("token", pa.string()),
-        ("candidate_id", pa.string()),
-        ("intent", pa.string()),
-        ("kind", pa.string()),
-        ("noise_scale", pa.float64()),
-        ("sample_index", pa.int32()),
-        ("seed", pa.int64()),
-        ("poses", pa.list_(pa.float64(), 24)),
-        *[(name, pa.float64()) for name in METRIC_COLUMNS],
-        ("ep_reference", pa.string()),
-        ("valid", pa.bool_()),
-        ("error", pa.string()),
-    ]
+    list(CANDIDATE_SCHEMA)
+    + [(name, pa.float64()) for name in METRIC_COLUMNS]
+    + [("ep_reference", pa.string()), ("valid", pa.bool_()), ("error", pa.string())]
 )
-CANDIDATE_COLUMNS = ("token", "candidate_id", "intent", "kind", "noise_scale", "sample_index", "seed", "poses")
 
 
 @dataclass
