@@ -70,7 +70,8 @@ def collect_summary(run_dir: Path) -> dict[str, Any]:
         per_scene = expansions[expansions["selected"]].groupby("token").size()
         n_scenes = max(int(sel["token"].nunique()), 1)
         table["expansions per scene"] = round(float(per_scene.sum() / n_scenes), 3)
-        summary["drop_reasons"] = expansions["drop_reason"].str.split(":").str[0].value_counts().to_dict()
+        reasons = expansions["drop_reason"].str.split(":").str[0].replace("", "kept")
+        summary["drop_reasons"] = reasons.value_counts().to_dict()
     export_dir = run_dir / "export"
     if export_dir.is_dir():
         table["SFT rows"] = _count_parquet_rows(export_dir / "sft")
@@ -141,7 +142,7 @@ def _bev_examples(run_dir: Path, out_dir: Path, count: int = 4) -> list[str]:
         poses = arrow_to_poses(pa.array(rows["poses"].tolist(), type=pa.list_(pa.float64(), 24)))
         keep = rows["selected"].to_numpy()
         scene = next(read_scenes(scene_paths[shard], [token]))
-        colors = ["#d0d0d0" if not k else "#1f77b4" for k in keep]
+        colors = ["#8c8c8c" if not k else "#1f77b4" for k in keep]
         order = np.argsort(keep, kind="stable")  # draw kept ones last
         name = f"bev_{token}.png"
         save_scene_png(out_dir / name, scene, poses[order], colors=[colors[j] for j in order],
@@ -162,7 +163,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
     if "scenes_per_source" in summary:
         lines += ["", "## Scenes per source", ""] + [f"- {k}: {v}" for k, v in summary["scenes_per_source"].items()]
     if "drop_reasons" in summary:
-        lines += ["", "## Why candidates were dropped", ""] + [f"- {k}: {v}" for k, v in summary["drop_reasons"].items()]
+        lines += ["", "## What happened to the expansions", ""] + [f"- {k}: {v}" for k, v in summary["drop_reasons"].items()]
     lines += ["", "## Plots", ""] + [f"![{name}]({name})" for name in images]
     atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
     atomic_write_json(out_dir / "summary.json", summary)
