@@ -9,7 +9,7 @@ import pytest
 
 from fte_pipeline.export import prompt as P
 
-SPEC = Path("/work/shared/specs/curious-vla-formats.md")
+SPEC = Path(__file__).resolve().parents[2] / "shared" / "specs" / "curious-vla-formats.md"
 
 #: The spec's rendering for intent "go straight" and history x = -6.83 / -4.55 / -2.27 m, with the JSON
 #: schema's "... (all 12 classes ...)" line written out as the spec says the source has it.

@@ -23,7 +23,7 @@ from fte_pipeline.sources.windowing import WindowConfig, cut_windows
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "data/sample/nuscenes"
-SHARED = Path("/work/shared/data/nuscenes_mini_scenarionet")
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes_mini_scenarionet"
 STATIONARY = {"scene-0553", "scene-1100"}
 
 pytestmark = pytest.mark.skipif(not SAMPLE.exists(), reason="bundled nuScenes sample missing")
