@@ -11,6 +11,8 @@ a ``Failure`` naming the file, scene and field; a bad agent is dropped and its s
 
 from __future__ import annotations
 
+from collections import Counter
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -163,16 +165,16 @@ class IngestStage(Stage):
         return ShardResult(
             table=table,
             failures=failures,
-            stats={"scenes_per_source": {kind: len(scenes)}, "logs": len(items), "rows": len(scenes)},
+            stats={"scenes_per_source": dict(sorted(Counter(s.source for s in scenes).items())), "logs": len(items), "rows": len(scenes)},
         )
 
     def finalize(self, config: IngestConfig, ctx: RunContext, manifest: dict[str, Any]) -> dict[str, Any]:
         counts: dict[str, int] = {}
         for entry in manifest["shards"].values():
-            for kind, n in entry.get("stats", {}).get("scenes_per_source", {}).items():
-                counts[kind] = counts.get(kind, 0) + int(n)
+            for dataset, n in entry.get("stats", {}).get("scenes_per_source", {}).items():
+                counts[dataset] = counts.get(dataset, 0) + int(n)
         counts = dict(sorted(counts.items()))
         log = ctx.logger()
-        for kind, n in counts.items():
-            log.info("ingest: %d scenes from %s", n, kind)
+        for dataset, n in counts.items():
+            log.info("ingest: %d scenes from %s", n, dataset)
         return {"summary": {"scenes_per_source": counts, "num_scenes": sum(counts.values()), "num_failures": manifest["num_failures"]}}
