@@ -107,19 +107,9 @@ class PolygonIndex:
         return index
 
     # ---------------------------------------------------------------------------------------------
-    def _rows_of(self, y: np.ndarray) -> np.ndarray:
-        return np.floor((y - self.origin[1]) / self.cell).astype(np.int64)
-
     def _build_bands(self) -> None:
-        e = self.edges
-        r0 = np.clip(self._rows_of(np.minimum(e[:, 1], e[:, 3])), 0, self.ny - 1)
-        r1 = np.clip(self._rows_of(np.maximum(e[:, 1], e[:, 3])), 0, self.ny - 1)
-        owner, rows = _expand_ranges(r0, r1 - r0 + 1)
-        key = self.edge_poly[owner] * self.ny + rows
-        order = np.argsort(key, kind="stable")
-        counts = np.bincount(key, minlength=self.num_polygons * self.ny)
-        self.band_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        self.band_edge = owner[order].astype(np.int32)
+        self.band_start, self.band_edge = _bands(self.edges, self.edge_poly, self.num_polygons, self.origin, self.cell,
+                                                 self.ny)
 
     def _build_cells(self) -> None:
         self.cell_start, self.pair_poly, self.pair_inside, self.union = _rasterize(
@@ -154,6 +144,32 @@ class PolygonIndex:
         polygon holds all 4 (strict interior)."""
         corners = np.ascontiguousarray(np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2))
         return _corner_kernel(corners, self.arrays())
+
+
+@numba.njit(cache=True)
+def _bands(edges, edge_poly, num_polygons, origin, cell, ny):
+    """Edges overlapping each (polygon * ny + row) band, rows clipped to the grid: (band_start (P * ny + 1,)
+    int32 offsets, band_edge int32 edge ids, ascending within a band), by a counting sort over the edges."""
+    n_edges = edges.shape[0]
+    r0 = np.empty(n_edges, np.int64)
+    r1 = np.empty(n_edges, np.int64)
+    band_start = np.zeros(num_polygons * ny + 1, np.int32)
+    for e in range(n_edges):
+        lo = int(np.floor((min(edges[e, 1], edges[e, 3]) - origin[1]) / cell))
+        hi = int(np.floor((max(edges[e, 1], edges[e, 3]) - origin[1]) / cell))
+        r0[e], r1[e] = min(max(lo, 0), ny - 1), min(max(hi, 0), ny - 1)
+        for r in range(r0[e], r1[e] + 1):
+            band_start[edge_poly[e] * ny + r + 1] += 1
+    for k in range(num_polygons * ny):
+        band_start[k + 1] += band_start[k]
+    fill = band_start[:-1].copy()
+    band_edge = np.empty(band_start[-1], np.int32)
+    for e in range(n_edges):
+        for r in range(r0[e], r1[e] + 1):
+            k = edge_poly[e] * ny + r
+            band_edge[fill[k]] = e
+            fill[k] += 1
+    return band_start, band_edge
 
 
 @numba.njit(cache=True)

@@ -41,6 +41,21 @@ def _sample(points: np.ndarray, heading: np.ndarray, progress: np.ndarray, s: np
     return np.stack([x, y, h], axis=-1)
 
 
+@numba.njit(cache=True)
+def _nearest_vertex(points, centres):
+    """For each of M centres (M, 2): index (M,) of the first nearest of the C path vertices (C, 2) and its
+    distance (M,), m."""
+    n_c = centres.shape[0]
+    nearest = np.zeros(n_c, np.int64)
+    dist = np.full(n_c, np.inf)
+    for m in range(n_c):
+        for i in range(points.shape[0]):
+            d = np.hypot(points[i, 0] - centres[m, 0], points[i, 1] - centres[m, 1])
+            if d < dist[m]:
+                nearest[m], dist[m] = i, d
+    return nearest, dist
+
+
 def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, progress: np.ndarray):
     """Along-path start position (M,), speed (M,) and half length (M,) of what IDM must stay behind: objects
     on the path at t0 and, like NAVSIM's PDM-Closed, red route lane polygons (static, at their first path point)."""
@@ -48,10 +63,8 @@ def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, pr
     at0 = obs.present[:, 0]
     s_obj, v_obj, half = np.zeros(0), np.zeros(0), np.zeros(0)
     if at0.any():
-        c = obs.centroids[at0, 0]
-        d = points[None, :, :] - c[:, None, :]
-        nearest = np.argmin(np.hypot(d[..., 0], d[..., 1]), axis=1)
-        dist = np.hypot(*(points[nearest] - c).T)
+        c = np.ascontiguousarray(obs.centroids[at0, 0])
+        nearest, dist = _nearest_vertex(np.ascontiguousarray(points, dtype=np.float64), c)
         on_path = dist <= ego_geometry.HALF_WIDTH + obs.radius[at0]
         tangent = np.stack([np.cos(heading[nearest]), np.sin(heading[nearest])], axis=1)
         v_along = np.einsum("mc,mc->m", obs.velocity[at0], tangent)
