@@ -73,23 +73,10 @@ class PolygonIndex:
         if rings:
             pts = np.concatenate([r for _, r in rings])
             sizes = np.array([len(r) for _, r in rings], dtype=np.int64)
-            first = np.cumsum(sizes) - sizes
-            nxt = np.arange(len(pts)) + 1
-            nxt[first + sizes - 1] = first  # each ring closes on its first point
-            edges = np.concatenate([pts, pts[nxt]], axis=1)
-            edge_poly = np.repeat(np.array([p for p, _ in rings], dtype=np.int64), sizes)
+            owners = np.array([p for p, _ in rings], dtype=np.int64)
         else:
-            edges, edge_poly = np.zeros((0, 4)), np.zeros(0, dtype=np.int64)
-        bbox = np.full((num, 4), np.nan)
-        if len(edges):
-            for j, fn in enumerate((np.minimum, np.minimum, np.maximum, np.maximum)):
-                init = np.inf if j < 2 else -np.inf
-                vals = np.full(num, init)
-                coord = np.minimum(edges[:, j % 2], edges[:, j % 2 + 2]) if j < 2 else np.maximum(
-                    edges[:, j % 2], edges[:, j % 2 + 2]
-                )
-                fn.at(vals, edge_poly, coord)
-                bbox[:, j] = vals
+            pts, sizes, owners = np.zeros((0, 2)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        edges, edge_poly, bbox = _ring_edges(pts, sizes, owners, num)
         has = np.isfinite(bbox).all(axis=1)
         if has.any():
             lo = np.maximum(np.min(bbox[has, :2], axis=0), -_GRID_LIMIT)
@@ -144,6 +131,32 @@ class PolygonIndex:
         polygon holds all 4 (strict interior)."""
         corners = np.ascontiguousarray(np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2))
         return _corner_kernel(corners, self.arrays())
+
+
+@numba.njit(cache=True)
+def _ring_edges(pts, sizes, owners, num_polygons):
+    """Edges of closed rings stored back to back in ``pts`` (n, 2) (``sizes`` (R,) points each, ring r owned
+    by polygon ``owners[r]``): edges (n, 4) x1, y1, x2, y2 (each ring closes on its first point), edge_poly (n,)
+    and bbox (P, 4) xmin, ymin, xmax, ymax per polygon (+-inf without edges; NaN propagates like np.minimum)."""
+    edges = np.empty((pts.shape[0], 4))
+    edge_poly = np.empty(pts.shape[0], np.int64)
+    bbox = np.empty((num_polygons, 4))
+    bbox[:, :2], bbox[:, 2:] = np.inf, -np.inf
+    start = 0
+    for r in range(sizes.shape[0]):
+        p = owners[r]
+        for i in range(start, start + sizes[r]):
+            j = i + 1 if i + 1 < start + sizes[r] else start
+            edges[i, 0], edges[i, 1], edges[i, 2], edges[i, 3] = pts[i, 0], pts[i, 1], pts[j, 0], pts[j, 1]
+            edge_poly[i] = p
+            for c in range(2):
+                v = pts[i, c]
+                if v < bbox[p, c] or v != v:
+                    bbox[p, c] = v
+                if v > bbox[p, 2 + c] or v != v:
+                    bbox[p, 2 + c] = v
+        start += sizes[r]
+    return edges, edge_poly, bbox
 
 
 @numba.njit(cache=True)

@@ -23,6 +23,7 @@ from fte_pipeline.scoring.metrics.geometry import convex_intersects
 KEYFRAME_STRIDE = 5
 STEPS_V1 = 51  # t = 0.0 .. 5.0 s
 STEPS_V2 = 41  # t = 0.0 .. 4.0 s
+_LOG_REPLAY_MARGIN = 1.0  # m: LogReplay skips the SAT test for boxes whose circumcircle is farther from the ego's
 
 
 @dataclass
@@ -141,10 +142,12 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
         bounds_hi=hi,
     )
     if log_replay and len(obs.ids):
-        ego0 = ego_geometry.ego_coords(np.zeros(3))[:4]
-        at_t0 = obs.present[:, 0]
-        hit = np.zeros(len(obs.ids), dtype=bool)
-        idx = np.flatnonzero(at_t0)
-        hit[idx] = convex_intersects(np.broadcast_to(ego0, (len(idx), 4, 2)), obs.corners[idx, 0])
-        obs = obs.select(~hit)
+        ego0 = ego_geometry.ego_coords(np.zeros(3))
+        # exact SAT only for boxes whose circumcircle comes within the margin of the ego's (others cannot touch)
+        gap = np.hypot(*(centres[:, 0] - ego0[ego_geometry.CENTER]).T) - obs.radius
+        idx = np.flatnonzero(present[:, 0] & (gap <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN))
+        if len(idx):
+            hit = np.zeros(len(obs.ids), dtype=bool)
+            hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), obs.corners[idx, 0])
+            obs = obs.select(~hit)
     return obs
