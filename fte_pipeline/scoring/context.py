@@ -141,8 +141,11 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     centerline = np.asarray(scene.route.centerline, dtype=np.float64).reshape(-1, 3)
     if len(centerline) < 2 or not np.isfinite(centerline).all():
         raise ScoringInputError(scene.token, "route has no centerline (need >= 2 finite points)")
-    lane_rings = [np.asarray(m.lane_polygons[i]) for i in range(m.num_lanes)]
-    lane_keep = [i for i, r in enumerate(lane_rings) if len(r) >= 3]
+    ends = m.lane_polygons.offsets[: m.num_lanes + 1]
+    lane_sizes = np.diff(ends)
+    lane_keep = np.flatnonzero(lane_sizes >= 3)  # lane rings stay back to back: no per-lane arrays
+    lane_points = np.asarray(m.lane_polygons.values[: ends[-1]], dtype=np.float64).reshape(-1, 2)
+    lane_points = lane_points[np.repeat(lane_sizes >= 3, lane_sizes)]
     on_route = route_lane_set(scene)
     lane_on_route = np.array([str(m.lane_ids[i]) in on_route for i in lane_keep], dtype=bool)
     cell = config.map_cell_size
@@ -150,7 +153,8 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
         token=scene.token,
         start=initial_state(scene),
         drivable=PolygonIndex.build(_area_polygons(scene, np.array(drivable_idx)), cell=cell),
-        lanes=PolygonIndex.build([[lane_rings[i]] for i in lane_keep], cell=cell),
+        lanes=PolygonIndex.from_rings(lane_points, lane_sizes[lane_keep], np.arange(len(lane_keep)), len(lane_keep),
+                                      cell=cell),
         lane_on_route=lane_on_route,
         intersections=PolygonIndex.build(_area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)), cell=cell),
         centerline=PolylineIndex.build(centerline[:, :2], config.lane_keeping_deviation),

@@ -69,13 +69,18 @@ class PolygonIndex:
         """``polygons[p]`` = [shell ring, hole rings...], each (n, 2) with n >= 3 (shorter rings are dropped)."""
         rings = [(p, np.asarray(r, dtype=np.float64).reshape(-1, 2)) for p, group in enumerate(polygons) for r in group]
         rings = [(p, r) for p, r in rings if len(r) >= 3]
-        num = len(polygons)
-        if rings:
-            pts = np.concatenate([r for _, r in rings])
-            sizes = np.array([len(r) for _, r in rings], dtype=np.int64)
-            owners = np.array([p for p, _ in rings], dtype=np.int64)
-        else:
-            pts, sizes, owners = np.zeros((0, 2)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        if not rings:
+            return cls.from_rings(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), len(polygons), cell)
+        pts = np.concatenate([r for _, r in rings])
+        sizes = np.array([len(r) for _, r in rings], dtype=np.int64)
+        owners = np.array([p for p, _ in rings], dtype=np.int64)
+        return cls.from_rings(pts, sizes, owners, len(polygons), cell)
+
+    @classmethod
+    def from_rings(cls, pts: np.ndarray, sizes: np.ndarray, owners: np.ndarray, num: int,
+                   cell: float = 0.5) -> "PolygonIndex":
+        """Index over ``num`` polygons from rings stored back to back: ``pts`` (V, 2) float64, ring r has
+        ``sizes[r]`` (>= 3) points and belongs to polygon ``owners[r]`` (non-decreasing)."""
         edges, edge_poly, bbox = _ring_edges(pts, sizes, owners, num)
         has = np.isfinite(bbox).all(axis=1)
         if has.any():
@@ -237,8 +242,8 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
                         t = ((px - sx) * dx + (py - sy) * dy) / den if den > 0 else 0.0
                         t = min(1.0, max(0.0, t))
                         ex, ey = px - (sx + t * dx), py - (sy + t * dy)
-                        if ex * ex + ey * ey <= half_diag * half_diag:
-                            status[cy - lo_y[p], cx - lo_x[p]] = 2
+                        near = np.uint8(ex * ex + ey * ey <= half_diag * half_diag)
+                        status[cy - lo_y[p], cx - lo_x[p]] |= near << np.uint8(1)  # 0 / 2 here; branch-free
         for r in range(h[p]):
             yc = origin[1] + (lo_y[p] + r + 0.5) * cell
             m = 0
@@ -286,10 +291,8 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
         fill[c] += 1
         pair_poly[j] = rec_poly[i]
         pair_inside[j] = rec_inside[i]
-        if rec_inside[i]:
-            union[c] = 1
-        elif union[c] == 0:
-            union[c] = 2
+        u = union[c]
+        union[c] = 1 if rec_inside[i] else (2 if u == 0 else u)  # inside wins over "needs a test"
     return cell_start, pair_poly, pair_inside, union
 
 

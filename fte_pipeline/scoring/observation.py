@@ -79,6 +79,7 @@ def _interpolate_tracks(poses, sighted, num_steps, half_l, half_w):
         count = 0
         for f in range(nf):
             count += sighted[i, f]
+        h_prev, c, sn = np.nan, 1.0, 0.0
         for s in range(num_steps):
             f_lo, f_hi = s // KEYFRAME_STRIDE, (s + KEYFRAME_STRIDE - 1) // KEYFRAME_STRIDE
             if count == 1:  # seen in exactly one keyframe: that box at every step
@@ -103,7 +104,8 @@ def _interpolate_tracks(poses, sighted, num_steps, half_l, half_w):
             h = ((poses[i, a, 2] + w * dh) + np.pi) % (2.0 * np.pi) - np.pi
             present[i, s] = True
             centres[i, s, 0], centres[i, s, 1] = x, y
-            c, sn = np.cos(h), np.sin(h)
+            if h != h_prev:  # static objects keep their heading: reuse its cos / sin
+                c, sn, h_prev = np.cos(h), np.sin(h), h
             fx, fy, lx, ly = c * half_l[i], sn * half_l[i], -sn * half_w[i], c * half_w[i]
             corners[i, s, 0, 0], corners[i, s, 0, 1] = x + fx + lx, y + fy + ly
             corners[i, s, 1, 0], corners[i, s, 1, 1] = x - fx + lx, y - fy + ly

@@ -25,11 +25,12 @@ FRONT_LENGTH = ego_geometry.HALF_LENGTH + ego_geometry.REAR_AXLE_TO_CENTER  # re
 
 
 def _path_geometry(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vertex unwrapped heading (C,) and cumulative arc length (C,) of a (C, 2) polyline."""
-    d = np.diff(points, axis=0)
-    seg_h = np.arctan2(d[:, 1], d[:, 0])
-    heading = np.unwrap(np.r_[seg_h, seg_h[-1]])
-    return heading, np.r_[0.0, np.cumsum(np.hypot(d[:, 0], d[:, 1]))]
+    """Per-vertex unwrapped heading (..., C) and cumulative arc length (..., C), m, of (..., C, 2) polylines."""
+    d = np.diff(points, axis=-2)
+    seg_h = np.arctan2(d[..., 1], d[..., 0])
+    heading = np.unwrap(np.concatenate([seg_h, seg_h[..., -1:]], axis=-1), axis=-1)
+    arc = np.cumsum(np.hypot(d[..., 0], d[..., 1]), axis=-1)
+    return heading, np.concatenate([np.zeros(arc.shape[:-1] + (1,)), arc], axis=-1)
 
 
 def _sample(points: np.ndarray, heading: np.ndarray, progress: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -127,10 +128,11 @@ def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
     fractions = np.asarray(config.pdm_speed_fractions, dtype=np.float64)
     v0 = float(np.hypot(ctx.start[VX], ctx.start[VY]))
+    offsets = np.asarray(config.pdm_lateral_offsets, dtype=np.float64)
+    all_pts = base[None] + offsets[:, None, None] * normal[None]  # (3, C, 2)
+    all_h, all_prog = _path_geometry(all_pts)
     paths, starts, leads = [], [], []
-    for offset in config.pdm_lateral_offsets:
-        pts = base + offset * normal
-        h, prog = _path_geometry(pts)
+    for pts, h, prog in zip(all_pts, all_h, all_prog):
         d = pts - ctx.start[None, :2]
         paths.append((pts, h, prog))
         starts.append(float(prog[np.argmin(np.hypot(d[:, 0], d[:, 1]))]))
