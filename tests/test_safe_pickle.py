@@ -106,3 +106,25 @@ def test_real_scenarionet_scene_loads():
     ego = data["tracks"][data["metadata"]["sdc_id"]]["state"]
     assert ego["position"].shape == (data["length"], 3) and ego["position"].dtype == np.float64
     assert data["metadata"]["map"] == "singapore-onenorth"
+
+
+def test_scenarionet_v12_defaultdict_counters_load_as_plain_dicts():
+    from collections import OrderedDict, defaultdict
+
+    counts = defaultdict(int, {"VEHICLE": 52, "PEDESTRIAN": 15})
+    for protocol in (0, 2, 4, 5):
+        loaded = loads_pickle(pickle.dumps({"num_moving_objects_each_type": counts, "o": OrderedDict(a=1)}, protocol=protocol))
+        assert loaded == {"num_moving_objects_each_type": {"VEHICLE": 52, "PEDESTRIAN": 15}, "o": {"a": 1}}
+        assert type(loaded["num_moving_objects_each_type"]) is dict  # nothing that can call a factory later
+    assert loads_pickle(pickle.dumps(defaultdict(list))) == {}
+
+
+def test_defaultdict_with_a_callable_factory_is_refused():
+    import codecs
+    from collections import defaultdict
+
+    # _codecs.encode is an admitted global, but not as a default factory
+    with pytest.raises(CorruptPickleError, match="default factory"):
+        loads_pickle(pickle.dumps(defaultdict(codecs.encode)), "factory.pkl")
+    with pytest.raises(UnsafePickleError, match=r"refused class posix\.system|refused class os\.system"):
+        loads_pickle(pickle.dumps(defaultdict(os.system)), "factory.pkl")

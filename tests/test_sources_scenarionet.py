@@ -383,3 +383,48 @@ def test_lane_polygon_from_boundary_features(tmp_path):
     ring = m.lane_polygons[0]
     np.testing.assert_allclose([ring[:, 1].max(), ring[:, 1].min()], [1.8, -2.2], atol=1e-6)
     assert m.lane_left_marks.tolist() == ["DASHED_WHITE"] and m.lane_right_marks.tolist() == ["ROAD_EDGE"]
+
+
+# ------------------------------------------------------------- current ScenarioNet (v1.2) layouts
+
+
+def test_v12_merged_dataset_any_name_and_single_file(tmp_path):
+    from scenarionet_fixtures import write_v12_dataset
+
+    path = write_v12_dataset(tmp_path / "waymo_like")
+    # a stray pickle of another kind beside it is not in the mapping and is not picked up
+    (tmp_path / "waymo_like" / "merged_0" / "notes.pkl").write_bytes(pickle.dumps({"not": "a scenario"}))
+    adapter = ScenarioNetAdapter()
+    # the nested worker folder and the top level both list the file: found once, through the mapping
+    assert adapter.discover(tmp_path / "waymo_like") == [path.resolve()]
+    assert adapter.discover(path) == [path]  # a single file is a source too
+    rec = adapter.load(path)
+    assert rec.log_id == "scene-1077"
+    assert len(_cut(rec)) >= 20
+
+
+def test_folder_without_index_takes_every_pkl_but_camera_infos(tmp_path):
+    from scenarionet_fixtures import sample_scenario
+
+    (tmp_path / "scenarios").mkdir()
+    (tmp_path / "scenarios" / "12345.pkl").write_bytes(pickle.dumps(sample_scenario()))
+    (tmp_path / "cam").mkdir()
+    (tmp_path / "cam" / "log.pkl").write_bytes(pickle.dumps({"infos": []}))
+    (tmp_path / "cam" / "log__CAM_FRONT__1.jpg").write_bytes(b"")
+    assert [p.name for p in ScenarioNetAdapter().discover(tmp_path)] == ["12345.pkl"]
+
+
+def test_mapping_naming_a_missing_file_is_a_recorded_failure(tmp_path):
+    from fte_pipeline.runner.executor import run_stage
+    from scenarionet_fixtures import write_v12_dataset
+
+    root = tmp_path / "ds"
+    write_v12_dataset(root)
+    (root / "dataset_mapping.pkl").write_bytes(pickle.dumps({"scenario_1077.pkl": "merged_0", "gone.pkl": "merged_0"}))
+    manifest = run_stage(
+        "ingest", tmp_path / "run", {"sources": [{"type": "scenarionet", "root": str(root)}]}, show_progress=False
+    )
+    assert manifest["status"] == "complete"
+    assert manifest["num_rows"] >= 20
+    (failure,) = manifest["failures"]
+    assert failure["source"].endswith("gone.pkl") and "cannot read" in failure["error"]

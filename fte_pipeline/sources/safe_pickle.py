@@ -3,9 +3,16 @@
 Plain :func:`pickle.load` runs arbitrary code (any importable callable can be named by a pickle and
 called through ``REDUCE``). :func:`load_pickle` only resolves an allow-list of globals: the numpy
 pieces that arrays, dtypes and scalars need to be rebuilt, plain builtins containers and scalars,
-and ``_codecs.encode`` restricted to latin-1 (protocol-2 pickles store ``bytes`` that way). Any
-other global raises :class:`UnsafePickleError` naming the file and the refused global before
-anything is called; a damaged file raises :class:`CorruptPickleError`.
+``_codecs.encode`` restricted to latin-1 (protocol-2 pickles store ``bytes`` that way), and
+``collections.defaultdict`` / ``collections.OrderedDict`` rebuilt as plain dicts (a defaultdict only
+with a builtins container or scalar type as its factory, which is never called).
+
+Audited against what current ScenarioNet / MetaDrive write (``ScenarioDescription.to_dict()``
+scenario files, ``dataset_summary.pkl``, ``dataset_mapping.pkl``): numpy arrays and scalars,
+builtins containers, and ``metadata.number_summary.num_moving_objects_each_type``, a
+``defaultdict(int)`` (format v1.2 and later). Any other global raises :class:`UnsafePickleError`
+naming the file and the refused class before anything is called; a damaged file raises
+:class:`CorruptPickleError`.
 """
 
 from __future__ import annotations
@@ -46,6 +53,22 @@ def _numpy_core(attr_path: str) -> Callable[..., Any]:
     return obj
 
 
+def _plain_dict(*args: Any) -> dict:
+    """``OrderedDict(...)`` rebuilt as a dict (the pickle then fills it with SETITEMS)."""
+    return dict(*args)
+
+
+#: default factories a pickled defaultdict may name: types whose call builds an empty value.
+_SAFE_FACTORIES = (int, float, str, bool, list, dict, tuple, set, frozenset, bytes, bytearray, complex)
+
+
+def _defaultdict_as_dict(factory: Any = None, *args: Any) -> dict:
+    """``defaultdict(factory, ...)`` rebuilt as a plain dict; the factory must be None or a builtins type."""
+    if factory is not None and not any(factory is t for t in _SAFE_FACTORIES):
+        raise pickle.UnpicklingError(f"collections.defaultdict with default factory {factory!r} is not allowed")
+    return dict(*args)
+
+
 _BUILTIN_NAMES = ("dict", "list", "tuple", "set", "frozenset", "bytearray", "bytes", "str", "int", "float", "bool", "complex")
 _NUMPY_CORE_NAMES = ("multiarray._reconstruct", "multiarray.scalar", "numeric._frombuffer")
 
@@ -60,6 +83,7 @@ def _allow_list() -> dict[tuple[str, str], Callable[[], Any]]:
         module, _, name = dotted.rpartition(".")
         for package in ("numpy.core", "numpy._core"):
             allowed[(f"{package}.{module}", name)] = lambda dotted=dotted: _numpy_core(dotted)
+    allowed[("__builtin__", "long")] = lambda: int  # protocols 0-2 name int so
     allowed[("numpy", "ndarray")] = lambda: np.ndarray
     allowed[("numpy", "dtype")] = lambda: np.dtype
     for dtype_class in ("Float64DType", "Float32DType", "Float16DType", "Int64DType", "Int32DType", "Int16DType",
@@ -67,6 +91,8 @@ def _allow_list() -> dict[tuple[str, str], Callable[[], Any]]:
                         "StrDType", "BytesDType", "ObjectDType"):
         allowed[("numpy.dtypes", dtype_class)] = lambda dtype_class=dtype_class: getattr(np.dtypes, dtype_class)
     allowed[("_codecs", "encode")] = lambda: _latin1_encode
+    allowed[("collections", "defaultdict")] = lambda: _defaultdict_as_dict
+    allowed[("collections", "OrderedDict")] = lambda: _plain_dict
     return allowed
 
 
@@ -82,7 +108,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
         resolver = _ALLOWED.get((module, name))
         if resolver is None:
             raise UnsafePickleError(
-                self._origin, f"refused global {module}.{name}: only numpy arrays/dtypes/scalars and builtins containers are allowed"
+                self._origin, f"refused class {module}.{name}: only numpy arrays/dtypes/scalars, builtins containers and "
+                "collections.defaultdict/OrderedDict (as plain dicts) are allowed"
             )
         return resolver()
 

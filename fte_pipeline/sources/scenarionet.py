@@ -1,6 +1,7 @@
 """ScenarioNet scenario descriptions (nuScenes, Waymo, nuPlan, AV2 ... conversions) -> :class:`Recording`.
 
-ScenarioNet stores one scenario per pickle (``sd_<dataset>_<version>_<id>.pkl``)::
+ScenarioNet stores one scenario per pickle (``sd_<dataset>_<version>_<id>.pkl`` by default, any
+name when listed in a dataset's ``dataset_mapping.pkl``)::
 
     {id, version, length, metadata{dataset, map, sample_rate, ts, sdc_id, ...},
      tracks{id: {type, state{position (T, 3), heading (T,), velocity (T, 2), length/width/height (T,) or (T, 1),
@@ -102,6 +103,9 @@ LINE_MARKS = {
 AREA_LAYERS = {"CROSSWALK": MapLayer.CROSSWALK, "DRIVEWAY": MapLayer.CARPARK_AREA}
 #: id prefix of the drivable-area outlines ScenarioNet's nuScenes / nuPlan converters store as solid white lines.
 OUTLINE_PREFIX = "boundary_"
+#: ScenarioNet's dataset index files: file name -> relative folder, and file name -> scenario metadata.
+DATASET_MAPPING_FILE = "dataset_mapping.pkl"
+DATASET_INDEX_FILES = frozenset({DATASET_MAPPING_FILE, "dataset_summary.pkl"})
 #: traffic-light states that mean "stop".
 RED_STATES = frozenset({"LANE_STATE_STOP", "LANE_STATE_ARROW_STOP", "TRAFFIC_LIGHT_RED"})
 #: datasets whose ego position is the rear axle (others: box centre).
@@ -606,7 +610,7 @@ def _traffic_lights(states: Any, length: int, path: Path, scene: str) -> tuple[n
 
 
 class ScenarioNetAdapter(SourceAdapter):
-    """Reads ScenarioNet ``sd_*.pkl`` scenario files (any converted dataset) into recordings.
+    """Reads ScenarioNet scenario pickles (any converted dataset, format v1.2 included) into recordings.
 
     nuScenes extras are found in *companion folders*: the scenario file's own folder and its sibling
     folders (e.g. ``nuscenes_mini_scenarionet/`` beside ``nuscenes_maps/`` and ``nuscenes_cam_front/``).
@@ -630,8 +634,29 @@ class ScenarioNetAdapter(SourceAdapter):
         self._frames: dict[Path, list[nuscenes_camera.CameraFrame]] = {}
 
     def discover(self, root: Path) -> list[Path]:
-        """Every ``sd_*.pkl`` below ``root`` (ScenarioNet's scenario file naming), sorted."""
-        return sorted(p for p in Path(root).rglob("sd_*.pkl") if p.is_file())
+        """The scenario files at ``root`` (a single ``.pkl`` file, or a folder searched recursively), sorted.
+
+        A folder holding ``dataset_mapping.pkl`` (ScenarioNet's dataset layout, also of merged
+        datasets whose files live in nested worker folders) contributes the files its mapping lists,
+        ``folder / mapping[name] / name``; any other folder contributes every ``*.pkl`` in it (any
+        name, not only ``sd_*``), except ScenarioNet's ``dataset_summary.pkl`` and the mmdetection3d
+        info pickles of camera folders (folders holding ``*__CAM_FRONT__*.jpg``). Files a mapping
+        lists but that are missing are kept, so that loading them is recorded as a failure.
+        """
+        root = Path(root)
+        if root.is_file():
+            return [root]
+        found: set[Path] = set()
+        for folder in sorted({p.parent for p in root.rglob("*.pkl")} | {root}):
+            mapping_file = folder / DATASET_MAPPING_FILE
+            if mapping_file.is_file():
+                mapping = load_pickle(mapping_file)
+                if not isinstance(mapping, dict):
+                    raise _err(mapping_file, f"top level is a {type(mapping).__name__}, expected a dict {{file name: folder}}")
+                found.update((folder / str(sub or "") / str(name)).resolve() for name, sub in mapping.items())
+            elif not next(folder.glob(f"*__{nuscenes_camera.CAMERA_NAME}__*.jpg"), None):
+                found.update(p.resolve() for p in folder.glob("*.pkl") if p.is_file() and p.name not in DATASET_INDEX_FILES)
+        return sorted(found)
 
     @staticmethod
     def companion_dirs(item: Path) -> list[Path]:
