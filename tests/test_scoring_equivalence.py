@@ -73,6 +73,35 @@ def test_simulation_matches_matrix_reference():
     np.testing.assert_allclose(fast, slow, atol=1e-6, rtol=0)
 
 
+def test_velocity_regulariser_is_navsims_banded_matrix_entry_by_entry():
+    """Spec §2.3: R = [0 | B], B (M-2, M-1) = -1 on the diagonal of its first M-2 columns and a single +1 at
+    (M-3, M-2) (NAVSIM's second band assignment overwrites the +1 band): checked entry by entry for M = 40."""
+    m = sim.NUM_STEPS
+    r = sim._difference_regulariser(m)
+    assert r.shape == (m - 2, m)
+    for i in range(m - 2):
+        for j in range(m):
+            want = -1.0 if j == 1 + i else (1.0 if (i, j) == (m - 3, m - 1) else 0.0)
+            assert r[i, j] == want, (i, j)
+    # the penalty it applies: a ridge on a_0..a_{M-4} plus (a_{M-2} - a_{M-3})^2, not the textbook jerk
+    x = np.random.default_rng(3).normal(size=m)
+    a = x[1:]
+    ridge = np.sum(a[: m - 3] ** 2) + (a[m - 2] - a[m - 3]) ** 2
+    assert np.isclose(np.sum((r @ x) ** 2), ridge)
+    assert not np.isclose(np.sum((r @ x) ** 2), np.sum(np.diff(a) ** 2))
+
+
+def test_velocity_fit_follows_a_speed_step():
+    """A step in the reference speed: with the ridge form the fitted profile reaches both speeds away from
+    the step (the 1e-4 ridge barely constrains the accelerations)."""
+    speeds = np.r_[np.full(20, 5.0), np.full(20, 8.0)]
+    s = np.r_[0.0, np.cumsum(speeds * sim.DT)]
+    ref = np.stack([s, np.zeros(41), np.zeros(41)], axis=1)[None]
+    velocity, _ = sim.fit_profiles(ref)
+    assert abs(velocity[0, 5] - 5.0) < 0.05 and abs(velocity[0, 35] - 8.0) < 0.05
+    assert 5.0 < velocity[0, 19] < 8.0
+
+
 def test_map_index_matches_shapely_on_many_points():
     rng = np.random.default_rng(1)
     polys, shp = [], []

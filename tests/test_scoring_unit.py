@@ -107,6 +107,17 @@ def test_red_light_and_human_filter():
     assert _one(scene, straight(10.0), ScorerConfig()).tlc == 1.0  # ... so the filter forgives it
 
 
+def test_dac_v1_is_unfiltered_when_the_human_leaves_the_road():
+    off = straight(10.0, lateral=-0.75)  # one corner beyond the road edge
+    scene = make_scene("1000000000000014", future=off)
+    assert score_human(scene, NO_FILTER).iloc[0].dac == 0.0
+    df = score_trajectories(scene, np.stack([off, straight(10.0)]), None, ScorerConfig())
+    assert df.dac.tolist() == [1.0, 1.0]  # HEAD: the human filter forgives everyone's DAC ...
+    assert df.dac_v1.tolist() == [0.0, 1.0]  # ... v1.1 does not, and PDMS is built from dac_v1
+    assert df.pdms[0] == 0.0 and df.pdms[1] > 0.5 and df.epdms[0] > 0.0
+    assert (df.c_v1 == df.c).all()
+
+
 def test_extended_comfort_two_frames():
     scene = make_scene("100000000000000b")
     cands = np.stack([straight(10.0), straight(10.0)])

@@ -3,7 +3,8 @@
 Columns of the returned DataFrame (one row per candidate, in order), float64 unless noted:
 ``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (HEAD / EPDMS sub-scores, human-filtered when
 ``ScorerConfig.human_penalty_filter``; ``c`` is v1.1 comfort), ``pdms`` (v1.1), ``epdms`` (HEAD),
-``nc_v1, ddc_v1, ep_v1, ttc_v1`` (the v1.1 sub-scores PDMS is built from, unfiltered),
+``nc_v1, dac_v1, ddc_v1, ep_v1, ttc_v1, c_v1`` (every v1.1 sub-score, never human-filtered: PDMS is
+built from them; ``dac`` can differ from ``dac_v1`` only through the HEAD human filter),
 ``valid`` bool, ``error`` str, ``ep_reference`` str ("pdm_closed" / "given").
 Rows with NaN/inf or absurd poses get ``valid=False``, every score 0 and the reason in ``error``.
 """
@@ -27,7 +28,7 @@ __all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_hum
            "scene_context", "SCORE_COLUMNS"]
 
 SCORE_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
-                 "nc_v1", "ddc_v1", "ep_v1", "ttc_v1")
+                 "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1")
 #: Largest |x| or |y| (m) accepted in a 4 s trajectory; beyond it a row is invalid.
 MAX_ABS_COORD = 1000.0
 
@@ -112,11 +113,12 @@ def _columns(
     mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
     ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
     cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
+    cols["dac_v1"], cols["c_v1"] = raw["dac"], raw["c"]
     cols["ep"] = aggregate.ego_progress_v2(raw["progress"], mult_v2, r["progress"], ref_mult_v2, config)
     cols["ep_v1"] = aggregate.ego_progress_v1(
         raw["progress"], raw["nc_v1"] * raw["dac"], r["progress"], r["nc_v1"] * r["dac"], config
     )
-    cols["pdms"] = aggregate.pdms_v1(cols["nc_v1"], cols["dac"], cols["ep_v1"], cols["ttc_v1"], cols["c"], config)
+    cols["pdms"] = aggregate.pdms_v1(cols["nc_v1"], cols["dac_v1"], cols["ep_v1"], cols["ttc_v1"], cols["c_v1"], config)
     if human is not None:
         cols = aggregate.apply_human_filter(cols, human)
     cols["epdms"] = aggregate.epdms(cols, config)

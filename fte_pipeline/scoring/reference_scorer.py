@@ -29,9 +29,10 @@ def _fit(ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h = ref[i, 2]
         a[2 * i : 2 * i + 2, 0] = [math.cos(h) * dt, math.sin(h) * dt]
         a[2 * i : 2 * i + 2, 1 : 1 + i] = np.array([[math.cos(h) * dt * dt], [math.sin(h) * dt * dt]])
+    # NAVSIM's _make_banded_difference_matrix, literally: the -I block assigned second overwrites the +1 band
     band = np.zeros((m - 2, m - 1))
-    for i in range(m - 2):
-        band[i, i], band[i, i + 1] = -1.0, 1.0
+    band[:, 1:] = np.eye(m - 2)
+    band[:, :-1] = -np.eye(m - 2)
     r = np.hstack([np.zeros((m - 2, 1)), band])
     x = np.linalg.pinv(a.T @ a + sim.JERK_PENALTY * r.T @ r) @ a.T @ y
     vel = x[0] + np.r_[0.0, np.cumsum(x[1:]) * dt]

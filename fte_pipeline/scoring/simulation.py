@@ -92,12 +92,18 @@ def _integration_matrix(m: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=None)
 def _difference_regulariser(m: int) -> np.ndarray:
-    """(m-2, m) first differences of the m-1 derivatives (zero column for the initial value)."""
-    band = np.zeros((m - 2, m - 1))
+    """(m-2, m) regulariser R of the velocity fit, exactly as NAVSIM's ``_make_banded_difference_matrix``
+    applies it (pdm-score spec §2.3): a zero column for v0, then -1 on the diagonal of the m-1
+    accelerations' first m-2 columns and a single +1 at (m-3, m-1). The penalty 1e-4 |R x|^2 is thus a
+    ridge on a_0..a_{m-4} plus one first difference (a_{m-2} - a_{m-3}), not the textbook jerk penalty
+    its docstring describes (NAVSIM's second band assignment overwrites the +1 band); leaderboard
+    numbers come from this form.
+    """
     idx = np.arange(m - 2)
-    band[idx, idx] = -1.0
-    band[idx, idx + 1] = 1.0
-    return np.concatenate([np.zeros((m - 2, 1)), band], axis=1)
+    rmat = np.zeros((m - 2, m))
+    rmat[idx, 1 + idx] = -1.0
+    rmat[m - 3, m - 1] = 1.0
+    return rmat
 
 
 @numba.njit(cache=True)

@@ -9,7 +9,8 @@ candidates in expand order:
 * the expand columns ``token, candidate_id, intent, kind, noise_scale, sample_index, seed, poses``; the human
   row has ``candidate_id = "{token}:human"``, ``kind = "human"``, ``intent`` = the scene command,
   ``noise_scale = 0``, ``sample_index = -1``, ``seed = -1``;
-* ``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (NaN where not computable), ``pdms``, ``epdms``, ``sdr``;
+* ``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (NaN where not computable), ``pdms``, ``epdms``, the
+  unfiltered v1.1 sub-scores PDMS is built from (``nc_v1, dac_v1, ddc_v1, ep_v1, ttc_v1, c_v1``) and ``sdr``;
 * ``ep_reference``: what EP was normalised against ("pdm_closed" here: the scorer's PDM-Closed reference);
 * ``valid`` (bool) and ``error`` ("" when valid): a bad trajectory (NaN / inf / coordinates beyond the
   scorer's bound) keeps its row with the scorer's documented zero scores (SDR 0) and is also reported as a
@@ -36,7 +37,8 @@ from fte_pipeline.scene.io import read_scene_tokens, read_scenes
 from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA
 from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
 
-METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms", "sdr")
+METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
+                  "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1", "sdr")
 HUMAN_KIND = "human"
 
 SCORES_SCHEMA = pa.schema(
