@@ -8,15 +8,23 @@ offsets up to about a lane, braking, constant velocity), deterministic per scene
 Per scene, the end-to-end call ``score_trajectories(scene, candidates)`` is timed cold (it builds the
 scene's map indices and observation, plans the PDM-Closed reference and scores the human GT for the
 penalty filter, then scores all 64). The same call is timed again warm (the scorer caches those per-scene
-structures: scoring only), and the PDM-Closed planner (``pdm_closed_path``) alone. Peak RSS is printed
+structures: scoring only), and the PDM-Closed planner (``pdm_closed_paths``) alone. Peak RSS is printed
 against the number of scenes processed.
 
-The LAST line is ``traj_per_s=<float> scenes=<int> human_pdms_mean=<float>``. ``traj_per_s`` follows the
-cost model of the official numbers it is compared with (about 62 ms per trajectory *plus* about 0.3 s per
-scene for the PDM-Closed reference, i.e. NAVSIM's metric cache built once per scene): candidate trajectories
-per second with the per-scene structures (map indices, observation, PDM-Closed, human baseline) built. The
-line before it gives the per-scene build cost and the cold end-to-end rate (first sight of a scene,
-everything included), which is the rate of a single pass over unseen scenes.
+Warm calls of K = 8 and K = 1 (the first 8 / 1 candidates, per-scene structures cached: the RL reward
+server's ``/score_group`` and ``/score`` shapes) are timed too, ``--repeats`` times per scene. Then the
+``score`` stage is timed over a demo-sized run (``--stage-run NAME``: a run under ``--runs-root`` with
+completed ingest and expand, copied to a temporary folder; by default the bundled sample's ingest plus
+filter, a 1-epoch train-planner and expand with their defaults, built in a temporary run first and not
+timed): rows (candidates + one human row per scene) per second of the stage's shards.
+
+The LAST line is ``traj_per_s=<warm K=64> cold_traj_per_s=<cold K=64> k8_traj_per_s=<warm K=8>
+k1_ms=<warm K=1 ms per call> stage_rows_per_s=<fte score on the demo-sized run> human_pdms_mean=<float>``.
+``traj_per_s`` follows the cost model of the official numbers it is compared with (about 62 ms per
+trajectory *plus* about 0.3 s per scene for the PDM-Closed reference, i.e. NAVSIM's metric cache built once
+per scene): candidate trajectories per second with the per-scene structures (map indices, observation,
+PDM-Closed, human baseline) built. ``cold_traj_per_s`` is the cold end-to-end rate (first sight of a scene,
+everything included), the rate of a single pass over unseen scenes.
 """
 
 from __future__ import annotations
@@ -143,18 +151,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-scenes", type=int, default=0, help="stop after this many scenes (0 = all)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache-size", type=int, help="ScorerConfig.pdm_cache_size (scenes whose structures are cached)")
+    parser.add_argument("--repeats", type=int, default=5, help="warm K=8 / K=1 calls timed per scene")
+    parser.add_argument("--stage-run", help="time the score stage on <runs-root>/<stage-run> (ingest + expand done)")
+    parser.add_argument("--no-stage", action="store_true", help="skip the score-stage timing (stage_rows_per_s=nan)")
     args = parser.parse_args(argv)
 
     paths = scene_shard_paths(args)
     core = pin_to_one_core(args.core)
     from fte_pipeline.scoring.api import ScorerConfig, ScoringInputError, scene_context, score_trajectories
-    from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+    from fte_pipeline.scoring.pdm_closed import pdm_closed_paths
 
     config = ScorerConfig() if args.cache_size is None else ScorerConfig(pdm_cache_size=args.cache_size)
 
     total = sum(len(read_scene_tokens(p)) for p in paths)
     print(f"bench_scorer: {total} scenes in {len(paths)} shards, K={args.k} candidates/scene, pinned to core {core}")
     full_s, ref_s, score_s, human, rss = [], [], [], [], []
+    k8_s, k1_s = [], []
     full_cpu = 0.0
     skipped: list[str] = []
     done = 0
@@ -173,11 +185,17 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             score_trajectories(scene, cands, config=config)  # warm: per-scene structures cached
             t2 = time.perf_counter()
-            pdm_closed_path(scene_context(scene, config), config)  # the PDM-Closed planner alone
+            for part, out in ((cands[:8], k8_s), (cands[:1], k1_s)):  # warm RL-server shapes
+                tk = time.perf_counter()
+                for _ in range(args.repeats):
+                    score_trajectories(scene, part, config=config)
+                out.append((time.perf_counter() - tk) / args.repeats)
+            t2b = time.perf_counter()
+            pdm_closed_paths(scene_context(scene, config), config)  # the PDM-Closed planner alone
             t3 = time.perf_counter()
             full_s.append(t1 - t0)
             score_s.append(t2 - t1)
-            ref_s.append(t3 - t2)
+            ref_s.append(t3 - t2b)
             human.append(float(table["pdms"].iloc[0]))
             done += 1
             if done & (done - 1) == 0 or done == total:
@@ -201,9 +219,40 @@ def main(argv: list[str] | None = None) -> int:
           f"(wall-clock rate below; they differ when the core is shared)")
     print(f"pdm_cache_size={config.pdm_cache_size}")
     build_ms = 1e3 * (sum(full_s) - sum(score_s)) / done
-    print(f"per_scene_build_ms={build_ms:.2f} cold_traj_per_s={cold_traj_per_s:.1f}")
-    print(f"traj_per_s={traj_per_s:.1f} scenes={done} human_pdms_mean={float(np.mean(human)):.4f}")
+    k8_traj_per_s = 8 * done / sum(k8_s)
+    k1_ms = 1e3 * statistics.fmean(k1_s)
+    print(f"warm K=8 call: median {1e3 * statistics.median(k8_s):.3f} ms; warm K=1 call: median {1e3 * statistics.median(k1_s):.3f} ms")
+    print(f"per_scene_build_ms={build_ms:.2f} scenes={done}")
+    stage_rows_per_s = float("nan") if args.no_stage else stage_rate(args, paths)
+    print(
+        f"traj_per_s={traj_per_s:.1f} cold_traj_per_s={cold_traj_per_s:.1f} k8_traj_per_s={k8_traj_per_s:.1f} "
+        f"k1_ms={k1_ms:.3f} stage_rows_per_s={stage_rows_per_s:.1f} human_pdms_mean={float(np.mean(human)):.4f}"
+    )
     return 0
+
+
+def stage_rate(args, scene_paths: list[Path]) -> float:
+    """Rows per second (wall clock) of the ``score`` stage on a demo-sized run (see the module docstring)."""
+    from fte_pipeline.runner.executor import run_stage
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scorer_stage_"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    run = tmp / "run"
+    if args.stage_run:
+        src = Path(args.runs_root) / args.stage_run
+        for stage in ("ingest", "expand"):
+            shutil.copytree(src / stage, run / stage)
+    else:
+        shutil.copytree(scene_paths[0].parent, run / "ingest")
+        run_stage("filter", run, show_progress=False)
+        run_stage("train-planner", run, {"epochs": 1}, show_progress=False)
+        run_stage("expand", run, show_progress=False)
+    t0 = time.perf_counter()
+    manifest = run_stage("score", run, show_progress=False)
+    wall = time.perf_counter() - t0
+    rows = int(manifest["num_rows"])
+    print(f"score stage: status={manifest['status']} rows={rows} wall={wall:.2f} s")
+    return rows / wall
 
 
 if __name__ == "__main__":

@@ -72,19 +72,21 @@ def simulate_candidates(scene: Scene, candidates: np.ndarray, config: ScorerConf
 
 def _baselines(scene: Scene, ctx: SceneContext, config: ScorerConfig, need_pdm_closed: bool) -> dict[str, dict]:
     """Raw metrics (scalars) of the per-scene baseline rollouts, simulated and scored together and cached per
-    (token, config): "pdm_closed" (the EP reference) and "human" (the logged future, for the penalty filter);
-    both scored without history (HC 1), as NAVSIM does."""
+    (token, config): "pdm_closed" / "pdm_closed_v1" (the HEAD / v1.1 EP references, each planned with its
+    version's rules) and "human" (the logged future, for the penalty filter); all scored without history
+    (HC 1), as NAVSIM does."""
     key = (scene.token, config)
     cached = _BASELINES.get_or(key, config.pdm_cache_size, dict)
-    missing = [name for name, need in (("pdm_closed", need_pdm_closed), ("human", config.human_penalty_filter))
-               if need and name not in cached]
+    wanted = (("pdm_closed", need_pdm_closed), ("pdm_closed_v1", need_pdm_closed), ("human", config.human_penalty_filter))
+    missing = [name for name, need in wanted if need and name not in cached]
     if missing:
-        from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+        from fte_pipeline.scoring.pdm_closed import pdm_closed_paths
 
+        refs = pdm_closed_paths(ctx, config) if {"pdm_closed", "pdm_closed_v1"} & set(missing) else {}
         human = np.asarray(scene.ego.future_poses, dtype=np.float64)[None]
-        paths = [pdm_closed_path(ctx, config) if name == "pdm_closed" else interpolate_poses(human, ctx.start[:3])[0]
-                 for name in missing]
-        m = raw_metrics(ctx, simulate(np.stack(paths), ctx.start), config, use_history=False)
+        paths = {"pdm_closed": lambda: refs["head"], "pdm_closed_v1": lambda: refs["v1"],
+                 "human": lambda: interpolate_poses(human, ctx.start[:3])[0]}
+        m = raw_metrics(ctx, simulate(np.stack([paths[name]() for name in missing]), ctx.start), config, use_history=False)
         for i, name in enumerate(missing):
             cached[name] = {k: float(v[i]) for k, v in m.items()}
     return cached
@@ -107,16 +109,18 @@ def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
 
 
 def _columns(
-    raw: dict[str, np.ndarray], r: dict[str, float], config: ScorerConfig, human: dict[str, float] | None
+    raw: dict[str, np.ndarray], r: dict[str, float], r_v1: dict[str, float], config: ScorerConfig,
+    human: dict[str, float] | None,
 ) -> dict[str, np.ndarray]:
-    """Score columns of the candidates from their raw metrics, the reference's (r) and the human's."""
+    """Score columns of the candidates from their raw metrics, the HEAD / v1.1 references' (r, r_v1) and the
+    human's."""
     mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
     ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
     cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
     cols["dac_v1"], cols["c_v1"] = raw["dac"], raw["c"]
     cols["ep"] = aggregate.ego_progress_v2(raw["progress"], mult_v2, r["progress"], ref_mult_v2, config)
     cols["ep_v1"] = aggregate.ego_progress_v1(
-        raw["progress"], raw["nc_v1"] * raw["dac"], r["progress"], r["nc_v1"] * r["dac"], config
+        raw["progress"], raw["nc_v1"] * raw["dac"], r_v1["progress"], r_v1["nc_v1"] * r_v1["dac"], config
     )
     cols["pdms"] = aggregate.pdms_v1(cols["nc_v1"], cols["dac_v1"], cols["ep_v1"], cols["ttc_v1"], cols["c_v1"], config)
     if human is not None:
@@ -137,7 +141,8 @@ def score_trajectories(
     """Scores (K, 8, 3) ego-frame candidates (x, y, heading at 0.5..4.0 s, rear axle) of ``scene``.
 
     Args:
-        reference: (8, 3) EP normalisation reference; None -> this module's PDM-Closed (cached per token).
+        reference: (8, 3) EP normalisation reference (both versions); None -> PDM-Closed, planned per NAVSIM
+            version (v1.1 rules for ``ep_v1`` / PDMS, HEAD rules for ``ep`` / EPDMS), cached per token.
         previous_states: (K, 41, 11) simulated states of the same candidates' previous-frame rollouts
             (e.g. ``simulate_candidates`` on the scene ``previous_dt`` s earlier) -> EC; else EC is NaN.
     Raises:
@@ -167,11 +172,12 @@ def score_trajectories(
     if len(good):
         base = _baselines(scene, ctx, config, need_pdm_closed=reference is None)
         ref = base["pdm_closed"] if reference is None else _given_reference(ctx, config, reference)
+        ref_v1 = base["pdm_closed_v1"] if reference is None else ref
         human = base["human"] if config.human_penalty_filter else None
         states = simulate_poses(cand[good], ctx.start)
         prev = None if previous_states is None else (np.asarray(previous_states, dtype=np.float64)[good], previous_dt)
         raw = raw_metrics(ctx, states, config, use_history=True, previous=prev)
-        cols = _columns(raw, ref, config, human)
+        cols = _columns(raw, ref, ref_v1, config, human)
         for c in SCORE_COLUMNS:
             data[c][good] = cols[c]
     data["valid"] = valid

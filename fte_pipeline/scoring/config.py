@@ -62,7 +62,11 @@ class ScorerConfig:
         15.0, "PDM-Closed target speed when the map has no speed limit (NAVSIM fallback_target_velocity), m/s"
     )
     pdm_speed_fractions: tuple[float, ...] = _f((0.2, 0.4, 0.6, 0.8, 1.0), "PDM-Closed IDM speed-limit fractions")
-    pdm_lateral_offsets: tuple[float, ...] = _f((-1.0, 0.0, 1.0), "PDM-Closed centerline lateral offsets, m")
+    pdm_lateral_offsets: tuple[float, ...] = _f(
+        (0.0, -1.0, 1.0),
+        "PDM-Closed proposal paths: centerline lateral offsets, m, in NAVSIM's proposal order (centerline first; "
+        "ties in the proposal score go to the first)",
+    )
     pdm_min_gap: float = _f(1.0, "IDM minimum gap to the lead agent, m")
     pdm_headway: float = _f(1.5, "IDM headway time, s")
     pdm_accel_max: float = _f(1.5, "IDM max acceleration, m/s^2")

@@ -10,7 +10,7 @@ from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, EGO_HISTORY_TIMES, MapLayer, Scene
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.map_index import PolygonIndex, PolylineIndex
-from fte_pipeline.scoring.observation import STEPS_V1, STEPS_V2, Observation, build_observation
+from fte_pipeline.scoring.observation import STEPS_V1, STEPS_V2, Observation, build_forecast, build_observation
 from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, initial_state
 from fte_pipeline.scene.datatypes import TRAFFIC_LIGHT_TIMES
 
@@ -46,6 +46,8 @@ class SceneContext:
         centerline: route centerline with 0.5 m lane-keeping threshold.
         obs_v1 / obs_v2: 5 s raw observation (v1.1) and 4 s LogReplay observation (HEAD).
         red_lights: HEAD traffic-light polygons.
+        forecast / forecast_heading: PDM-Closed's constant-velocity forecast of the t0 objects (51 steps)
+            and their (N,) t0 headings (``observation.build_forecast``).
         history: (14, 11) interpolated past ego states at -1.5 .. -0.2 s (HEAD history comfort).
     """
 
@@ -60,6 +62,8 @@ class SceneContext:
     obs_v2: Observation
     red_lights: RedLights
     history: np.ndarray
+    forecast: Observation
+    forecast_heading: np.ndarray
 
 
 def _area_polygons(scene: Scene, indices: np.ndarray) -> list[list[np.ndarray]]:
@@ -149,6 +153,7 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     on_route = route_lane_set(scene)
     lane_on_route = np.array([str(m.lane_ids[i]) in on_route for i in lane_keep], dtype=bool)
     cell = config.map_cell_size
+    forecast, forecast_heading = build_forecast(scene, STEPS_V1)
     return SceneContext(
         token=scene.token,
         start=initial_state(scene),
@@ -162,4 +167,6 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
         obs_v2=build_observation(scene, STEPS_V2, log_replay=True),
         red_lights=_red_lights(scene, STEPS_V2),
         history=history_states(scene, config.dt),
+        forecast=forecast,
+        forecast_heading=forecast_heading,
     )

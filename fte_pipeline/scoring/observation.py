@@ -153,3 +153,61 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
             hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), obs.corners[idx, 0])
             obs = obs.select(~hit)
     return obs
+
+
+#: PDM-Closed forecast (NAVSIM ``PDMObjectManager``): nearest objects kept per class, static objects 50.
+FORECAST_MAX_OBJECTS = {"vehicle": 50, "pedestrian": 25, "bicycle": 10}
+FORECAST_MAX_STATIC = 50
+FORECAST_RADIUS = 100.0  # m, from the ego centre (PDM-Closed map_radius)
+FORECAST_RESOLUTION = 2  # steps: the forecast is sampled every 0.2 s and held for two 0.1 s steps
+
+
+def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation, np.ndarray]:
+    """PDM-Closed's own observation: the t0 boxes moved at constant velocity, and their (N,) t0 headings.
+
+    NAVSIM ``PDMObservation.update``: objects within 100 m of the ego centre, the nearest 50 vehicles,
+    25 pedestrians, 10 bicycles and 50 static objects (static first, then by class, each by distance);
+    an agent moves at |v| along its box heading (reversed when it drives backwards), static objects stay;
+    step s shows the forecast at (s // 2) * 0.2 s; objects whose t0 box touches the t0 ego box are
+    dropped (NAVSIM's ``collided_track_ids``, ignored by its scorer and lead-agent search alike).
+    """
+    agents = scene.agents
+    pose = np.asarray(agents.poses[:, AGENT_T0_INDEX], dtype=np.float64).reshape(-1, 3)
+    vel = np.asarray(agents.velocities[:, AGENT_T0_INDEX], dtype=np.float64).reshape(-1, 2)
+    types = np.asarray(agents.types).astype(str)
+    ok = np.asarray(agents.valid[:, AGENT_T0_INDEX], dtype=bool) & np.isfinite(pose).all(axis=1)
+    ego_centre = np.array([ego_geometry.REAR_AXLE_TO_CENTER, 0.0])
+    dist = np.hypot(pose[:, 0] - ego_centre[0], pose[:, 1] - ego_centre[1])
+    ok &= dist <= FORECAST_RADIUS
+    is_agent = np.isin(types, AGENT_TYPES)
+    groups = [np.flatnonzero(ok & ~is_agent)[np.argsort(dist[ok & ~is_agent])][:FORECAST_MAX_STATIC]]
+    for name, most in FORECAST_MAX_OBJECTS.items():
+        idx = np.flatnonzero(ok & (types == name))
+        groups.append(idx[np.argsort(dist[idx])][:most])
+    keep = np.concatenate(groups).astype(np.int64)
+    pose, vel, is_agent = pose[keep], np.where(is_agent[keep, None], vel[keep], 0.0), is_agent[keep]
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    forward = np.abs(np.arctan2(np.sin(pose[:, 2] - np.arctan2(vel[:, 1], vel[:, 0])),
+                                np.cos(pose[:, 2] - np.arctan2(vel[:, 1], vel[:, 0])))) < np.pi / 2
+    track_heading = np.where(forward, pose[:, 2], pose[:, 2] + np.pi)
+    dxy = speed[:, None] * np.stack([np.cos(track_heading), np.sin(track_heading)], axis=1)
+    half_l = np.abs(agents.sizes[keep, 0]) / 2
+    half_w = np.abs(agents.sizes[keep, 1]) / 2
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    fx, fy, lx, ly = c * half_l, s * half_l, -s * half_w, c * half_w
+    box0 = np.stack([np.stack([fx + lx, fy + ly], 1), np.stack([-fx + lx, -fy + ly], 1),
+                     np.stack([-fx - lx, -fy - ly], 1), np.stack([fx - lx, fy - ly], 1)], axis=1)  # (N, 4, 2)
+    t = (np.arange(num_steps) // FORECAST_RESOLUTION) * FORECAST_RESOLUTION * 0.1
+    centres = pose[:, None, :2] + t[None, :, None] * dxy[:, None, :]  # (N, S, 2)
+    corners = centres[:, :, None, :] + box0[:, None]
+    radius = np.hypot(half_l, half_w)
+    obs = Observation(
+        ids=np.asarray(agents.ids)[keep], corners=corners, centroids=centres,
+        present=np.ones(centres.shape[:2], dtype=bool), radius=radius, is_agent=is_agent, speed=speed,
+        velocity=vel, bounds_lo=centres.min(axis=1) - radius[:, None], bounds_hi=centres.max(axis=1) + radius[:, None],
+    )
+    hit = np.zeros(len(keep), dtype=bool)
+    if len(keep):
+        ego0 = ego_geometry.ego_coords(np.zeros(3))
+        hit = convex_intersects(np.broadcast_to(ego0[:4], (len(keep), 4, 2)), corners[:, 0])
+    return obs.select(~hit), pose[~hit, 2]

@@ -1,166 +1,185 @@
-"""PDM-Closed reference planner (NAVSIM metric caching) for EP normalisation.
+"""PDM-Closed reference planner (NAVSIM metric caching) for EP normalisation, one per NAVSIM version.
 
-15 proposals = 3 paths (route centerline shifted laterally by ``pdm_lateral_offsets``) x 5 IDM target
-speeds (``pdm_speed_fractions`` x the speed limit; our maps have none, so NAVSIM's fallback 15 m/s is
-used). Each proposal's longitudinal profile comes from IDM behind the nearest object ahead on the path,
-objects forecast at constant velocity from their t0 state, red route lanes (at t0) being static objects. Proposals are LQR-simulated, scored with
-this scorer (HEAD metrics, no history => HC 1, EP normalised over all proposals, EC excluded), and the
-best proposal's simulated poses are the reference path.
+Follows NAVSIM's ``PDMClosedPlanner`` (``PDMGenerator``, ``BatchIDMPolicy``, ``PDMObservation``; the
+generator is identical in v1.1 and HEAD): 15 proposals = 3 paths (the route centerline, then shifted by
+``pdm_lateral_offsets``) x 5 IDM policies (``pdm_speed_fractions`` x the speed limit; our maps have none,
+so NAVSIM's fallback 15 m/s). Per path, from the exact projection of the rear axle onto it, IDM is
+unrolled in 0.1 s Euler steps behind the lead object, which is searched every second step (NAVSIM's
+``leading_agent_update_rate`` 2; step 1 reuses the zero-initialised lead record, a NAVSIM quirk that
+brakes the first step) among the objects of the constant-velocity forecast (``observation.build_forecast``)
+and the red route lanes at t0 that intersect the path corridor (path from the start progress to
++ max target speed x 5 s, buffered by half the ego width with square caps) and lie ahead: gap = polygon
+distance from the ego box, lead speed = |v| projected on the ego heading. Proposals are LQR-simulated
+and scored on the forecast with the version's own rules: v1.1 NC*DAC*(5 EP + 5 TTC + 2 C)/12 (DDC weight
+0), HEAD NC*DAC*DDC*TLC*(5 EP + 5 TTC + 2 LK + 2 HC)/14 (no history: HC 1), EP normalised over the 15
+proposals. The reference is the best proposal's (unsimulated) path poses, first pose = the projected
+start, as NAVSIM's metric cache stores it; the scorer simulates it like a candidate.
 """
 
 from __future__ import annotations
 
-import numba
+import dataclasses
+
 import numpy as np
+import shapely
+import shapely.ops
 
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scoring import aggregate, ego_geometry
 from fte_pipeline.scoring.config import ScorerConfig
-from fte_pipeline.scoring.context import SceneContext
+from fte_pipeline.scoring.context import RedLights, SceneContext
 from fte_pipeline.scoring.metrics.evaluate import raw_metrics
-from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, VY, simulate
+from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, simulate
 
 IDM_EXPONENT = 10.0
-FRONT_LENGTH = ego_geometry.HALF_LENGTH + ego_geometry.REAR_AXLE_TO_CENTER  # rear axle -> front bumper
+LEAD_UPDATE_STEPS = 2  # NAVSIM leading_agent_update_rate
+TRAJECTORY_STEPS = 50  # PDM-Closed trajectory sampling (5 s): sets the corridor length
+EGO_LENGTH = 2.0 * ego_geometry.HALF_LENGTH
+VERSIONS = ("v1", "head")
 
 
-def _path_geometry(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vertex unwrapped heading (..., C) and cumulative arc length (..., C), m, of (..., C, 2) polylines."""
-    d = np.diff(points, axis=-2)
-    seg_h = np.arctan2(d[..., 1], d[..., 0])
-    heading = np.unwrap(np.concatenate([seg_h, seg_h[..., -1:]], axis=-1), axis=-1)
-    arc = np.cumsum(np.hypot(d[..., 0], d[..., 1]), axis=-1)
-    return heading, np.concatenate([np.zeros(arc.shape[:-1] + (1,)), arc], axis=-1)
+@dataclasses.dataclass
+class _Path:
+    """One proposal path: vertices (C, 2), unwrapped vertex headings (C,), arc length (C,), shapely line."""
+
+    points: np.ndarray
+    heading: np.ndarray
+    progress: np.ndarray
+    line: shapely.LineString
+
+    @classmethod
+    def build(cls, points: np.ndarray, heading: np.ndarray) -> "_Path":
+        progress = np.r_[0.0, np.cumsum(np.hypot(*np.diff(points, axis=0).T))]
+        return cls(points, np.unwrap(heading), progress, shapely.linestrings(points))
+
+    @property
+    def length(self) -> float:
+        return float(self.progress[-1])
+
+    def interpolate(self, s: np.ndarray) -> np.ndarray:
+        """(..., 3) poses at arc lengths ``s``, clipped to [1e-5, length] (NAVSIM ``PDMPath.interpolate``)."""
+        s = np.clip(s, 1e-5, self.length)
+        x = np.interp(s, self.progress, self.points[:, 0])
+        y = np.interp(s, self.progress, self.points[:, 1])
+        return np.stack([x, y, wrap_angle(np.interp(s, self.progress, self.heading))], axis=-1)
+
+    def corridor(self, start: float, length: float) -> shapely.Polygon:
+        """The driving corridor: vertices with progress in [start, start + length] (NAVSIM's ``substring``
+        fast path, else the exact substring), buffered by half the ego width with square caps."""
+        lo, hi = np.clip([start, start + length], 0.0, self.length)
+        inside = (self.progress >= lo) & (self.progress <= hi)
+        if inside.sum() > 1:
+            line = shapely.linestrings(self.points[inside])
+        else:
+            line = shapely.ops.substring(self.line, lo, hi)
+        return line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
 
 
-def _sample(points: np.ndarray, heading: np.ndarray, progress: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """(..., 3) poses at arc lengths ``s`` (clamped to the path)."""
-    s = np.clip(s, 0.0, progress[-1])
-    x = np.interp(s, progress, points[:, 0])
-    y = np.interp(s, progress, points[:, 1])
-    h = wrap_angle(np.interp(s, progress, heading))
-    return np.stack([x, y, h], axis=-1)
+def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
+    """The route centerline shifted by each lateral offset (NAVSIM ``parallel_discrete_path``: along each
+    vertex's normal, heading kept); vertex headings are the centerline's segment directions."""
+    base = ctx.centerline.points
+    d = np.diff(base, axis=0)
+    seg_h = np.arctan2(d[:, 1], d[:, 0])
+    heading = np.r_[seg_h, seg_h[-1:]]
+    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+    return [_Path.build(base + off * normal, heading) for off in config.pdm_lateral_offsets]
 
 
-@numba.njit(cache=True)
-def _nearest_vertex(points, centres):
-    """For each of M centres (M, 2): index (M,) of the first nearest of the C path vertices (C, 2) and its
-    distance (M,), m."""
-    n_c = centres.shape[0]
-    nearest = np.zeros(n_c, np.int64)
-    dist = np.full(n_c, np.inf)
-    for m in range(n_c):
-        for i in range(points.shape[0]):
-            d = np.hypot(points[i, 0] - centres[m, 0], points[i, 1] - centres[m, 1])
-            if d < dist[m]:
-                nearest[m], dist[m] = i, d
-    return nearest, dist
-
-
-def _lead_objects(ctx: SceneContext, points: np.ndarray, heading: np.ndarray, progress: np.ndarray):
-    """Along-path start position (M,), speed (M,) and half length (M,) of what IDM must stay behind: objects
-    on the path at t0 and, like NAVSIM's PDM-Closed, red route lane polygons (static, at their first path point)."""
-    obs = ctx.obs_v2
-    at0 = obs.present[:, 0]
-    s_obj, v_obj, half = np.zeros(0), np.zeros(0), np.zeros(0)
-    if at0.any():
-        c = np.ascontiguousarray(obs.centroids[at0, 0])
-        nearest, dist = _nearest_vertex(np.ascontiguousarray(points, dtype=np.float64), c)
-        on_path = dist <= ego_geometry.HALF_WIDTH + obs.radius[at0]
-        tangent = np.stack([np.cos(heading[nearest]), np.sin(heading[nearest])], axis=1)
-        v_along = np.einsum("mc,mc->m", obs.velocity[at0], tangent)
-        s_obj, v_obj, half = progress[nearest][on_path], np.maximum(v_along[on_path], 0.0), obs.radius[at0][on_path]
+def _objects(ctx: SceneContext) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
+    """Lead candidates per forecast step: (S, N + J) shapely polygons (objects then red lights), their
+    centroids (S, N + J, 2), t0 headings (N + J,) and speeds (N + J,) (0 for static objects and red lights).
+    Red lanes the t0 ego box lies within are dropped (NAVSIM's collided red lights)."""
+    obs, heading = ctx.forecast, ctx.forecast_heading
+    steps = obs.num_steps
+    polys = shapely.polygons(obs.corners) if len(obs.ids) else np.empty((0, steps), dtype=object)
     red = ctx.red_lights
-    stops = []
-    for j, index in enumerate(red.indices):
-        if not red.active[j, 0]:
-            continue
-        inside = np.flatnonzero(index.contains_any(points))
-        if len(inside):
-            stops.append(progress[inside[0]])
-    if stops:
-        s_obj = np.concatenate([s_obj, stops])
-        v_obj = np.concatenate([v_obj, np.zeros(len(stops))])
-        half = np.concatenate([half, np.zeros(len(stops))])
-    return s_obj, v_obj, half
+    ego0 = shapely.polygons(ego_geometry.ego_coords(np.zeros(3))[:4])
+    lights = [shapely.Polygon(r) for j, r in enumerate(red.rings) if red.active[j, 0]]
+    lights = [p for p in lights if not ego0.within(p)]
+    light_c = np.array([[p.centroid.x, p.centroid.y] for p in lights]).reshape(-1, 2)
+    all_polys = np.concatenate([polys.T.reshape(steps, -1), np.tile(np.array(lights, dtype=object), (steps, 1))], 1)
+    centroids = np.concatenate([obs.centroids.transpose(1, 0, 2), np.broadcast_to(light_c, (steps,) + light_c.shape)], 1)
+    speeds = np.r_[np.where(obs.is_agent, obs.speed, 0.0), np.zeros(len(lights))]
+    return all_polys, centroids, np.r_[heading, np.zeros(len(lights))], speeds
 
 
-@numba.njit(cache=True)
-def _idm_kernel(s0, v0, targets, lead_s, lead_v, lead_half, accel_max, decel_max, min_gap, headway):
-    """(P, 41) IDM progress (Euler, 0.1 s) of P proposals behind constant-velocity lead objects (P, M)."""
-    n_p, n_m = lead_s.shape
-    out = np.empty((n_p, NUM_STEPS + 1))
-    root = 2.0 * np.sqrt(accel_max * decel_max)
-    for p in range(n_p):
-        s, v = s0[p], v0
-        out[p, 0] = s
-        for i in range(NUM_STEPS):
-            accel = accel_max * (1.0 - (v / targets[p]) ** IDM_EXPONENT)
-            gap, lead = np.inf, -1
-            for m in range(n_m):
-                rear = lead_s[p, m] + lead_v[p, m] * (i * DT) - lead_half[p, m]
-                if rear > s and rear - (s + FRONT_LENGTH) < gap:
-                    gap, lead = rear - (s + FRONT_LENGTH), m
-            if lead >= 0:
-                s_star = max(min_gap + v * headway + v * (v - lead_v[p, lead]) / root, 0.0)
-                accel -= accel_max * (s_star / max(gap, 1e-3)) ** 2
-            accel = min(max(accel, -decel_max), accel_max)
-            s = s + v * DT
-            v = max(v + accel * DT, 0.0)
-            out[p, i + 1] = s
-    return out
-
-
-def _idm_profiles(s0: np.ndarray, v0: float, targets: np.ndarray, lead_s: np.ndarray, lead_v: np.ndarray,
-                  lead_half: np.ndarray, config: ScorerConfig) -> np.ndarray:
-    """(P, 41) IDM progress of P proposals (start s0 (P,), target speeds (P,)) behind constant-velocity
-    lead objects (P, M) (padded with lead_s = inf)."""
-    return _idm_kernel(
-        np.asarray(s0, dtype=np.float64), float(v0), np.asarray(targets, dtype=np.float64), lead_s, lead_v, lead_half,
-        config.pdm_accel_max, config.pdm_decel_max, config.pdm_min_gap, config.pdm_headway,
-    )
+def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects, config: ScorerConfig) -> np.ndarray:
+    """(P, 41, 3) path poses of P IDM policies (target speeds (P,)) on one path (NAVSIM ``PDMGenerator``)."""
+    polys, centroids, obj_heading, obj_speed = objects
+    n_p = len(targets)
+    s = np.empty((n_p, NUM_STEPS + 1))
+    v = np.empty((n_p, NUM_STEPS + 1))
+    s[:, 0] = shapely.line_locate_point(path.line, shapely.points(0.0, 0.0))
+    v[:, 0] = ctx.start[VX]
+    poses = np.empty((n_p, NUM_STEPS + 1, 3))
+    poses[:, 0] = path.interpolate(s[:, 0])
+    lead = np.zeros((n_p, 3))  # progress, speed, rear length: zero until the first update (NAVSIM)
+    corridor = None
+    root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
+    for t in range(1, NUM_STEPS + 1):
+        if t % LEAD_UPDATE_STEPS == 0:
+            if corridor is None:
+                corridor = path.corridor(s[0, 0], abs(float(targets.max())) * TRAJECTORY_STEPS * DT)
+            hit = np.flatnonzero(shapely.intersects(corridor, polys[t])) if polys.shape[1] else np.zeros(0, int)
+            obj_s = shapely.line_locate_point(path.line, shapely.points(centroids[t, hit])) if len(hit) else np.zeros(0)
+            for p in range(n_p):
+                ahead = hit[obj_s > s[p, t - 1]]
+                if len(ahead):
+                    ego = shapely.polygons(ego_geometry.ego_coords(poses[p, t - 1])[:4])
+                    gaps = shapely.distance(ego, polys[t, ahead])
+                    j = int(np.argmin(gaps))
+                    rel = wrap_angle(obj_heading[ahead[j]] - poses[p, t - 1, 2])
+                    lead[p] = (s[p, t - 1] + gaps[j], obj_speed[ahead[j]] * np.cos(rel), 0.0)
+                else:  # free driving: the path end is a standing obstacle
+                    lead[p] = (path.length, 0.0, EGO_LENGTH / 2)
+        s_star = config.pdm_min_gap + v[:, t - 1] * config.pdm_headway + v[:, t - 1] * (v[:, t - 1] - lead[:, 1]) / root
+        s_alpha = np.maximum(lead[:, 0] - s[:, t - 1] - lead[:, 2], config.pdm_min_gap)
+        accel = config.pdm_accel_max * (1.0 - (v[:, t - 1] / targets) ** IDM_EXPONENT - (s_star / s_alpha) ** 2)
+        accel = np.clip(accel, -config.pdm_decel_max, config.pdm_accel_max)
+        s[:, t] = s[:, t - 1] + DT * v[:, t - 1]
+        v[:, t] = v[:, t - 1] + DT * accel
+        poses[:, t] = path.interpolate(s[:, t])
+    return poses
 
 
 def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
-    """(15, 41, 3) proposal poses (lateral offset major, speed fraction minor)."""
-    base = ctx.centerline.points
-    heading, _ = _path_geometry(base)
-    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-    fractions = np.asarray(config.pdm_speed_fractions, dtype=np.float64)
-    v0 = float(np.hypot(ctx.start[VX], ctx.start[VY]))
-    offsets = np.asarray(config.pdm_lateral_offsets, dtype=np.float64)
-    all_pts = base[None] + offsets[:, None, None] * normal[None]  # (3, C, 2)
-    all_h, all_prog = _path_geometry(all_pts)
-    paths, starts, leads = [], [], []
-    for pts, h, prog in zip(all_pts, all_h, all_prog):
-        d = pts - ctx.start[None, :2]
-        paths.append((pts, h, prog))
-        starts.append(float(prog[np.argmin(np.hypot(d[:, 0], d[:, 1]))]))
-        leads.append(_lead_objects(ctx, pts, h, prog))
-    n_f, m = len(fractions), max(len(lead[0]) for lead in leads)
-    lead_s = np.full((len(paths) * n_f, m), np.inf)
-    lead_v, lead_half = np.zeros_like(lead_s), np.zeros_like(lead_s)
-    for i, (ls, lv, lh) in enumerate(leads):
-        lead_s[i * n_f : (i + 1) * n_f, : len(ls)] = ls
-        lead_v[i * n_f : (i + 1) * n_f, : len(ls)] = lv
-        lead_half[i * n_f : (i + 1) * n_f, : len(ls)] = lh
-    targets = np.tile(config.pdm_fallback_target_speed * fractions, len(paths))
-    profile = _idm_profiles(np.repeat(starts, n_f), v0, targets, lead_s, lead_v, lead_half, config)
-    return np.concatenate(
-        [_sample(pts, h, prog, profile[i * n_f : (i + 1) * n_f]) for i, (pts, h, prog) in enumerate(paths)], axis=0
-    )
+    """(15, 41, 3) proposal path poses (path major in ``pdm_lateral_offsets`` order, speed fraction minor)."""
+    targets = config.pdm_fallback_target_speed * np.asarray(config.pdm_speed_fractions, dtype=np.float64)
+    objects = _objects(ctx)
+    return np.concatenate([_unroll(path, ctx, targets, objects, config) for path in proposal_paths(ctx, config)])
 
 
-def pdm_closed_path(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
-    """(41, 3) poses of the best simulated PDM-Closed proposal (the EP reference path)."""
+def _forecast_context(ctx: SceneContext) -> SceneContext:
+    """``ctx`` with the forecast as observation and the red lights held at their t0 state."""
+    red = ctx.red_lights
+    held = RedLights(red.rings, red.indices, red.bbox, np.repeat(red.active[:, :1], red.active.shape[1], axis=1))
+    return dataclasses.replace(ctx, obs_v1=ctx.forecast, obs_v2=ctx.forecast, red_lights=held)
+
+
+def proposal_scores(ctx: SceneContext, states: np.ndarray, config: ScorerConfig, version: str) -> np.ndarray:
+    """(P,) PDM-Closed's own score of P simulated proposals on the forecast, ``version`` "v1" or "head"."""
+    fctx = _forecast_context(ctx)
+    m = raw_metrics(fctx, states, config, use_history=False, with_v1=version == "v1")
+    if version == "v1":
+        mult = m["nc_v1"] * m["dac"]
+        z = float(np.max(m["progress"] * mult))
+        ep = aggregate.ego_progress_v1(m["progress"], mult, z, 1.0, config)
+        return aggregate.pdms_v1(m["nc_v1"], m["dac"], ep, m["ttc_v1"], m["c"], config)
+    mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
+    cols = {k: m[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc")}
+    cols["ep"] = aggregate.ego_progress_v2(m["progress"], mult, float(np.max(m["progress"] * mult)), 1.0, config)
+    cols["ec"] = np.full(len(mult), np.nan)
+    return aggregate.epdms(cols, config)
+
+
+def pdm_closed_paths(ctx: SceneContext, config: ScorerConfig) -> dict[str, np.ndarray]:
+    """{"v1": (41, 3), "head": (41, 3)}: the EP reference poses of each NAVSIM version (best proposal's path)."""
     proposals = pdm_closed_proposals(ctx, config)
     states = simulate(proposals, ctx.start)
-    m = raw_metrics(ctx, states, config, use_history=False, with_v1=False)
-    mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
-    z = float(np.max(m["progress"] * mult))
-    ep = np.clip(m["progress"] / z, 0.0, 1.0) if z > config.progress_distance_threshold else np.ones(len(mult))
-    cols = {k: m[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc")}
-    cols["ep"] = ep
-    cols["ec"] = np.full(len(mult), np.nan)
-    score = aggregate.epdms(cols, config)
-    return states[int(np.argmax(score)), :, :3].copy()
+    return {ver: proposals[int(np.argmax(proposal_scores(ctx, states, config, ver)))].copy() for ver in VERSIONS}
+
+
+def pdm_closed_path(ctx: SceneContext, config: ScorerConfig, version: str = "head") -> np.ndarray:
+    """(41, 3) EP reference poses of one NAVSIM version ("v1" or "head")."""
+    return pdm_closed_paths(ctx, config)[version]

@@ -1,0 +1,84 @@
+"""PDM-Closed follows NAVSIM v1.1 / HEAD (spec §1.5) on constructed straight-road scenes (scoring_fixtures.py):
+per-step lead search in the path corridor, lateral-offset proposals, exact start projection, and proposal
+selection with each version's aggregate (v1.1 counts comfort)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import shapely
+
+from fte_pipeline.scene.datatypes import Ragged, Route
+from fte_pipeline.scoring import pdm_closed
+from fte_pipeline.scoring.api import ScorerConfig, scene_context
+from fte_pipeline.scoring.ego_geometry import ego_coords
+from fte_pipeline.scoring.metrics.evaluate import raw_metrics
+from fte_pipeline.scoring.simulation import simulate
+from scoring_fixtures import _rect, agent_track, make_scene
+
+CONFIG = ScorerConfig(human_penalty_filter=False)
+
+
+def _wide_road(scene):
+    """The same scene with 3.5 m of drivable shoulder right of lane 0 (so a -1 m path stays on the road)."""
+    area = Ragged.from_list([_rect(-60.0, 200.0, -5.25, 8.75)])
+    return dataclasses.replace(scene, map=dataclasses.replace(scene.map, area_polygons=area))
+
+
+def test_lead_car_entering_the_corridor_at_2s_is_followed():
+    # a slow car in the next lane drifting into ours: its forecast box reaches our corridor only at t = 2 s
+    car = dict(type="vehicle", **agent_track(25.0, 3.5, 4.0, -0.55))
+    ctx = scene_context(make_scene("3000000000000001", agents=[car]), CONFIG)
+    corridor = pdm_closed.proposal_paths(ctx, CONFIG)[0].corridor(0.0, 75.0)
+    inside = shapely.intersects(corridor, shapely.polygons(ctx.forecast.corners[0]))
+    assert np.flatnonzero(inside)[0] == 20 and not inside[:20].any()  # a t0-only search never sees it
+    free = pdm_closed.pdm_closed_paths(scene_context(make_scene("3000000000000002"), CONFIG), CONFIG)
+    refs = pdm_closed.pdm_closed_paths(ctx, CONFIG)
+    for version in pdm_closed.VERSIONS:
+        front = ego_coords(refs[version])[:, [0, 3], 0].max(axis=1)  # front bumper x per step
+        car_rear = ctx.forecast.corners[0, :41, :, 0].min(axis=1)
+        assert refs[version][-1, 0] < free[version][-1, 0] - 10.0  # brakes for it ...
+        assert (front < car_rear).all()  # ... and stays behind it
+        assert abs(refs[version][-1, 1]) < 1e-9
+
+
+def test_slow_lead_makes_the_minus_1m_path_win():
+    # a 2 m/s car overlapping the left half of our lane: the centerline and +1 m corridors hold it, the
+    # -1 m corridor (y in [-2.15, -0.15]) passes it (its box starts at y = 0.3)
+    car = dict(type="vehicle", **agent_track(20.0, 1.3, 2.0))
+    ctx = scene_context(_wide_road(make_scene("3000000000000003", agents=[car])), CONFIG)
+    v1 = pdm_closed.pdm_closed_path(ctx, CONFIG, "v1")
+    assert np.allclose(v1[:, 1], -1.0) and v1[-1, 0] > 25.0  # past the car, which is at x = 28 by 4 s
+    empty = pdm_closed.pdm_closed_path(scene_context(_wide_road(make_scene("3000000000000004")), CONFIG), CONFIG, "v1")
+    assert np.allclose(empty[:, 1], 0.0)  # without the car the centerline wins (first in the proposal order)
+    # HEAD's lane keeping (> 0.5 m off the centerline for 2 s) costs the offset paths 2/14: it stays behind
+    head = pdm_closed.pdm_closed_path(ctx, CONFIG, "head")
+    assert np.allclose(head[:, 1], 0.0) and head[-1, 0] < 20.0
+
+
+def test_start_between_centerline_vertices_is_the_exact_projection():
+    scene = make_scene("3000000000000005")
+    xs = np.arange(-25.0, 200.0, 10.0)  # vertices at x = -5 and 5 around the ego: nearest-vertex would be 5 m off
+    scene = dataclasses.replace(scene, route=Route(scene.route.lane_ids, np.stack([xs, 0 * xs, 0 * xs], 1), "map"))
+    ctx = scene_context(scene, CONFIG)
+    proposals = pdm_closed.pdm_closed_proposals(ctx, CONFIG)
+    np.testing.assert_allclose(proposals[:, 0, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(proposals[::5, 0, 1], CONFIG.pdm_lateral_offsets, atol=1e-9)
+    # the first step moves the start by v0 * dt = 1 m along the path
+    np.testing.assert_allclose(proposals[:, 1, 0], 1.0, atol=1e-9)
+
+
+def test_proposal_only_comfort_rules_out(monkeypatch):
+    # two proposals on an empty road: A surges (more progress, fails v1.1 comfort), B is smooth and slower
+    ctx = scene_context(make_scene("3000000000000006"), CONFIG)
+    t = np.arange(41) * 0.1
+    xs = (11.0 * t + np.sin(np.pi * t), 9.0 * t)
+    proposals = np.stack([np.stack([x, 0 * t, 0 * t], 1) for x in xs])
+    m = raw_metrics(ctx, simulate(proposals, ctx.start), CONFIG, use_history=False)
+    assert m["c"].tolist() == [0.0, 1.0] and m["progress"][0] > m["progress"][1]
+    assert m["nc_v1"].tolist() == m["ttc_v1"].tolist() == m["dac"].tolist() == [1.0, 1.0]
+    monkeypatch.setattr(pdm_closed, "pdm_closed_proposals", lambda ctx, config: proposals)
+    refs = pdm_closed.pdm_closed_paths(ctx, CONFIG)
+    np.testing.assert_array_equal(refs["v1"], proposals[1])  # v1.1: 2 C / 12 outweighs the lost progress
+    np.testing.assert_array_equal(refs["head"], proposals[0])  # HEAD has no C: the surge wins
