@@ -1,0 +1,188 @@
+"""Reward-server throughput: ``fte serve-scorer`` on loopback under 8 concurrent clients.
+
+Scenes: ``--run NAME`` (``<runs-root>/NAME/ingest``), ``--scenes PATH ...``, or by default the bundled sample
+ingested into a temporary run. The server is started as a subprocess on an ephemeral loopback port
+(``--server-cores`` pins it, default: every allowed core), then:
+
+1. ``first_request_s``: wall time of the first ``POST /score`` after ``GET /ping`` answers (a fresh server,
+   nothing cached: scene decode, per-scene structures, PDM-Closed and human baselines, scoring);
+2. hot: ``--clients`` threads (default 8), each with its own keep-alive connection, send ``POST /score_group``
+   (G = 8 candidates: the logged GT and 7 perturbations from bench_scorer) for ``--seconds`` on
+   ``--hot-tokens`` tokens (default 4), after one warm-up request per token;
+3. random: the same for ``--seconds`` on uniformly random tokens of all served scenes.
+
+Every request is bounded (``--timeout`` s); a refused / reset connection or a non-200 answer counts as an
+error (reported, and the connection is reopened). Loopback only, bounded in clients and time.
+The LAST line is ``hot_requests_per_s=<float> random_requests_per_s=<float> p99_ms=<float> first_request_s=<float>``
+(p99 over the random phase; the per-phase p50 / p99 are printed above it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import http.client
+import json
+import os
+import random
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_scorer import perturbed_candidates  # noqa: E402
+
+from fte_pipeline.scene.io import read_scenes  # noqa: E402
+
+
+def _scene_shards(args) -> list[Path]:
+    from fte_pipeline.runner.executor import run_stage
+    from fte_pipeline.runner.manifest import completed_outputs
+
+    if args.scenes:
+        return [Path(p) for p in args.scenes]
+    if args.run:
+        outputs = completed_outputs(Path(args.runs_root) / args.run / "ingest")
+        if outputs is None:
+            sys.exit(f"bench_server: {Path(args.runs_root) / args.run / 'ingest'} has no completed ingest stage")
+        return outputs
+    tmp = Path(tempfile.mkdtemp(prefix="bench_server_"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    run_stage("ingest", tmp / "run", show_progress=False)
+    return completed_outputs(tmp / "run" / "ingest") or sys.exit("bench_server: ingest failed")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Client:
+    """One keep-alive loopback connection; ``post`` returns (ok, seconds)."""
+
+    def __init__(self, port: int, timeout: float):
+        self.port, self.timeout = port, timeout
+        self.conn: http.client.HTTPConnection | None = None
+
+    def post(self, path: str, body: bytes) -> tuple[bool, float, str]:
+        t0 = time.perf_counter()
+        try:
+            if self.conn is None:
+                self.conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=self.timeout)
+            self.conn.request("POST", path, body, {"Content-Type": "application/json"})
+            resp = self.conn.getresponse()
+            resp.read()
+            ok, why = resp.status == 200, f"HTTP {resp.status}"
+        except (OSError, http.client.HTTPException) as exc:
+            self.conn, ok, why = None, False, type(exc).__name__
+        return ok, time.perf_counter() - t0, why
+
+
+def _phase(port: int, bodies: dict[str, bytes], tokens: list[str], clients: int, seconds: float, timeout: float, seed: int):
+    """Runs ``clients`` threads for ``seconds``; returns (requests/s, latencies s, errors by kind)."""
+    lat: list[list[float]] = [[] for _ in range(clients)]
+    errors: list[dict[str, int]] = [{} for _ in range(clients)]
+    stop = time.perf_counter() + seconds
+
+    def work(i: int) -> None:
+        rng, client = random.Random(seed * 1000 + i), _Client(port, timeout)
+        while time.perf_counter() < stop:
+            ok, dt, why = client.post("/score_group", bodies[rng.choice(tokens)])
+            if ok:
+                lat[i].append(dt)
+            else:
+                errors[i][why] = errors[i].get(why, 0) + 1
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    merged: dict[str, int] = {}
+    for e in errors:
+        for k, v in e.items():
+            merged[k] = merged.get(k, 0) + v
+    flat = [x for part in lat for x in part]
+    return len(flat) / wall, np.asarray(flat), merged
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run")
+    parser.add_argument("--runs-root", default="runs")
+    parser.add_argument("--scenes", nargs="+")
+    parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--seconds", type=float, default=10.0, help="duration of each phase")
+    parser.add_argument("--hot-tokens", type=int, default=4)
+    parser.add_argument("--timeout", type=float, default=30.0, help="per-request bound, s")
+    parser.add_argument("--server-cores", help="comma-separated cores for the server (default: all allowed)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if not 1 <= args.clients <= 64 or not 0 < args.seconds <= 120:
+        sys.exit("bench_server: --clients must be 1..64 and --seconds 0..120")
+
+    shards = _scene_shards(args)
+    bodies: dict[str, bytes] = {}
+    single: dict[str, bytes] = {}
+    for path in shards:
+        for scene in read_scenes(path):
+            cands = perturbed_candidates(scene, 8, args.seed)
+            bodies[scene.token] = json.dumps({"token": scene.token, "poses": cands.tolist()}).encode()
+            single[scene.token] = json.dumps({"token": scene.token, "poses": cands[0].tolist()}).encode()
+    tokens = sorted(bodies)
+    port = _free_port()
+    cmd = [sys.executable, "-m", "fte_pipeline.cli", "serve-scorer", "--port", str(port), "--log-level", "WARNING",
+           "--scenes", *map(str, shards)]
+    env = dict(os.environ)
+    if args.server_cores:
+        cmd = ["taskset", "-c", args.server_cores, *cmd]
+    t_start = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env)
+    atexit.register(proc.kill)
+    deadline = time.time() + 300
+    while True:
+        try:
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
+            conn.request("GET", "/ping")
+            if conn.getresponse().status == 200:
+                break
+        except OSError:
+            pass
+        if proc.poll() is not None or time.time() > deadline:
+            sys.exit("bench_server: the server did not come up")
+        time.sleep(0.05)
+    ready_s = time.perf_counter() - t_start
+    ok, first_s, why = _Client(port, 300.0).post("/score", single[tokens[0]])
+    if not ok:
+        sys.exit(f"bench_server: first request failed: {why}")
+    print(f"bench_server: {len(tokens)} scenes, {args.clients} clients, G=8, {args.seconds:g} s per phase; "
+          f"server ready after {ready_s:.2f} s, first /score {first_s:.3f} s")
+    hot = tokens[: args.hot_tokens]
+    warm = _Client(port, args.timeout)
+    for t in hot:
+        warm.post("/score_group", bodies[t])
+    results = {}
+    for name, pool in (("hot", hot), ("random", tokens)):
+        rate, lat, errors = _phase(port, bodies, pool, args.clients, args.seconds, args.timeout, args.seed)
+        p50, p99 = (1e3 * np.percentile(lat, q) if len(lat) else float("nan") for q in (50, 99))
+        print(f"{name}: {rate:.1f} requests/s ({len(lat)} ok), p50 {p50:.1f} ms, p99 {p99:.1f} ms, errors {errors or 'none'}")
+        results[name] = (rate, p99)
+    proc.terminate()
+    proc.wait(timeout=10)
+    print(f"hot_requests_per_s={results['hot'][0]:.1f} random_requests_per_s={results['random'][0]:.1f} "
+          f"p99_ms={results['random'][1]:.1f} first_request_s={first_s:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
