@@ -202,7 +202,7 @@ def test_parquet_round_trip_gives_identical_typed_arrays(sample_scenes, tmp_path
                 same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
         elif isinstance(a, np.ndarray):
             assert isinstance(b, np.ndarray) and b.dtype == a.dtype and b.shape == a.shape, path
-            assert np.array_equal(a, b), path
+            assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), path
         else:
             assert type(a) is type(b) and a == b, path
 

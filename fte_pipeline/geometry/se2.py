@@ -44,3 +44,14 @@ def vectors_to_local(vectors: np.ndarray, origin_heading: float) -> np.ndarray:
 def yaw_from_quaternion(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
     """Yaw (rotation about z) of (w, x, y, z) unit quaternions."""
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def yaw_pyquaternion(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions exactly as ``pyquaternion.Quaternion.yaw_pitch_roll[0]`` (NAVSIM, nuPlan).
+
+    The quaternion is normalised first, then yaw = atan2(2 (w z - x y), 1 - 2 (y^2 + z^2)). Note the minus:
+    it differs from :func:`yaw_from_quaternion` (the ZYX formula) when roll or pitch is non-zero.
+    """
+    q = np.stack(np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (qw, qx, qy, qz))), axis=-1)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (y * y + z * z))

@@ -212,6 +212,8 @@ class MapData:
         area_polygons: Ragged of (n_i, 2) shell rings.
         area_holes: Ragged of (h_j, 2) hole rings; ``area_hole_owner`` (H,) int64 gives each hole's polygon.
         radius: metres of the crop around the ego.
+        lane_speed_limits: (M,) float64 speed limit of each lane in m/s, NaN where the source has none
+            (nuPlan maps carry them; PDM-Closed falls back to 15 m/s where NaN). Defaults to all NaN.
     """
 
     lane_ids: np.ndarray
@@ -231,6 +233,11 @@ class MapData:
     area_holes: Ragged
     area_hole_owner: np.ndarray
     radius: float = 100.0
+    lane_speed_limits: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.lane_speed_limits is None:
+            self.lane_speed_limits = np.full(len(self.lane_ids), np.nan)
 
     @property
     def num_lanes(self) -> int:

@@ -137,6 +137,8 @@ def validate_scene(scene: Scene) -> list[Problem]:
         v = getattr(m, name)
         if c.array(f"map.{name}", v, (nl,), "i") and len(v) and (v.min() < -1 or v.max() >= nl):
             c.fail(f"map.{name}", f"lane index out of range [-1, {nl})")
+    if c.array("map.lane_speed_limits", m.lane_speed_limits, (nl,), "f") and np.any(m.lane_speed_limits <= 0):
+        c.fail("map.lane_speed_limits", "speed limits must be positive (NaN where unknown)")
     na = len(m.area_ids) if isinstance(m.area_ids, np.ndarray) else -1
     c.array("map.area_ids", m.area_ids, (na,), "OU")
     if c.array("map.area_layers", m.area_layers, (na,), "i") and len(m.area_layers):

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
+from shapely.geometry import Polygon
 
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, EGO_HISTORY_TIMES, MapLayer, Scene
@@ -49,6 +51,7 @@ class SceneContext:
         forecast / forecast_heading: PDM-Closed's constant-velocity forecast of the t0 objects (51 steps)
             and their (N,) t0 headings (``observation.build_forecast``).
         history: (14, 11) interpolated past ego states at -1.5 .. -0.2 s (HEAD history comfort).
+        speed_limit: m/s of the starting lane (PDM-Closed's IDM target), NaN when the map has none.
     """
 
     token: str
@@ -64,6 +67,7 @@ class SceneContext:
     history: np.ndarray
     forecast: Observation
     forecast_heading: np.ndarray
+    speed_limit: float = float("nan")
 
 
 def _area_polygons(scene: Scene, indices: np.ndarray) -> list[list[np.ndarray]]:
@@ -133,6 +137,32 @@ def route_lane_set(scene: Scene) -> set[str]:
     return {str(x) for x in scene.route.lane_ids} | {str(m.lane_ids[i]) for i in seen}
 
 
+def starting_lane_speed_limit(scene: Scene) -> float:
+    """Speed limit (m/s, NaN if unknown) of PDM's starting lane: the on-route lane under the rear axle with the
+    least heading error at its nearest centerline vertex, else the on-route lane nearest to the rear axle."""
+    m = scene.map
+    limits = np.asarray(m.lane_speed_limits, dtype=np.float64)
+    lanes = [i for i, lane_id in enumerate(m.lane_ids) if str(lane_id) in route_lane_set(scene)]
+    if not lanes or not np.isfinite(limits[lanes]).any():
+        return float("nan")
+    under, errors, dists = [], [], []
+    for i in lanes:
+        line = np.asarray(m.lane_centerlines[i], dtype=np.float64)
+        if len(line) < 2:
+            continue
+        d = np.hypot(line[:, 0], line[:, 1])
+        k = int(np.argmin(d))
+        seg = line[min(k, len(line) - 2) + 1] - line[min(k, len(line) - 2)]
+        dists.append((float(d[k]), i))
+        ring = np.asarray(m.lane_polygons[i], dtype=np.float64)
+        if len(ring) >= 3 and shapely.intersects_xy(Polygon(ring), 0.0, 0.0):
+            under.append(i)
+            errors.append(abs(float(wrap_angle(np.arctan2(seg[1], seg[0])))))
+    if under:
+        return float(limits[under[int(np.argmin(errors))]])
+    return float(limits[min(dists)[1]]) if dists else float("nan")
+
+
 def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     """Validates the scene's map/route and precomputes the per-scene scorer structures."""
     m = scene.map
@@ -169,4 +199,5 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
         history=history_states(scene, config.dt),
         forecast=forecast,
         forecast_heading=forecast_heading,
+        speed_limit=starting_lane_speed_limit(scene),
     )

@@ -2,8 +2,8 @@
 
 Follows NAVSIM's ``PDMClosedPlanner`` (``PDMGenerator``, ``BatchIDMPolicy``, ``PDMObservation``; the
 generator is identical in v1.1 and HEAD): 15 proposals = 3 paths (the route centerline, then shifted by
-``pdm_lateral_offsets``) x 5 IDM policies (``pdm_speed_fractions`` x the speed limit; our maps have none,
-so NAVSIM's fallback 15 m/s). Per path, from the exact projection of the rear axle onto it, IDM is
+``pdm_lateral_offsets``) x 5 IDM policies (``pdm_speed_fractions`` x the starting lane's speed limit,
+``SceneContext.speed_limit`` from the map's ``lane_speed_limits``; NAVSIM's fallback 15 m/s where unknown). Per path, from the exact projection of the rear axle onto it, IDM is
 unrolled in 0.1 s Euler steps behind the lead object, which is searched every second step (NAVSIM's
 ``leading_agent_update_rate`` 2; step 1 reuses the zero-initialised lead record, a NAVSIM quirk that
 brakes the first step) among the objects of the constant-velocity forecast (``observation.build_forecast``)
@@ -145,7 +145,8 @@ def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects, config
 
 def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
     """(15, 41, 3) proposal path poses (path major in ``pdm_lateral_offsets`` order, speed fraction minor)."""
-    targets = config.pdm_fallback_target_speed * np.asarray(config.pdm_speed_fractions, dtype=np.float64)
+    limit = ctx.speed_limit if np.isfinite(ctx.speed_limit) else config.pdm_fallback_target_speed
+    targets = limit * np.asarray(config.pdm_speed_fractions, dtype=np.float64)
     objects = _objects(ctx)
     return np.concatenate([_unroll(path, ctx, targets, objects, config) for path in proposal_paths(ctx, config)])
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -97,6 +97,18 @@ class SourceAdapter(ABC):
     @abstractmethod
     def load(self, item: Path) -> Recording:
         """Reads one raw item; raises :class:`SourceError` naming the file on bad input."""
+
+    def configure(self, config: Any) -> None:
+        """Receives the ingest stage's config before ``discover`` / ``build_scenes`` (no options by default)."""
+
+    def build_scenes(self, item: Path, config: Any) -> tuple[list, list]:
+        """(scenes, failures) of one raw item: :meth:`load` then windowing with ``config`` (a ``WindowConfig``).
+
+        Sources whose own tooling defines the windows (NAVSIM) override this; raises :class:`SourceError`.
+        """
+        from fte_pipeline.sources.windowing import cut_windows
+
+        return cut_windows(self.load(item), config)
 
     def load_all(self, items: list[Path]) -> Iterator[Recording | SourceError]:
         for item in items:

@@ -93,6 +93,7 @@ def build_map(
     areas: list[tuple[str, MapLayer, np.ndarray, list[np.ndarray]]],
     add_intersections: bool = True,
     radius: float = float("inf"),
+    speed_limits: list[float] | None = None,
 ) -> MapData:
     """Assembles a global-frame :class:`MapData` from per-lane lists and (id, layer, shell, holes) areas.
 
@@ -100,7 +101,8 @@ def build_map(
     are neighbour links to lanes running the other way (AV2 links oncoming lanes as neighbours too,
     while ``MapData`` neighbours are same-direction lanes by contract).
     With ``add_intersections`` the union of intersection lanes is appended as INTERSECTION areas
-    (ids ``intersection_<k>``), so the PDM scorer sees intersections as drivable.
+    (ids ``intersection_<k>``), so the PDM scorer sees intersections as drivable. ``speed_limits``
+    (m/s per lane, NaN unknown) defaults to unknown everywhere.
     """
     index = {str(lane_id): i for i, lane_id in enumerate(lane_ids)}
 
@@ -143,6 +145,7 @@ def build_map(
         area_holes=Ragged.from_list(holes, (2,)),
         area_hole_owner=np.asarray(owners, dtype=np.int64),
         radius=radius,
+        lane_speed_limits=None if speed_limits is None else np.asarray(speed_limits, dtype=np.float64).reshape(-1),
     )
 
 
@@ -218,6 +221,7 @@ def crop_map(m: MapData, center: np.ndarray, radius: float) -> MapData:
         area_holes=_take_ragged(m.area_holes, hole_idx),
         area_hole_owner=area_new[m.area_hole_owner[hole_idx]].astype(np.int64),
         radius=float(radius),
+        lane_speed_limits=m.lane_speed_limits[idx],
     )
 
 
@@ -245,4 +249,5 @@ def transform_map(m: MapData, origin: np.ndarray) -> MapData:
         area_holes=tf(m.area_holes),
         area_hole_owner=m.area_hole_owner,
         radius=m.radius,
+        lane_speed_limits=m.lane_speed_limits,
     )

@@ -64,7 +64,7 @@ def _matrix(value, shape: tuple[int, int], path: Path, field: str) -> np.ndarray
     return arr
 
 
-def _jpeg_size(data: bytes, path: Path) -> tuple[int, int]:
+def jpeg_size(data: bytes, path: Path) -> tuple[int, int]:
     """(width, height) of a JPEG (decoded once to check that it is a readable image)."""
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data[:2] == b"\xff\xd8" else None
     if image is None:
@@ -99,7 +99,7 @@ def load_info_frames(info_path: str | Path, image_dir: str | Path | None = None)
             sensor2ego = lidar2ego @ np.linalg.inv(lidar2cam)
         ego2global = _matrix(sample.get("ego2global"), (4, 4), info_path, f"data_list[{k}].ego2global")
         jpeg = image.read_bytes()
-        width, height = _jpeg_size(jpeg, image)
+        width, height = jpeg_size(jpeg, image)
         stamp = cam.get("timestamp", sample.get("timestamp"))
         if stamp is None:
             raise SourceError(info_path, "frame without a timestamp", field=f"{field}.timestamp")

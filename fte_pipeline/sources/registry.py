@@ -11,6 +11,7 @@ ADAPTERS: dict[str, str] = {
     "av2": "fte_pipeline.sources.av2:AV2SensorAdapter",
     "av2_motion": "fte_pipeline.sources.av2:AV2MotionForecastingAdapter",
     "scenarionet": "fte_pipeline.sources.scenarionet:ScenarioNetAdapter",
+    "navsim": "fte_pipeline.sources.navsim:NavsimAdapter",
 }
 
 

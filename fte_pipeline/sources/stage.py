@@ -27,7 +27,7 @@ from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scene.validate import validate_scene
 from fte_pipeline.sources.base import SourceError
 from fte_pipeline.sources.registry import get_adapter
-from fte_pipeline.sources.windowing import WindowConfig, cut_windows
+from fte_pipeline.sources.windowing import WindowConfig
 
 REPO_ROOT = PACKAGE_ROOT.parent
 #: the bundled sample (data/sample/README.md).
@@ -56,6 +56,25 @@ class IngestConfig:
         metadata={"help": "also cut a scene at every camera frame lacking the full 1.5 s history (history extrapolated)"},
     )
     logs_per_shard: int = field(default=1, metadata={"help": "raw logs (items) per output shard / task"})
+    navsim_scene_filter: str = field(
+        default="",
+        metadata={
+            "help": "navsim sources: a NAVSIM scene-filter YAML (navtrain, navtest, navmini, ... as a path, or a name "
+            "looked up in $NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter); "
+            "empty = NAVSIM's SceneFilter defaults (4 history + 10 future frames, non-overlapping, has_route)"
+        },
+    )
+    navsim_maps_root: str = field(
+        default="", metadata={"help": "navsim sources: the nuPlan maps folder (nuplan-maps-v1.0.json + <location>/<version>/map.gpkg); empty = $NUPLAN_MAPS_ROOT"}
+    )
+    navsim_sensor_root: str = field(
+        default="",
+        metadata={"help": "navsim sources: sensor_blobs/<split> folder for CAM_F0; empty = <root>/../../sensor_blobs/<split name of root>"},
+    )
+    max_scenes: int = field(
+        default=0,
+        metadata={"help": "navsim sources: at most this many scenes, logs in sorted order (0 = the scene filter's max_scenes, else no limit)"},
+    )
 
 
 @dataclass(frozen=True)
@@ -124,6 +143,7 @@ class IngestStage(Stage):
         groups: list[tuple[str, list[Path]]] = []
         for spec in parse_sources(config.sources):
             adapter = get_adapter(spec.type)
+            adapter.configure(config)
             root = resolve_root(spec.root)
             if not root.exists():
                 raise FileNotFoundError(f"ingest source {spec.type!r}: root {spec.root!r} ({root}) does not exist")
@@ -141,13 +161,13 @@ class IngestStage(Stage):
     def run_shard(self, task: ShardTask, config: IngestConfig, ctx: RunContext) -> ShardResult:
         ((kind, items),) = task.inputs.items()
         adapter = get_adapter(kind)
+        adapter.configure(config)
         wcfg = window_config(config)
         scenes: list[Scene] = []
         failures: list[Failure] = []
         for item in ctx.progress(items, desc=f"ingest {kind} [{task.index + 1}/{task.num_tasks}]", unit="log"):
             try:
-                recording = adapter.load(Path(item))
-                built, dropped = cut_windows(recording, wcfg)
+                built, dropped = adapter.build_scenes(Path(item), wcfg)
             except SourceError as exc:
                 failures.append(Failure(exc.source, exc.detail, exc.scene, exc.field))
                 continue
@@ -158,7 +178,7 @@ class IngestStage(Stage):
             for scene in built:
                 problems = validate_scene(scene)
                 if problems:
-                    failures.extend(Failure(recording.origin_file, p.message, p.scene, p.field) for p in problems)
+                    failures.extend(Failure(str(item), p.message, p.scene, p.field) for p in problems)
                 else:
                     scenes.append(scene)
         table = scenes_to_table(scenes) if scenes else _empty_scene_table()

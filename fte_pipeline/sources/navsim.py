@@ -1,0 +1,392 @@
+"""The ``navsim`` source: OpenScene log pickles + nuPlan map GeoPackages -> canonical scenes.
+
+``fte ingest --sources navsim:$OPENSCENE_DATA_ROOT/navsim_logs/<split>`` ingests every log of a split
+(or those of a NAVSIM scene filter, ``navsim_scene_filter``) with NAVSIM's own windows and tokens
+(:mod:`fte_pipeline.sources.navsim_log`). Per window (frames 0..13, current frame 3 = t0):
+
+* ego: frame poses from ``ego2global_*`` (pyquaternion yaw), history = frames 0..3 and the 8 GT poses
+  = frames 4..11 relative to frame 3; velocity / acceleration = ``ego_dynamic_state`` of each frame
+  (rear axle, that frame's body frame); size = the Pacifica of ``NavSimScenario``; command = the log's
+  ``driving_command`` (``command_source = "log"``).
+* agents: ``anns`` boxes to global with the frame's ego pose (navsim ``annotations_to_detection_tracks``),
+  then per ``track_token`` linearly interpolated (x, y, unwrapped heading, vx, vy) on the 0.1 s grid from
+  the 2 Hz sightings at nominal times k * 0.5 s, as NAVSIM's metric caching does
+  (``_interpolate_gt_observation``): frames 3..13 for t = 0..5 s, frames 0..3 for the 1.5 s history; a
+  track exists only between its first and last sighting of a segment, a single sighting is held over
+  the whole segment; static classes get zero velocity; size and class from the first sighting.
+* traffic lights: ``traffic_lights`` (lane-connector id, red) of frames 3..11 (2 Hz).
+* map: the location's ``map.gpkg`` (:mod:`fte_pipeline.sources.nuplan_map`, decoded once per process),
+  cropped once per log and then per scene; route and centerline from the current frame's
+  ``roadblock_ids`` with NAVSIM's route correction (:mod:`fte_pipeline.sources.nuplan_route`).
+* camera: ``CAM_F0`` of frame 3 from ``sensor_blobs/<split>/`` (missing file -> no camera).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from shapely.geometry import Polygon
+
+from fte_pipeline.geometry.se2 import rotate, to_local, vectors_to_local, wrap_angle
+from fte_pipeline.runner.stage import Failure
+from fte_pipeline.scene.datatypes import (
+    AGENT_TIMES,
+    COMMANDS,
+    NUM_AGENT_STEPS,
+    OBJECT_TYPES,
+    STATIC_TYPES,
+    Agents,
+    Camera,
+    EgoState,
+    MapData,
+    Route,
+    Scene,
+    TrafficLights,
+)
+from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
+from fte_pipeline.sources.map_ops import crop_map, transform_map
+from fte_pipeline.sources.navsim_log import SceneFilter, ego_pose, load_scene_filter, read_log, resolve_filter_path, select_windows
+from fte_pipeline.sources.nuplan_map import NuPlanMap, load_map, maps_root
+from fte_pipeline.sources.nuplan_route import navsim_route
+from fte_pipeline.sources.nuscenes_camera import jpeg_size
+from fte_pipeline.sources.route import build_route
+
+LICENSE = "CC BY-NC-SA 4.0 (nuPlan / OpenScene terms of use)"
+#: nuplan-devkit ``get_pacifica_parameters``: length, width, height (m) and rear axle -> box centre (m).
+PACIFICA_SIZE = np.array([5.176, 2.297, 1.777])
+PACIFICA_REAR_AXLE_TO_CENTER = 1.461
+FRAME_S = 0.5
+#: frames of the window: history 0..3, t0 = 3, GT poses 4..11, agent future 3..13, lights 3..11.
+T0_FRAME = 3
+#: extra metres of map kept around a log's ego path before the per-scene crop.
+LOG_MAP_MARGIN_M = 50.0
+
+
+@dataclass
+class NavsimOptions:
+    """The ingest options this source reads (see ``IngestConfig``)."""
+
+    scene_filter: str = ""
+    maps_root: str = ""
+    sensor_root: str = ""
+    max_scenes: int = 0
+
+
+def _frame_boxes(frame: dict, pose: np.ndarray, path: Path, token: str) -> tuple[dict[str, Any], list[Failure]]:
+    """Global boxes of one frame: ids (n,), types (n,), centres (n, 3) x, y, heading, sizes (n, 3), vel (n, 2)."""
+    anns = frame.get("anns")
+    failures: list[Failure] = []
+    if anns is None:
+        raise SourceError(path, "frame has no 'anns' (a test-split log without annotations cannot be scored)", scene=token, field="anns")
+    try:
+        boxes = np.asarray(anns["gt_boxes"], dtype=np.float64).reshape(-1, 7)
+        names = [str(x) for x in np.asarray(anns["gt_names"]).reshape(-1)]
+        vel = np.asarray(anns["gt_velocity_3d"], dtype=np.float64).reshape(-1, 3)
+        tracks = [str(x) for x in anns["track_tokens"]]
+    except (KeyError, ValueError, TypeError) as exc:
+        raise SourceError(path, f"bad annotations ({type(exc).__name__}: {exc})", scene=str(frame["token"]), field="anns") from None
+    if not (len(boxes) == len(names) == len(vel) == len(tracks)):
+        raise SourceError(path, f"annotation lengths differ: {len(boxes)} boxes, {len(names)} names, {len(vel)} velocities, {len(tracks)} tracks",
+                          scene=str(frame["token"]), field="anns")
+    known = np.array([n in OBJECT_TYPES for n in names], dtype=bool)
+    for k in np.flatnonzero(~known):
+        failures.append(Failure(str(path), f"box of track {tracks[k]} dropped: class {names[k]!r} is not a NAVSIM class", token, "anns.gt_names"))
+    boxes, vel = boxes[known], vel[known]
+    xy = rotate(boxes[:, :2], pose[2]) + pose[:2]
+    heading = wrap_angle(wrap_angle(boxes[:, 6] + pose[2]))
+    return {
+        "ids": [t for t, ok in zip(tracks, known) if ok],
+        "types": [n for n, ok in zip(names, known) if ok],
+        "centres": np.column_stack([xy, heading]),
+        "sizes": boxes[:, 3:6],
+        "vel": rotate(np.nan_to_num(vel[:, :2]), pose[2]),
+    }, failures
+
+
+def _interpolate_tracks(sightings: list[dict], frame_times: np.ndarray, grid: np.ndarray, order: dict[str, int],
+                        out_pose: np.ndarray, out_vel: np.ndarray, out_valid: np.ndarray, columns: np.ndarray) -> None:
+    """Fills ``out_*[track, columns]`` (the grid steps ``grid`` (G,) seconds) from 2 Hz sightings at ``frame_times``."""
+    per_track: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {}
+    for t, frame in zip(frame_times, sightings):
+        for k, tid in enumerate(frame["ids"]):
+            per_track.setdefault(tid, []).append((float(t), frame["centres"][k], frame["vel"][k]))
+    for tid, rows in per_track.items():
+        i = order[tid]
+        times = np.array([r[0] for r in rows])
+        state = np.array([np.r_[r[1], r[2]] for r in rows])  # x, y, heading, vx, vy
+        if len(rows) == 1:
+            out_pose[i, columns] = state[0, :3]
+            out_vel[i, columns] = state[0, 3:]
+            out_valid[i, columns] = True
+            continue
+        state[:, 2] = np.unwrap(state[:, 2])
+        inside = (grid >= times[0] - 1e-9) & (grid <= times[-1] + 1e-9)
+        cols = columns[inside]
+        interp = np.stack([np.interp(grid[inside], times, state[:, d]) for d in range(5)], axis=1)
+        interp[:, 2] = wrap_angle(interp[:, 2])
+        out_pose[i, cols] = interp[:, :3]
+        out_vel[i, cols] = interp[:, 3:]
+        out_valid[i, cols] = True
+
+
+def window_agents(frames: list[dict], poses: np.ndarray, path: Path, token: str, radius: float) -> tuple[Agents, list[Failure]]:
+    """Agents of a 14-frame window on ``AGENT_TIMES`` in the ego t0 frame (global ``poses`` (14, 3) of the frames)."""
+    failures: list[Failure] = []
+    boxes = []
+    for frame, pose in zip(frames, poses):
+        b, f = _frame_boxes(frame, pose, path, token)
+        boxes.append(b)
+        failures += f
+    first: dict[str, tuple[str, np.ndarray]] = {}
+    for b in boxes[T0_FRAME:] + boxes[:T0_FRAME]:  # size and class from the first sighting, future first
+        for k, tid in enumerate(b["ids"]):
+            first.setdefault(tid, (b["types"][k], b["sizes"][k]))
+    ids = sorted(first)
+    if not ids:
+        return Agents.empty(), failures
+    order = {tid: i for i, tid in enumerate(ids)}
+    n = len(ids)
+    pose_g = np.zeros((n, NUM_AGENT_STEPS, 3))
+    vel_g = np.zeros((n, NUM_AGENT_STEPS, 2))
+    valid = np.zeros((n, NUM_AGENT_STEPS), dtype=bool)
+    times = (np.arange(len(frames)) - T0_FRAME) * FRAME_S
+    steps = np.arange(NUM_AGENT_STEPS)
+    future = AGENT_TIMES >= -1e-9
+    _interpolate_tracks(boxes[T0_FRAME:], times[T0_FRAME:], AGENT_TIMES[future], order, pose_g, vel_g, valid, steps[future])
+    past = ~future
+    pv = np.zeros_like(valid)
+    pp, pvel = np.zeros_like(pose_g), np.zeros_like(vel_g)
+    _interpolate_tracks(boxes[: T0_FRAME + 1], times[: T0_FRAME + 1], AGENT_TIMES[past], order, pp, pvel, pv, steps[past])
+    pose_g[:, past], vel_g[:, past], valid[:, past] = pp[:, past], pvel[:, past], pv[:, past]
+    types = np.array([first[t][0] for t in ids], dtype=object)
+    sizes = np.array([first[t][1] for t in ids], dtype=np.float64).reshape(n, 3)
+    ego_xy = np.stack([np.interp(AGENT_TIMES, times, poses[:, d]) for d in (0, 1)], axis=1)
+    dist = np.linalg.norm(pose_g[..., :2] - ego_xy[None], axis=-1)
+    good = np.isfinite(sizes).all(axis=1) & (sizes > 0).all(axis=1)
+    for k in np.flatnonzero(~good):
+        failures.append(Failure(str(path), f"agent {ids[k]} dropped: size {sizes[k].tolist()} is not positive and finite", token, "anns.gt_boxes"))
+    keep = np.flatnonzero(good & (valid & (dist <= radius)).any(axis=1))
+    origin = poses[T0_FRAME]
+    static = np.isin(types[keep].astype(str), STATIC_TYPES)
+    local_pose = np.where(valid[keep][..., None], to_local(pose_g[keep], origin), 0.0)
+    local_vel = vectors_to_local(vel_g[keep], float(origin[2]))
+    local_vel = np.where(valid[keep][..., None] & ~static[:, None, None], local_vel, 0.0)
+    ids_arr = np.empty(len(keep), dtype=object)
+    ids_arr[:] = [ids[k] for k in keep]
+    return Agents(ids=ids_arr, types=types[keep], sizes=sizes[keep], poses=local_pose, velocities=local_vel, valid=valid[keep].copy()), failures
+
+
+def _traffic_lights(frames: list[dict], lane_ids: np.ndarray, path: Path, token: str) -> TrafficLights:
+    """(L, 9) red flags of the connectors listed in frames 3..11 that are in the scene's map crop."""
+    lights = frames[T0_FRAME : T0_FRAME + 9]
+    states: dict[str, np.ndarray] = {}
+    for j, frame in enumerate(lights):
+        for entry in frame["traffic_lights"]:
+            try:
+                lane, red = entry
+            except (TypeError, ValueError):
+                raise SourceError(path, f"traffic light entry {entry!r} is not (lane_connector_id, is_red)", scene=token, field="traffic_lights") from None
+            states.setdefault(str(int(lane)), np.zeros(9, dtype=bool))[j] = bool(red)
+    in_crop = set(str(x) for x in lane_ids)
+    keys = sorted(k for k in states if k in in_crop)
+    ids = np.empty(len(keys), dtype=object)
+    ids[:] = keys
+    return TrafficLights(lane_ids=ids, is_red=np.array([states[k] for k in keys], dtype=bool).reshape(len(keys), 9))
+
+
+def _camera(frame: dict, sensor_root: Path | None) -> Camera | None:
+    """The ``CAM_F0`` frame (sensor2ego = lidar2ego @ sensor2lidar), or None when absent or unreadable."""
+    cam = (frame.get("cams") or {}).get("CAM_F0")
+    if not cam or sensor_root is None:
+        return None
+    image = sensor_root / str(cam["data_path"])
+    try:
+        jpeg = image.read_bytes()
+        width, height = jpeg_size(jpeg, image)
+    except (OSError, SourceError):
+        return None
+    s2l = np.eye(4)
+    s2l[:3, :3] = np.asarray(cam["sensor2lidar_rotation"], dtype=np.float64).reshape(3, 3)
+    s2l[:3, 3] = np.asarray(cam["sensor2lidar_translation"], dtype=np.float64).reshape(3)
+    l2e = np.asarray(frame.get("lidar2ego", np.eye(4)), dtype=np.float64).reshape(4, 4)
+    return Camera(name="CAM_F0", jpeg=jpeg, width=width, height=height,
+                  intrinsics=np.asarray(cam["cam_intrinsic"], dtype=np.float64).reshape(3, 3), sensor2ego=l2e @ s2l)
+
+
+def _footprint(pose: np.ndarray) -> Polygon:
+    """The ego box (Pacifica) at rear-axle ``pose`` in the map frame."""
+    half_l, half_w = PACIFICA_SIZE[0] / 2, PACIFICA_SIZE[1] / 2
+    corners = np.array([[half_l, half_w], [half_l, -half_w], [-half_l, -half_w], [-half_l, half_w]])
+    corners[:, 0] += PACIFICA_REAR_AXLE_TO_CENTER
+    return Polygon(rotate(corners, pose[2]) + pose[:2])
+
+
+def build_navsim_scene(frames: list[dict], path: Path, nmap: NuPlanMap, log_map: MapData, sensor_root: Path | None,
+                       map_radius: float, agent_radius: float) -> tuple[Scene, list[Failure]]:
+    """The canonical scene of one 14-frame NAVSIM window (``frames[3]`` is t0)."""
+    current = frames[T0_FRAME]
+    token = str(current["token"])
+    poses = np.array([ego_pose(f, path) for f in frames])
+    dyn = []
+    for f in frames[: T0_FRAME + 1]:
+        d = np.asarray(f["ego_dynamic_state"], dtype=np.float64).reshape(-1)
+        if d.shape != (4,) or not np.isfinite(d).all():
+            raise SourceError(path, f"ego_dynamic_state {d.tolist()} is not 4 finite numbers", scene=str(f["token"]), field="ego_dynamic_state")
+        dyn.append(d)
+    dyn = np.array(dyn)
+    command = np.asarray(current["driving_command"]).reshape(-1)
+    if command.shape != (len(COMMANDS),):
+        raise SourceError(path, f"driving_command has shape {command.shape}, expected (4,)", scene=token, field="driving_command")
+    origin = poses[T0_FRAME]
+    history = to_local(poses[: T0_FRAME + 1], origin)
+    history[-1] = 0.0
+    ego = EgoState(
+        history_poses=history,
+        history_velocities=dyn[:, :2].copy(),
+        history_accelerations=dyn[:, 2:].copy(),
+        future_poses=to_local(poses[T0_FRAME + 1 : T0_FRAME + 9], origin),
+        size=PACIFICA_SIZE.copy(),
+        command=command.astype(np.int8),
+        command_source="log",
+        global_pose=origin.copy(),
+        rear_axle_to_center=PACIFICA_REAR_AXLE_TO_CENTER,
+    )
+    agents, failures = window_agents(frames, poses, path, token, agent_radius)
+    local_map = transform_map(crop_map(log_map, origin[:2], map_radius), origin)
+    route_g = navsim_route(nmap, [str(x) for x in current["roadblock_ids"]], origin, _footprint(origin))
+    if len(route_g.centerline) >= 2:
+        centerline = np.concatenate([to_local(route_g.centerline, origin)], axis=0)
+        ids = np.empty(len(route_g.lane_ids), dtype=object)
+        ids[:] = route_g.lane_ids
+        route = Route(lane_ids=ids, centerline=centerline, source="map")
+    else:  # no usable route in the log: NAVSIM-style stand-in from the logged future
+        path_local = to_local(poses[T0_FRAME:], origin)
+        route = build_route(local_map, path_local)
+    scene = Scene(
+        token=token,
+        log_id=str(current["log_name"]),
+        source="navsim",
+        map_location=str(current["map_location"]),
+        timestamp_us=int(current["timestamp"]),
+        license=LICENSE,
+        ego=ego,
+        agents=agents,
+        map=local_map,
+        route=route,
+        traffic_lights=_traffic_lights(frames, local_map.lane_ids, path, token),
+        camera=_camera(current, sensor_root),
+    )
+    return scene, failures
+
+
+@functools.lru_cache(maxsize=8)
+def _budgets(log_dir: str, scene_filter: SceneFilter, limit: int) -> dict[str, int]:
+    """Log path -> how many of its scenes fit under ``limit`` (logs in sorted order; NAVSIM's max_scenes)."""
+    out: dict[str, int] = {}
+    left = limit
+    for log in _logs(Path(log_dir), scene_filter):
+        if left <= 0:
+            break
+        try:
+            n = len(select_windows(read_log(log), scene_filter))
+        except SourceError:
+            n = 0
+        out[str(log)] = min(n, left)
+        left -= out[str(log)]
+    return out
+
+
+def _logs(root: Path, scene_filter: SceneFilter) -> list[Path]:
+    logs = sorted(p for p in root.glob("*.pkl") if p.is_file())
+    if scene_filter.log_names is not None:
+        names = set(scene_filter.log_names)
+        logs = [p for p in logs if p.stem in names]
+    return logs
+
+
+class NavsimAdapter(SourceAdapter):
+    """``navsim:<OPENSCENE_DATA_ROOT>/navsim_logs/<split>``: one item per log pickle."""
+
+    name = "navsim"
+
+    def __init__(self) -> None:
+        self.options = NavsimOptions()
+
+    def configure(self, config: Any) -> None:
+        self.options = NavsimOptions(
+            scene_filter=str(getattr(config, "navsim_scene_filter", "") or ""),
+            maps_root=str(getattr(config, "navsim_maps_root", "") or ""),
+            sensor_root=str(getattr(config, "navsim_sensor_root", "") or ""),
+            max_scenes=int(getattr(config, "max_scenes", 0) or 0),
+        )
+
+    @functools.cached_property
+    def scene_filter(self) -> SceneFilter:
+        sf = load_scene_filter(resolve_filter_path(self.options.scene_filter)) if self.options.scene_filter else SceneFilter()
+        if sf.num_history_frames != T0_FRAME + 1 or sf.num_future_frames < 8:
+            raise ValueError(f"scene filter {self.options.scene_filter!r}: needs 4 history and >= 8 future frames, "
+                             f"has {sf.num_history_frames} / {sf.num_future_frames}")
+        return sf
+
+    def _limit(self) -> int:
+        return self.options.max_scenes or (self.scene_filter.max_scenes or 0)
+
+    def discover(self, root: Path) -> list[Path]:
+        logs = _logs(root, self.scene_filter)
+        if self._limit():
+            budgets = _budgets(str(root), self.scene_filter, self._limit())
+            logs = [p for p in logs if budgets.get(str(p), 0) > 0]
+        return logs
+
+    def _sensor_root(self, log: Path) -> Path | None:
+        if self.options.sensor_root:
+            return Path(self.options.sensor_root).expanduser()
+        guess = log.parent.parent.parent / "sensor_blobs" / log.parent.name
+        return guess if guess.is_dir() else None
+
+    def load(self, item: Path) -> Recording:
+        raise NotImplementedError("navsim logs are windowed by NAVSIM's rules: use build_scenes")
+
+    def build_scenes(self, item: Path, config: Any) -> tuple[list[Scene], list[Failure]]:
+        item = Path(item)
+        frames = read_log(item)
+        windows = select_windows(frames, self.scene_filter)
+        if self._limit():
+            windows = windows[: _budgets(str(item.parent), self.scene_filter, self._limit()).get(str(item), 0)]
+        if not windows:
+            return [], []
+        location = str(frames[windows[0][0] + T0_FRAME]["map_location"])
+        nmap = load_map(maps_root(self.options.maps_root), location)
+        used = np.array([ego_pose(frames[i + T0_FRAME], item)[:2] for i, _ in windows])
+        centre = used.mean(axis=0)
+        reach = float(np.max(np.linalg.norm(used - centre, axis=1))) + config.map_radius + LOG_MAP_MARGIN_M
+        log_map = crop_map(_global_map(nmap), centre, reach)
+        sensor_root = self._sensor_root(item)
+        scenes, failures = [], []
+        num = self.scene_filter.num_frames
+        for start, token in windows:
+            window = frames[start : start + num]
+            if str(window[T0_FRAME]["map_location"]) != location:
+                failures.append(Failure(str(item), f"map_location changes within the log ({location!r} -> {window[T0_FRAME]['map_location']!r})", token, "map_location"))
+                continue
+            try:
+                scene, dropped = build_navsim_scene(window, item, nmap, log_map, sensor_root, config.map_radius, config.agent_radius)
+            except SourceError as exc:
+                failures.append(Failure(exc.source, exc.detail, exc.scene or token, exc.field))
+                continue
+            scenes.append(scene)
+            failures += dropped
+        return scenes, failures
+
+
+def _global_map(nmap: NuPlanMap) -> MapData:
+    """The whole-location MapData, built once per decoded map."""
+    cached = getattr(nmap, "_map_data", None)
+    if cached is None:
+        cached = nmap.map_data()
+        nmap._map_data = cached  # type: ignore[attr-defined]
+    return cached
