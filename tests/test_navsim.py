@@ -23,14 +23,14 @@ from fte_pipeline.sources.nuplan_route import correct_route, navsim_route
 from fte_pipeline.sources.scenarionet import ScenarioNetAdapter
 from fte_pipeline.sources.stage import IngestConfig, window_config
 
-from navsim_fixtures import NUSCENES, SCENES, LOG_NAMES, build_navsim_fixture, write_log
+from navsim_fixtures import LOG_NAMES, NUSCENES, SCENES, write_log
 
 EVERY_FRAME = "num_history_frames: 4\nnum_future_frames: 10\nframe_interval: 1\nhas_route: true\nmax_scenes: null\nlog_names: null\ntokens: null\n"
 
 
-@pytest.fixture(scope="session")
-def fixture(tmp_path_factory):
-    return build_navsim_fixture(tmp_path_factory.mktemp("navsim"))
+@pytest.fixture
+def fixture(navsim_fixture):
+    return navsim_fixture
 
 
 def _write_filter(path, **fields):
