@@ -284,3 +284,27 @@ def test_bad_inputs_are_failures_and_the_other_logs_are_ingested(fixture, tmp_pa
     gpkg_fail = [f for f in failures if f["source"].endswith("map.gpkg")]
     assert gpkg_fail and gpkg_fail[0]["field"] == "baseline_paths" and "missing" in gpkg_fail[0]["error"]
     assert manifest["summary"]["scenes_per_source"]["navsim"] == 25  # the Singapore log still fully ingested
+
+
+def test_agrees_with_the_navsim_devkit_when_installed(fixture, tmp_path, monkeypatch):
+    """Optional cross-check against navsim's own SceneLoader (skipped unless the devkit is importable)."""
+    dataloader = pytest.importorskip("navsim.common.dataloader")
+    dataclasses_ = pytest.importorskip("navsim.common.dataclasses")
+    monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(fixture.maps_root))
+    sf = dataclasses_.SceneFilter(num_history_frames=4, num_future_frames=10, frame_interval=1, has_route=True)
+    loader = dataloader.SceneLoader(fixture.log_dir, fixture.sensor_root, sf)
+    ours, _ = _scenes(fixture, _write_filter(tmp_path / "f.yaml"))
+    assert sorted(loader.tokens) == sorted(s.token for s in ours)
+    for scene in ours[::7]:
+        theirs = loader.get_scene_from_token(scene.token)
+        frame = theirs.frames[3]
+        assert np.allclose(frame.ego_status.ego_pose, scene.ego.global_pose, atol=1e-9)
+        assert np.allclose(frame.ego_status.ego_velocity, scene.ego.velocity, atol=1e-6)
+        future = theirs.get_future_trajectory(8).poses
+        assert np.allclose(future, scene.ego.future_poses, atol=1e-5)
+        boxes = {t: b for t, b in zip(frame.annotations.track_tokens, frame.annotations.boxes)}
+        for k, tid in enumerate(scene.agents.ids):
+            if tid in boxes and scene.agents.valid[k, AGENT_T0_INDEX]:
+                b = boxes[tid]
+                local = scene.agents.poses[k, AGENT_T0_INDEX]
+                assert np.allclose(local[:2], b[:2], atol=1e-6)
