@@ -9,6 +9,9 @@ RUN    ?= demo
 ARGS   ?=
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 FTE_RUN = $(FTE) $(1) --run $(RUN) $(ARGS)
+# The bundled sample has 91 GT futures, under the stats stage's min_points: the demo exports with the released
+# navtrain statistics (what released checkpoints were trained with). For a run of your own, STATS_ARGS= computes them.
+STATS_ARGS ?= --source navtrain
 
 .PHONY: install demo test bench clean ingest filter train-planner expand score select cot stats export report serve-scorer
 
@@ -36,7 +39,7 @@ select: $(STAMP)
 cot: $(STAMP)
 	$(call FTE_RUN,cot)
 stats: $(STAMP)
-	$(call FTE_RUN,stats)
+	$(call FTE_RUN,stats) $(STATS_ARGS)
 export: $(STAMP)
 	$(call FTE_RUN,export)
 report: $(STAMP)

@@ -18,6 +18,7 @@ from fte_pipeline.runner.report import write_report
 FAST = {
     "train-planner": {"epochs": 3, "train_stride_s": 0.5, "d_model": 64, "num_layers": 2},
     "expand": {"k": 8, "k_inter": 4, "noise_scales": [1.0]},
+    "stats": {"source": "navtrain"},  # as `make demo`: the sample's 91 GT futures are below min_points
 }
 
 
@@ -52,9 +53,10 @@ def test_every_stage_completes_on_the_real_sample(demo_run):
     expected = k * table["scenes"] + 3 * FAST["expand"]["k_inter"] * table["challenging scenes"]
     assert table["candidates"] == expected
     assert table["after diversity"] <= table["passing safety"] <= table["candidates"]
-    # one SFT row per human GT plus one per selected expansion; one RL row per scene
-    assert table["SFT rows"] == table["scenes"] + table["after diversity"]
-    assert table["RL rows"] == table["scenes"]
+    # one RL row per scene the image policy keeps; one SFT row per kept scene's GT and re-score-passing expansion
+    skipped = {f["scene"] for f in manifests["export"]["failures"] if f["field"] == "camera"}
+    assert table["RL rows"] == table["scenes"] - len(skipped)
+    assert table["SFT rows"] == len(_sft_ids(run)) >= table["RL rows"]
     report = (run / "report" / "report.md").read_text()
     assert "| scenes |" in report and "pdms_hist.png" in report
     assert (run / "report" / "pdms_hist.png").stat().st_size > 5_000
@@ -69,7 +71,13 @@ def test_exported_samples_are_selected_rows(demo_run):
     sft = []
     for p in sorted((run / "export" / "sft").glob("*.parquet")):
         sft += pq.read_table(p, columns=["candidate_id"]).column("candidate_id").to_pylist()
-    assert sft and set(sft) == selected and len(sft) == len(set(sft))
+    # every exported sample is selected; a selected one is missing only if the image policy skipped its scene or
+    # its answer failed the re-score (listed in rescore.json)
+    manifest = json.loads((run / "export" / "_manifest.json").read_text())
+    skipped = {f["scene"] for f in manifest["failures"] if f["field"] == "camera"}
+    dropped = {d["candidate_id"] for d in json.loads((run / "export" / "rescore.json").read_text())["dropped"]}
+    assert sft and set(sft) == {c for c in selected if c.split(":")[0] not in skipped} - dropped
+    assert len(sft) == len(set(sft))
     stats = json.loads((run / "export" / "stats.json").read_text())
     assert set(stats) >= {"mean", "std", "num_points"}
 

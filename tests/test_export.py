@@ -27,6 +27,9 @@ datasets = pytest.importorskip("datasets")
 PIL = pytest.importorskip("PIL.Image")
 
 TOKENS = ["0a" * 8, "1b" * 8, "2c" * 8, "3d" * 8]
+#: the hand-built scenes have no map, so they cannot be scored: the answer re-score is tested in
+#: test_export_integration.py on scorable scenes
+NO_RESCORE = {"rescore_metric": "none"}
 
 
 def _scores(token, speed):
@@ -66,8 +69,8 @@ def run(tmp_path_factory):
             rows.append(dict(rows[0], candidate_id=f"{TOKENS[2]}:broken", answer="{not json"))
         cot_files[f"cot-0000{i}-of-00002.parquet"] = cot_table(rows[::-1])
     write_upstream(run, "cot", cot_files)
-    run_stage("stats", run, {"trajectories": "gt+expansions"}, show_progress=False)
-    manifest = run_stage("export", run, {"verl": True, "test_fraction": 0.25}, show_progress=False)
+    run_stage("stats", run, {"trajectories": "gt+expansions", "allow_few_points": True}, show_progress=False)
+    manifest = run_stage("export", run, {**NO_RESCORE, "verl": True, "test_fraction": 0.25}, show_progress=False)
     return run, manifest
 
 
@@ -85,7 +88,8 @@ def test_layout_and_card(run):
     run, manifest = run
     exp = run / "export"
     assert manifest["status"] == "complete"
-    assert sorted(p.name for p in exp.iterdir()) == ["README.md", "_manifest.json", "dataset_info.json", "rl", "sft", "stats.json"]
+    assert sorted(p.name for p in exp.iterdir()) == ["README.md", "_manifest.json", "dataset_info.json", "rescore.json",
+                                                     "reward.py", "rl", "sft", "stats.json", "stats_provenance.json"]
     assert all(p.suffix == ".parquet" for d in ("sft", "rl/data", "rl/verl") for p in (exp / d).iterdir())
     assert sorted(p.name for p in (exp / "sft").iterdir()) == ["train-00000-of-00002.parquet", "train-00001-of-00002.parquet"]
     assert (exp / "stats.json").read_bytes() == (run / "stats" / "stats.json").read_bytes()
@@ -96,7 +100,11 @@ def test_layout_and_card(run):
     card = (exp / "README.md").read_text()
     assert card.startswith("---\nlicense: cc-by-nc-sa-4.0\n") and "CC BY-NC-SA 4.0" in card
     for needle in ("| navsim | 4 | CC BY-NC-SA 4.0 |", "| select | complete | 20 |", "llamafactory-cli", "rl/data@train",
-                   "main_ppo", "the prompt still says \"front view\": 1.", "| near_selected | 4 |"):
+                   "main_ppo", "| camera | 3 | 9 |", "| bev | 1 | 3 |", "Image policy `auto`", "| near_selected | 4 |",
+                   "NAVSIM_TRAJ_PARSER_FUNC=verl.utils.reward_score.navsim.helper:parse_trajectory_string_after_tag",
+                   "NAVSIM_STAT_PATH=<this folder>/stats.json", "reward.py:compute_score_easyr1",
+                   "custom_reward_function.path=<this folder>/reward.py", "<this folder>/rl/verl/train-00000-of-00002.parquet",
+                   f"fingerprint `{TrajectoryStats.load(exp / 'stats.json').fingerprint()}`", "num_points = 13", "**Warning**: these statistics come from only 13"):
         assert needle in card, needle
     assert manifest["num_failures"] == 1 and manifest["failures"][0]["field"] == "answer"
     for p in (exp / "sft").iterdir():
@@ -124,18 +132,22 @@ def test_sft_loads_and_answers_round_trip(run, tmp_path):
         assert back is not None and np.all(np.abs(back - selected[row["candidate_id"]]) <= rounding_tolerance(stats))
     bev = [r for r in ds if r["id"] == TOKENS[2]]
     assert bev and bev[0]["images"][0].format == "PNG"
+    assert all(r["view"] == ("bev" if r["id"] == TOKENS[2] else "camera") for r in ds)
 
 
 def test_rl_loads_one_row_per_token(run, tmp_path):
     run, _ = run
     ds = datasets.load_dataset("parquet", data_dir=str(run / "export" / "rl" / "data"), cache_dir=str(tmp_path))
     assert set(ds) == {"train", "test"} and ds["test"].num_rows == 1 and ds["train"].num_rows == 3
-    assert ds["train"].column_names == ["images", "problem", "answer"]
+    assert ds["train"].column_names == ["images", "problem", "answer", "view"]
     tokens = list(ds["train"]["answer"]) + list(ds["test"]["answer"])
     assert sorted(a["token"] for a in tokens) == TOKENS
     row = ds["train"][0]
     assert isinstance(row["images"][0], PIL.Image) and row["problem"].count("<image>") == 1
     assert np.array(row["answer"]["gt"]).shape == (8, 3)
+    fingerprint = TrajectoryStats.load(run / "export" / "stats.json").fingerprint()
+    assert all(a["stats_fingerprint"] == fingerprint for a in tokens)
+    assert sorted(list(ds["train"]["view"]) + list(ds["test"]["view"])) == ["bev", "camera", "camera", "camera"]
     verl = datasets.load_dataset("parquet", data_files=sorted(str(p) for p in (run / "export" / "rl" / "verl").glob("train-*")),
                                  split="train", cache_dir=str(tmp_path))
     assert verl.num_rows == 3 and verl[0]["prompt"][0]["role"] == "user" and isinstance(verl[0]["images"][0], PIL.Image)
@@ -148,9 +160,9 @@ def test_rerun_skips_force_is_identical_and_no_duplicates(run):
     run, _ = run
     exp = run / "export"
     before = {str(p.relative_to(exp)): file_sha256(p) for p in exp.rglob("*.parquet")}
-    again = run_stage("export", run, {"verl": True, "test_fraction": 0.25}, show_progress=False)
+    again = run_stage("export", run, {**NO_RESCORE, "verl": True, "test_fraction": 0.25}, show_progress=False)
     assert all(s.get("skipped") for s in again["shards"].values())
-    run_stage("export", run, {"verl": True, "test_fraction": 0.25}, force=True, show_progress=False)
+    run_stage("export", run, {**NO_RESCORE, "verl": True, "test_fraction": 0.25}, force=True, show_progress=False)
     assert {str(p.relative_to(exp)): file_sha256(p) for p in exp.rglob("*.parquet")} == before
     # a new plan (verl off, one cot shard) leaves no stale shards behind
     merged = pq.read_table(sorted((run / "cot").glob("cot-*.parquet")))
@@ -159,7 +171,7 @@ def test_rerun_skips_force_is_identical_and_no_duplicates(run):
         for p in (run / "cot").glob("cot-*.parquet"):
             p.unlink()
         write_upstream(run, "cot", {"cot-00000-of-00001.parquet": merged})
-        m = run_stage("export", run, {"test_fraction": 0.25}, show_progress=False)
+        m = run_stage("export", run, {**NO_RESCORE, "test_fraction": 0.25}, show_progress=False)
         assert m["status"] == "complete"
         assert sorted(p.name for p in (exp / "sft").iterdir()) == ["train-00000-of-00001.parquet"]
         assert not list((exp / "rl" / "verl").glob("*.parquet"))
@@ -181,7 +193,7 @@ def test_empty_shards_are_not_written(tmp_path):
     bad = {"token": TOKENS[1], "candidate_id": f"{TOKENS[1]}:human", "kind": "human", "poses": straight(6.0), "answer": "[]"}
     write_upstream(run, "cot", {"cot-00000-of-00002.parquet": cot_table([good]), "cot-00001-of-00002.parquet": cot_table([bad])})
     write_upstream(run, "stats", {"stats.json": navtrain_stats().to_json()}, kind="reduce")
-    m = run_stage("export", run, {"test_fraction": 0.0}, show_progress=False)
+    m = run_stage("export", run, {**NO_RESCORE, "test_fraction": 0.0}, show_progress=False)
     exp = run / "export"
     assert m["status"] == "complete" and m["num_failures"] == 1
     assert [p.name for p in (exp / "sft").iterdir()] == ["train-00000-of-00001.parquet"]
@@ -195,11 +207,11 @@ def test_test_tokens_file_sets_the_rl_test_split(run, tmp_path):
     run, _ = run
     tokens_file = tmp_path / "test_tokens.txt"
     tokens_file.write_text(f"{TOKENS[1]}\textra column ignored\n{'f' * 16}\n")
-    m = run_stage("export", run, {"test_tokens_file": str(tokens_file)}, show_progress=False)
+    m = run_stage("export", run, {**NO_RESCORE, "test_tokens_file": str(tokens_file)}, show_progress=False)
     test = pq.read_table(run / "export" / "rl" / "data" / "test-00000-of-00001.parquet")
     assert m["status"] == "complete" and [a["token"] for a in test.column("answer").to_pylist()] == [TOKENS[1]]
     tokens_file.write_text(f"{TOKENS[0]}\n{TOKENS[3]}\n")  # a new list re-runs the export
-    m = run_stage("export", run, {"test_tokens_file": str(tokens_file)}, show_progress=False)
+    m = run_stage("export", run, {**NO_RESCORE, "test_tokens_file": str(tokens_file)}, show_progress=False)
     test = pq.read_table(run / "export" / "rl" / "data" / "test-00000-of-00001.parquet")
     assert not any(s.get("skipped") for s in m["shards"].values())
     assert [a["token"] for a in test.column("answer").to_pylist()] == [TOKENS[0], TOKENS[3]]

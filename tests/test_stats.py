@@ -9,7 +9,7 @@ import pytest
 
 from export_fixtures import answer_json, cot_table, straight, write_upstream
 from fte_pipeline.export.stats import compute_stats
-from fte_pipeline.export.trajectory_text import NAVTRAIN_NUM_POINTS, navtrain_stats
+from fte_pipeline.export.trajectory_text import NAVTRAIN_NUM_POINTS, TrajectoryStats, navtrain_stats
 from fte_pipeline.runner.executor import run_stage
 
 
@@ -35,6 +35,16 @@ def test_compute_stats():
         compute_stats(np.full((2, 8, 3), np.nan))
 
 
+def test_fingerprint_depends_on_values_not_layout(tmp_path):
+    s = navtrain_stats()
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(s.to_json_dict()))  # one line, unlike stats.json's indent=2
+    assert TrajectoryStats.load(path).fingerprint() == s.fingerprint() and s.fingerprint().startswith("sha256:")
+    moved = TrajectoryStats(s.mean + np.eye(8, 3) * 1e-9, s.std, s.num_points)
+    assert moved.fingerprint() != s.fingerprint()
+    assert TrajectoryStats(s.mean, s.std, s.num_points - 1).fingerprint() != s.fingerprint()
+
+
 def test_stage_gt_vs_expansions_and_navtrain(tmp_path):
     rng = np.random.default_rng(1)
     run = tmp_path / "run"
@@ -44,19 +54,28 @@ def test_stage_gt_vs_expansions_and_navtrain(tmp_path):
     all_poses = np.stack([r["poses"] for r in rows0 + rows1])
     gt_poses = np.stack([rows0[0]["poses"], rows1[0]["poses"]])
 
-    m = run_stage("stats", run, {"trajectories": "gt+expansions"}, show_progress=False)
+    refused = run_stage("stats", run, {"trajectories": "gt+expansions"}, show_progress=False)
+    assert refused["status"] != "complete" and not (run / "stats" / "stats.json").exists()
+    m = run_stage("stats", run, {"trajectories": "gt+expansions", "allow_few_points": True}, show_progress=False)
     text = (run / "stats" / "stats.json").read_text()
     data = json.loads(text)
     assert list(data) == ["mean", "std", "num_points"] and data["num_points"] == 7
     assert np.allclose(data["mean"], all_poses.mean(0)) and np.allclose(data["std"], np.maximum(all_poses.std(0), 1e-3))
     assert m["num_failures"] == 1 and m["failures"][0]["field"] == "poses"
+    prov = json.loads((run / "stats" / "stats_provenance.json").read_text())
+    assert prov["fingerprint"] == TrajectoryStats.load(run / "stats" / "stats.json").fingerprint()
+    assert prov["num_points"] == 7 and prov["below_min_points"] and prov["trajectories"] == "gt+expansions"
 
-    run_stage("stats", run, {"trajectories": "gt"}, show_progress=False)
+    run_stage("stats", run, {"trajectories": "gt", "min_points": 2}, show_progress=False)
     data = json.loads((run / "stats" / "stats.json").read_text())
     assert data["num_points"] == 2 and np.allclose(data["mean"], gt_poses.mean(0))
+    prov2 = json.loads((run / "stats" / "stats_provenance.json").read_text())
+    assert not prov2["below_min_points"] and prov2["fingerprint"] != prov["fingerprint"]
 
     run_stage("stats", run, {"source": "navtrain"}, show_progress=False)
     data = json.loads((run / "stats" / "stats.json").read_text())
     assert data["num_points"] == NAVTRAIN_NUM_POINTS and data["mean"] == navtrain_stats().mean.tolist()
+    prov = json.loads((run / "stats" / "stats_provenance.json").read_text())
+    assert prov["source"] == "navtrain" and prov["fingerprint"] == navtrain_stats().fingerprint()
     again = run_stage("stats", run, {"source": "navtrain"}, show_progress=False)
     assert all(s.get("skipped") for s in again["shards"].values())

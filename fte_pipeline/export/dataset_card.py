@@ -26,9 +26,14 @@ class CardFacts:
         drop_reasons: select-stage counts per drop reason ("kept" for kept rows), {} if unknown.
         sft_rows: {"human": int, "expansion": int}.
         rl_rows: {"train": int, "test": int}.
-        views: {"camera": int, "bev": int} scenes by exported image kind.
-        stats: the exported normalization statistics; stats_config: the stats stage options.
+        views: {"camera": int, "bev": int} scenes by exported image kind; row_views: the same for SFT records.
+        image_policy: the export's image policy; policy_skips: scenes it skipped (no camera under "camera").
+        stats: the exported normalization statistics; stats_provenance: ``stats_provenance.json`` (fingerprint,
+            source, origin, num_points, ...).
+        rescore: answer re-score counts (metric, min, checked_human, checked_expansions, human_at_or_below,
+            dropped), {} if unknown.
         verl: whether the verl variant was written.
+        verl_files: the verl shard file names per split ({"train": [...], "test": [...]}).
         dataset_name: the LLaMA-Factory dataset name in dataset_info.json.
         failures: number of samples skipped by the export, with reasons in its manifest.
     """
@@ -41,7 +46,12 @@ class CardFacts:
     rl_rows: dict[str, int]
     views: dict[str, int]
     stats: TrajectoryStats
-    stats_config: dict[str, Any] = field(default_factory=dict)
+    row_views: dict[str, int] = field(default_factory=dict)
+    image_policy: str = "auto"
+    policy_skips: int = 0
+    stats_provenance: dict[str, Any] = field(default_factory=dict)
+    rescore: dict[str, Any] = field(default_factory=dict)
+    verl_files: dict[str, list[str]] = field(default_factory=dict)
     verl: bool = False
     dataset_name: str = "fte_sft"
     failures: int = 0
@@ -88,11 +98,7 @@ def _table(header: list[str], rows: list[list[Any]]) -> str:
 def render_card(facts: CardFacts) -> str:
     """The README.md text (deterministic for identical facts)."""
     s = facts.stats
-    stats_origin = (
-        "the released Curious-VLA navtrain statistics (compatible with released checkpoints)"
-        if facts.stats_config.get("source") == "navtrain"
-        else f"statistics computed by this run's `stats` stage over its {facts.stats_config.get('trajectories', 'gt')} trajectories"
-    )
+    prov = facts.stats_provenance
     parts = [
         _front_matter(facts),
         f"# FTE driving dataset: run `{facts.run}`",
@@ -142,16 +148,27 @@ def render_card(facts: CardFacts) -> str:
         "",
         f"Samples skipped by the export (reasons in `export/_manifest.json`): {facts.failures}.",
         "",
-        f"Images: scenes with a front camera JPEG: {facts.views.get('camera', 0)}; scenes without a camera image, "
-        f"which use the filter stage's bird's-eye-view PNG instead (map, lane marks, traffic lights and objects at "
-        "t0; no future), although "
-        f"the prompt still says \"front view\": {facts.views.get('bev', 0)}.",
-        "",
+        *_images_section(facts),
+        *_rescore_section(facts),
         "## Trajectory normalization",
         "",
-        f"`future_trajectory` strings hold per-step z-scores `z = (v - mean[t]) / std[t]` with {stats_origin}; "
-        f"`stats.json` (num_points = {s.num_points}) is beside this card. De-normalize with `v = z * std + mean`.",
+        f"`future_trajectory` strings hold per-step z-scores `z = (v - mean[t]) / std[t]`; de-normalize with "
+        f"`v = z * std + mean` using **this export's `stats.json`** and no other file: {prov.get('origin', 'unknown origin')}, "
+        f"num_points = {s.num_points}, fingerprint `{prov.get('fingerprint', s.fingerprint())}` "
+        "(recorded in `stats_provenance.json` and in every RL row's `answer.stats_fingerprint`; the shipped "
+        "`reward.py` refuses statistics with another fingerprint).",
         "",
+        *(
+            [
+                f"**Warning**: these statistics come from only {s.num_points} trajectories (fewer than the stats "
+                f"stage's min_points = {prov.get('min_points')}); they differ from the released navtrain statistics, "
+                "so released scripts left pointing at `stats/trajectory_stats_train.json` decode these answers metres "
+                "off. To fine-tune released checkpoints, export with `fte stats --source navtrain`.",
+                "",
+            ]
+            if prov.get("below_min_points")
+            else []
+        ),
         _table(
             ["step (s)", "mean x", "mean y", "mean heading", "std x", "std y", "std heading"],
             [[f"{0.5 * (t + 1):.1f}"] + [f"{v:.6g}" for v in list(s.mean[t]) + list(s.std[t])] for t in range(len(s.mean))],
@@ -160,17 +177,74 @@ def render_card(facts: CardFacts) -> str:
         "## Layout",
         "",
         "```",
-        "README.md            this card (HF configs: sft, rl" + (", verl" if facts.verl else "") + ")",
-        f"dataset_info.json    LLaMA-Factory entry `{facts.dataset_name}` (file_name: sft)",
-        "stats.json           normalization statistics {mean, std, num_points}",
-        "sft/train-*.parquet  sharegpt records: id, candidate_id, kind, images, system, conversations",
-        "rl/data/train-*.parquet, rl/data/test-*.parquet   EasyR1: images, problem, answer{token, gt}",
+        "README.md              this card (HF configs: sft, rl" + (", verl" if facts.verl else "") + ")",
+        f"dataset_info.json      LLaMA-Factory entry `{facts.dataset_name}` (file_name: sft)",
+        "stats.json             normalization statistics {mean, std, num_points} the answers were written with",
+        "stats_provenance.json  their fingerprint, source, origin and point count",
+        "reward.py              verl (compute_score) and EasyR1 (compute_score_easyr1) reward functions bound to stats.json",
+        "rescore.json           answers re-scored as the reward reads them; every dropped expansion",
+        "sft/train-*.parquet    sharegpt records: id, candidate_id, kind, images, view, system, conversations",
+        "rl/data/train-*.parquet, rl/data/test-*.parquet   EasyR1: images, problem, answer{token, gt, stats_fingerprint}, view",
     ]
     if facts.verl:
         parts.append("rl/verl/train-*.parquet, rl/verl/test-*.parquet   verl: data_source, prompt, images, ability, reward_model, extra_info")
-    parts += [
-        "```",
+    parts += ["```", "", *recipes(facts)]
+    return "\n".join(parts)
+
+
+def _images_section(facts: CardFacts) -> list[str]:
+    rows, scenes = facts.row_views, facts.views
+    return [
+        "## Images",
         "",
+        f"Image policy `{facts.image_policy}` (`camera`: front camera only; `bev`: the BEV raster everywhere; `any`: "
+        "camera, else BEV; `auto`: camera for logs recorded with a front camera, any for the others). The prompt is "
+        "the released one and always says \"front view\"; the `view` column of every row says what the image is. "
+        "BEV images are the filter stage's bird's-eye-view PNG (map, lane marks, traffic lights and objects at t0; "
+        "no future).",
+        "",
+        _table(
+            ["view", "scenes", "SFT records"],
+            [["camera", scenes.get("camera", 0), rows.get("camera", 0)], ["bev", scenes.get("bev", 0), rows.get("bev", 0)]],
+        ),
+        "",
+        f"Scenes skipped because the policy requires a camera they lack: {facts.policy_skips}.",
+        "",
+    ]
+
+
+def _rescore_section(facts: CardFacts) -> list[str]:
+    r = facts.rescore
+    if not r or r.get("metric") == "none":
+        return ["## Answer re-score", "", "Off (`rescore_metric: none`): answers were not re-scored.", ""]
+    return [
+        "## Answer re-score",
+        "",
+        f"Every answer's `future_trajectory` was parsed as the RL reward parses it (2 decimals), de-normalized with "
+        f"`stats.json` and scored with `{r['metric']}`; an expansion is kept only if that score is > {r['min']}.",
+        "",
+        _table(
+            ["answers", "count"],
+            [
+                ["expansions checked", r.get("checked_expansions", 0)],
+                [f"expansions dropped (score <= {r['min']}; listed in rescore.json)", r.get("dropped", 0)],
+                ["human GT answers checked (always kept)", r.get("checked_human", 0)],
+                [f"human GT answers scoring <= {r['min']}", r.get("human_at_or_below", 0)],
+            ],
+        ),
+        "",
+    ]
+
+
+#: The released reward's parser (``NAVSIM_TRAJ_PARSER_FUNC``); without it the released reward raises ValueError.
+RELEASED_PARSER = "verl.utils.reward_score.navsim.helper:parse_trajectory_string_after_tag"
+#: The released reward function, relative to the Curious-VLA ``EasyR1/`` folder.
+RELEASED_REWARD = "./verl/utils/reward_score/navsim/navsim_reward_text.py:compute_score_fast"
+
+
+def recipes(facts: CardFacts) -> list[str]:
+    """The "How to train" section: commands that run as written (``<this folder>`` is the export folder)."""
+    out = [
         "## How to train",
         "",
         "**SFT with LLaMA-Factory** (Qwen2.5-VL, the released two-stage recipe): in the training YAML set",
@@ -184,32 +258,44 @@ def render_card(facts: CardFacts) -> str:
         "",
         "then `llamafactory-cli train sft_stage1.yaml` and `sft_stage2.yaml`. Images are embedded, so no media_dir is needed.",
         "",
-        "**GRPO with EasyR1** (point it at the folder holding only the shards):",
+        "**GRPO with EasyR1** (the Curious-VLA fork or upstream EasyR1). Give the data as `<this folder>/rl/data@train`: "
+        "both load that folder (upstream reads the file type from its listing, which holds only Parquet shards); the "
+        "released scripts' spelling, the folder above `data/` (`<this folder>/rl@train`), loads in the fork only. "
+        "The released reward needs `NAVSIM_STAT_PATH` pointing at **this** `stats.json` and `NAVSIM_TRAJ_PARSER_FUNC` "
+        "(without it, it raises `ValueError: NAVSIM_TRAJ_PARSER_FUNC is required`). Start a scoring server for the "
+        "run's scenes first (`fte serve-scorer --run <run>`, port 8901, the released API).",
         "",
         "```bash",
+        "export NAVSIM_STAT_PATH=<this folder>/stats.json",
+        f"export NAVSIM_TRAJ_PARSER_FUNC={RELEASED_PARSER}",
         "python3 -m verl.trainer.main config=examples/config_vla.yaml \\",
         "  data.train_files=<this folder>/rl/data@train data.val_files=<this folder>/rl/data@test \\",
-        "  data.prompt_key=problem data.answer_key=answer data.image_key=images data.format_prompt=null",
+        "  data.prompt_key=problem data.answer_key=answer data.image_key=images data.format_prompt=null \\",
+        f"  worker.reward.reward_function={RELEASED_REWARD}",
         "```",
         "",
-        "The reward parses `future_trajectory`, de-normalizes it with `stats.json` (set `NAVSIM_STAT_PATH`) and scores "
-        "it with the PDM scoring server (`fte serve-scorer`) by `answer.token`.",
+        "or, with this export's own reward (checks the stats fingerprint; needs `fte_pipeline` installed; scores through "
+        "the server at `FTE_SCORER_URL`, default `http://127.0.0.1:8901`, or in-process from `FTE_SCENES=<run>/ingest`):",
+        "`worker.reward.reward_function=<this folder>/reward.py:compute_score_easyr1`.",
         "",
     ]
     if facts.verl:
-        parts += [
-            "**GRPO with verl** (explicit file lists):",
+        def files(split: str) -> str:
+            return "[" + ",".join(f"<this folder>/rl/verl/{n}" for n in facts.verl_files.get(split, [])) + "]"
+
+        out += [
+            "**GRPO with verl** (explicit file lists; `data_source` selects the reward, `reward.py` computes it):",
             "",
             "```bash",
-            "python3 -m verl.trainer.main_ppo data.train_files=\"[<this folder>/rl/verl/train-00000-of-0000N.parquet,...]\" \\",
-            "  data.val_files=\"[<this folder>/rl/verl/test-00000-of-00001.parquet]\" data.image_key=images \\",
-            "  custom_reward_function.path=<reward.py> custom_reward_function.name=compute_score",
+            f"python3 -m verl.trainer.main_ppo data.train_files=\"{files('train')}\" \\",
+            f"  data.val_files=\"{files('test')}\" data.image_key=images \\",
+            "  custom_reward_function.path=<this folder>/reward.py custom_reward_function.name=compute_score",
             "```",
             "",
         ]
-    parts += [
+    out += [
         "**Loading with datasets**: `datasets.load_dataset(\"parquet\", data_dir=\"<this folder>/rl/data\")` or "
         "`load_dataset(\"<this folder>\", \"sft\")`; images decode to PIL.",
         "",
     ]
-    return "\n".join(parts)
+    return out

@@ -4,7 +4,8 @@ One record per exported sample (the human GT and every selected expansion of a s
 
 * ``id``: the scene token (the released converter reads it as the RL ``token``; LLaMA-Factory ignores it),
 * ``candidate_id``, ``kind``: provenance of the trajectory (``{token}:human`` / ``human`` for the GT),
-* ``images``: one HF Image cell (front camera JPEG, or a rendered BEV PNG for scenes without a camera),
+* ``images``: one HF Image cell (front camera JPEG, or a rendered BEV PNG, per the export's image policy),
+* ``view``: which of the two the image is, "camera" or "bev",
 * ``system``: "You are an expert driver.",
 * ``conversations``: ``[{"from": "human", "value": <released prompt with one <image>>},
   {"from": "gpt", "value": <strict JSON answer>}]``.
@@ -32,6 +33,7 @@ SFT_SCHEMA = pa.schema(
         ("candidate_id", pa.string()),
         ("kind", pa.string()),
         ("images", IMAGE_LIST_TYPE),
+        ("view", pa.string()),
         ("system", pa.string()),
         ("conversations", pa.list_(TURN_TYPE)),
     ]
@@ -58,13 +60,14 @@ def render_answer(answer: str, poses: np.ndarray, stats: TrajectoryStats) -> str
     return text
 
 
-def sft_record(token: str, candidate_id: str, kind: str, image: dict, prompt: str, answer: str) -> dict:
+def sft_record(token: str, candidate_id: str, kind: str, image: dict, prompt: str, answer: str, view: str) -> dict:
     """One sharegpt record (see the module docstring)."""
     return {
         "id": token,
         "candidate_id": candidate_id,
         "kind": kind,
         "images": [image],
+        "view": view,
         "system": SYSTEM_PROMPT,
         "conversations": [{"from": "human", "value": prompt}, {"from": "gpt", "value": answer}],
     }

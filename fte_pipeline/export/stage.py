@@ -4,14 +4,18 @@ Inputs: ``ingest`` scene shards (images, ego history, command, source, license),
 exported sample: ``token``, ``candidate_id``, ``kind``, ``poses``, ``answer``) and ``stats`` (``stats.json``).
 Writes under ``runs/<run>/export/``::
 
-    README.md  dataset_info.json  stats.json
+    README.md  dataset_info.json  stats.json  stats_provenance.json  reward.py  rescore.json
     sft/train-0000j-of-0000M.parquet          (one shard per non-empty cot shard)
     rl/data/train-0000j-of-0000M.parquet      (one shard per cot shard with train tokens)
     rl/data/test-00000-of-00001.parquet       (if the test split is not empty)
     rl/verl/{train,test}-*.parquet            (with verl: true)
 
 Empty shards are never written (``datasets`` cannot read a Parquet file without rows).
-Every answer's ``future_trajectory`` is re-rendered from the sample's poses with ``stats.json``. Rows are
+Every answer's ``future_trajectory`` is re-rendered from the sample's poses with ``stats.json``, then re-scored
+as the RL reward reads it (rounded, de-normalized; :mod:`fte_pipeline.export.answer_check`): an expansion whose
+answer does not pass ``rescore_min`` is dropped and listed in ``rescore.json``. Each scene's image follows
+``image_policy``; the view is recorded per row. Every RL row carries the stats fingerprint, which the shipped
+``reward.py`` checks against the statistics it de-normalizes with. Rows are
 ordered by (token, candidate_id); same inputs and config give byte-identical files, and a rerun rewrites the
 folders (stale shards of an earlier plan are deleted), so no row is ever duplicated.
 """
@@ -19,6 +23,7 @@ folders (stale shards of an earlier plan are deleted), so no row is ever duplica
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -26,14 +31,18 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from fte_pipeline.export.answer_check import RESCORE_METRICS, answer_scores
 from fte_pipeline.export.dataset_card import CardFacts, render_card
 from fte_pipeline.filter.bev_view import bev_png
 from fte_pipeline.export.hf import image_cell, shard_name
 from fte_pipeline.export.prompt import scene_user_prompt
 from fte_pipeline.export.rl import easyr1_record, easyr1_table, verl_record, verl_table
 from fte_pipeline.export.sft import dataset_info_entry, render_answer, sft_record, sft_table
+from fte_pipeline.export.reward_file import REWARD_FILE, reward_module_source
+from fte_pipeline.export.stats_stage import PROVENANCE_FILE, STATS_FILE
 from fte_pipeline.export.trajectory_text import TrajectoryStats
 from fte_pipeline.runner.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text
 from fte_pipeline.runner.manifest import load_manifest
@@ -42,11 +51,15 @@ from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTas
 from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
+from fte_pipeline.scoring.context import ScoringInputError
 
 SFT_DIR = "sft"
 RL_DIR = "rl/data"
 VERL_DIR = "rl/verl"
 HUMAN_KIND = "human"
+POLICY_SKIP = "image policy"
+RESCORE_FILE = "rescore.json"
+IMAGE_POLICIES = ("auto", "camera", "bev", "any")
 
 
 @dataclass
@@ -58,8 +71,11 @@ class ExportConfig:
         default="", metadata={"help": "file with one RL test token per line; overrides test_fraction when set"}
     )
     verl: bool = field(default=False, metadata={"help": "also write the verl variant under rl/verl/"})
-    bev_fallback: bool = field(
-        default=True, metadata={"help": "render a BEV image for scenes without a camera (else skip them as failures)"}
+    image_policy: str = field(
+        default="auto",
+        metadata={"help": "image of each record: camera (front camera only; scenes without one are skipped), bev (the "
+                  "BEV raster for every scene), any (camera, else BEV), auto (camera for logs recorded with a front "
+                  "camera, e.g. NAVSIM or nuScenes with sensor blobs; any for the others)"},
     )
     image_path_prefix: str = field(
         default="", metadata={"help": "prefix of the provenance path stored beside each embedded image, e.g. navsim/"}
@@ -67,9 +83,22 @@ class ExportConfig:
     dataset_name: str = field(default="fte_sft", metadata={"help": "LLaMA-Factory dataset name in dataset_info.json"})
     data_source: str = field(default="fte_navsim", metadata={"help": "verl data_source of every RL row"})
 
+    rescore_metric: str = field(
+        default="released_pdms",
+        metadata={"help": "re-score each answer's rounded, de-normalized trajectory with: released_pdms (the released "
+                  "reward server's pdms), sdr (its pdms_scaled), pdms (v1.1), epdms, or none (no check)"},
+    )
+    rescore_min: float = field(
+        default=0.95, metadata={"help": "keep an expansion only if its answer's re-score is > this (0-1 scale)"}
+    )
+
     def __post_init__(self) -> None:
         if not 0.0 <= self.test_fraction < 1.0:
             raise ValueError(f"export.test_fraction must be in [0, 1), got {self.test_fraction}")
+        if self.image_policy not in IMAGE_POLICIES:
+            raise ValueError(f"export.image_policy must be one of {IMAGE_POLICIES}, got {self.image_policy!r}")
+        if self.rescore_metric not in RESCORE_METRICS:
+            raise ValueError(f"export.rescore_metric must be one of {RESCORE_METRICS}, got {self.rescore_metric!r}")
 
 
 @dataclass
@@ -82,17 +111,40 @@ class _SceneFacts:
     gt: np.ndarray
     source: str
     license: str
+    scene: Scene
 
 
-def scene_image(scene: Scene, config: ExportConfig) -> tuple[dict, str] | None:
-    """The scene's HF Image cell and its view: "camera", or "bev" (the filter stage's BEV raster of the scene at t0,
-    no future) for a scene without a camera; None if it has no camera and ``bev_fallback`` is off."""
-    base = f"{config.image_path_prefix}{scene.source}/{scene.log_id}"
+def camera_logs(ingest_paths) -> set[tuple[str, str]]:
+    """(source, log_id) of every log with at least one scene carrying a front-camera JPEG (columns only, no
+    scene decoding)."""
+    logs = set()
+    for path in ingest_paths:
+        table = pq.read_table(path, columns=["source", "log_id", "camera.jpeg"])
+        has = pc.fill_null(pc.greater(pc.binary_length(table.column("camera.jpeg")), 0), False).to_numpy(zero_copy_only=False)
+        for source, log_id, ok in zip(table.column("source").to_pylist(), table.column("log_id").to_pylist(), has):
+            if ok:
+                logs.add((source, log_id))
+    return logs
+
+
+def image_view(scene: Scene, policy: str, logs_with_camera: set[tuple[str, str]]) -> str | None:
+    """The view ``image_policy`` gives ``scene``: "camera", "bev", or None (skipped: no camera under ``camera``)."""
+    if policy == "auto":
+        policy = "camera" if (scene.source, scene.log_id) in logs_with_camera else "any"
+    if policy == "bev":
+        return "bev"
     if scene.camera is not None and scene.camera.jpeg:
-        return image_cell(scene.camera.jpeg, f"{base}/{scene.camera.name}/{scene.token}.jpg"), "camera"
-    if not config.bev_fallback:
-        return None
-    return image_cell(bev_png(scene), f"{base}/BEV/{scene.token}.png"), "bev"
+        return "camera"
+    return "bev" if policy == "any" else None
+
+
+def scene_image(scene: Scene, view: str, config: ExportConfig) -> dict:
+    """The scene's HF Image cell for ``view``: the front camera JPEG, or the filter stage's BEV raster of the
+    scene at t0 (no future)."""
+    base = f"{config.image_path_prefix}{scene.source}/{scene.log_id}"
+    if view == "camera":
+        return image_cell(scene.camera.jpeg, f"{base}/{scene.camera.name}/{scene.token}.jpg")
+    return image_cell(bev_png(scene), f"{base}/BEV/{scene.token}.png")
 
 
 def choose_test_tokens(tokens: list[str], config: ExportConfig) -> set[str]:
@@ -108,9 +160,9 @@ def choose_test_tokens(tokens: list[str], config: ExportConfig) -> set[str]:
     return set(sorted(set(tokens), key=lambda t: hashlib.sha256(t.encode()).hexdigest())[:n])
 
 
-def _stage_counts(run_dir: Path) -> tuple[dict[str, dict], dict[str, int], dict]:
-    """Per-stage counts from the run's manifests, the select drop-reason totals and the stats config."""
-    counts, reasons, stats_config = {}, defaultdict(int), {}
+def _stage_counts(run_dir: Path) -> tuple[dict[str, dict], dict[str, int]]:
+    """Per-stage counts from the run's manifests and the select drop-reason totals."""
+    counts, reasons = {}, defaultdict(int)
     for name in STAGES:
         if name == "export":
             continue
@@ -126,9 +178,21 @@ def _stage_counts(run_dir: Path) -> tuple[dict[str, dict], dict[str, int], dict]
             for shard in manifest.get("shards", {}).values():
                 for reason, n in shard.get("stats", {}).get("drop_reasons", {}).items():
                     reasons[reason] += n
-        if name == "stats":
-            stats_config = manifest.get("config", {})
-    return counts, dict(sorted(reasons.items())), stats_config
+    return counts, dict(sorted(reasons.items()))
+
+
+def _stats_provenance(task: ShardTask, stats: TrajectoryStats) -> dict:
+    """The stats stage's ``stats_provenance.json`` (its fingerprint must match ``stats.json``), or, for a stats
+    folder written without one, a record holding the fingerprint and point count only."""
+    paths = [Path(p) for p in task.input_paths("stats") if Path(p).name == PROVENANCE_FILE]
+    if not paths:
+        return {"fingerprint": stats.fingerprint(), "source": "unknown", "origin": "unknown (no stats_provenance.json)",
+                "num_points": stats.num_points}
+    provenance = json.loads(paths[0].read_text())
+    if provenance.get("fingerprint") != stats.fingerprint():
+        raise ValueError(f"{paths[0]}: fingerprint {provenance.get('fingerprint')} does not match {STATS_FILE} "
+                         f"({stats.fingerprint()}); re-run the stats stage")
+    return provenance
 
 
 class _SplitWriter:
@@ -183,20 +247,26 @@ class ExportStage(Stage):
 
     def run_shard(self, task: ShardTask, config: ExportConfig, ctx: RunContext) -> ShardResult:
         out = ctx.stage_dir
-        stats_path = next(p for p in task.input_paths("stats") if Path(p).name == "stats.json")
+        stats_path = next(p for p in task.input_paths("stats") if Path(p).name == STATS_FILE)
         stats = TrajectoryStats.load(stats_path)
+        provenance = _stats_provenance(task, stats)
+        fingerprint = provenance["fingerprint"]
         cot_paths = task.input_paths("cot")
         scene_shard: dict[str, Path] = {}
         for path in task.input_paths("ingest"):
             for token in read_scene_tokens(path):
                 scene_shard.setdefault(token, Path(path))
+        logs_with_camera = camera_logs(task.input_paths("ingest"))
         all_tokens = [t for p in cot_paths for t in pq.read_table(p, columns=["token"]).column("token").to_pylist()]
         test_tokens = choose_test_tokens(sorted(set(all_tokens)), config)
 
         failures: list[Failure] = []
         sft_counts = {"human": 0, "expansion": 0}
         views = {"camera": 0, "bev": 0}
+        row_views = {"camera": 0, "bev": 0}
         sources: dict[str, dict] = {}
+        rescore = {"metric": config.rescore_metric, "min": config.rescore_min, "checked_human": 0,
+                   "checked_expansions": 0, "human_at_or_below": 0, "dropped": []}
         rl_train_counts, rl_test = 0, []
         shutil.rmtree(out / ".staging", ignore_errors=True)
         writers = [_SplitWriter(out, SFT_DIR, "train"), _SplitWriter(out, RL_DIR, "train"), _SplitWriter(out, RL_DIR, "test")]
@@ -205,17 +275,20 @@ class ExportStage(Stage):
         sft_w, rl_w, rl_test_w = writers[:3]
         for cot_path in ctx.progress(cot_paths, desc="export", unit="shard"):
             cot = pq.read_table(cot_path)
-            facts = self._scene_facts(cot.column("token").to_pylist(), scene_shard, config, str(cot_path), failures)
+            facts = self._scene_facts(cot.column("token").to_pylist(), scene_shard, config, logs_with_camera,
+                                      str(cot_path), failures)
             for f in facts.values():
                 views[f.view] += 1
                 entry = sources.setdefault(f.source, {"scenes": 0, "licenses": set()})
                 entry["scenes"] += 1
                 entry["licenses"].add(f.license)
             records = self._sft_records(cot, facts, stats, str(cot_path), failures)
+            records = self._rescore(records, facts, stats, config, str(cot_path), failures, rescore)
             for r in records:
                 sft_counts["human" if r["kind"] == HUMAN_KIND else "expansion"] += 1
+                row_views[r["view"]] += 1
             sft_w.add(sft_table(records))
-            rows = {t: easyr1_record(t, f.image, f.prompt, f.gt) for t, f in sorted(facts.items())}
+            rows = {t: easyr1_record(t, f.image, f.prompt, f.gt, f.view, fingerprint) for t, f in sorted(facts.items())}
             train = [r for t, r in rows.items() if t not in test_tokens]
             rl_test += [r for t, r in rows.items() if t in test_tokens]
             rl_w.add(easyr1_table(train))
@@ -227,15 +300,21 @@ class ExportStage(Stage):
         if config.verl:
             writers[4].add(verl_table([verl_record(r, "test", j, config.data_source) for j, r in enumerate(rl_test)]))
         keep: dict[str, set[str]] = defaultdict(set)
-        for w in writers:
-            keep[str(w.folder)] |= w.finish()
+        finished = [w.finish() for w in writers]
+        for w, names in zip(writers, finished):
+            keep[str(w.folder)] |= names
+        verl_files = {"train": sorted(finished[3]), "test": sorted(finished[4])} if config.verl else {}
         for folder in (SFT_DIR, RL_DIR, VERL_DIR):
             _clean(out / folder, keep.get(str(out / folder), set()))
         shutil.rmtree(out / ".staging", ignore_errors=True)
 
-        atomic_write_bytes(out / "stats.json", Path(stats_path).read_bytes())
+        atomic_write_bytes(out / STATS_FILE, Path(stats_path).read_bytes())
+        atomic_write_json(out / PROVENANCE_FILE, provenance)
+        atomic_write_text(out / REWARD_FILE, reward_module_source(fingerprint))
+        atomic_write_json(out / RESCORE_FILE, rescore)
         atomic_write_json(out / "dataset_info.json", {config.dataset_name: dataset_info_entry(SFT_DIR)})
-        counts, reasons, stats_config = _stage_counts(ctx.run_dir)
+        counts, reasons = _stage_counts(ctx.run_dir)
+        policy_skips = sum(1 for f in failures if f.field == "camera" and f.error.startswith(POLICY_SKIP))
         card = CardFacts(
             run=ctx.run_dir.name,
             sources={k: {"scenes": v["scenes"], "licenses": sorted(v["licenses"])} for k, v in sources.items()},
@@ -244,27 +323,36 @@ class ExportStage(Stage):
             sft_rows=sft_counts,
             rl_rows={"train": rl_train_counts, "test": len(rl_test)},
             views=views,
+            row_views=row_views,
+            image_policy=config.image_policy,
+            policy_skips=policy_skips,
             stats=stats,
-            stats_config=stats_config,
+            stats_provenance=provenance,
+            rescore={k: v for k, v in rescore.items() if k != "dropped"} | {"dropped": len(rescore["dropped"])},
             verl=config.verl,
+            verl_files=verl_files,
             dataset_name=config.dataset_name,
             failures=len(failures),
         )
         atomic_write_text(out / "README.md", render_card(card))
-        artifacts = ["README.md", "dataset_info.json", "stats.json", "sft", "rl"]
+        artifacts = ["README.md", "dataset_info.json", STATS_FILE, PROVENANCE_FILE, REWARD_FILE, RESCORE_FILE, "sft", "rl"]
         summary = {
             "rows": sft_counts["human"] + sft_counts["expansion"],
             "sft": sft_counts,
             "rl": {"train": rl_train_counts, "test": len(rl_test)},
             "views": views,
+            "stats_fingerprint": fingerprint,
+            "rescore_dropped": len(rescore["dropped"]),
         }
         return ShardResult(failures=failures, artifacts=artifacts, stats=summary)
 
     @staticmethod
     def _scene_facts(
-        tokens: list[str], scene_shard: dict[str, Path], config: ExportConfig, source: str, failures: list[Failure]
+        tokens: list[str], scene_shard: dict[str, Path], config: ExportConfig, logs_with_camera: set[tuple[str, str]],
+        source: str, failures: list[Failure],
     ) -> dict[str, _SceneFacts]:
-        """Image, prompt and GT of every scene of ``tokens`` (missing / unusable scenes become failures)."""
+        """Image, prompt and GT of every scene of ``tokens`` (missing / unusable scenes, and scenes the image policy
+        rules out, become failures)."""
         wanted = sorted(set(tokens))
         by_shard: dict[Path, list[str]] = defaultdict(list)
         for token in wanted:
@@ -275,16 +363,18 @@ class ExportStage(Stage):
         facts: dict[str, _SceneFacts] = {}
         for path, shard_tokens in sorted(by_shard.items()):
             for scene in read_scenes(path, shard_tokens):
+                view = image_view(scene, config.image_policy, logs_with_camera)
+                if view is None:
+                    failures.append(Failure(str(path), f"{POLICY_SKIP}: no front camera image under image_policy "
+                                            f"{config.image_policy!r}", scene=scene.token, field="camera"))
+                    continue
                 try:
-                    image = scene_image(scene, config)
-                    if image is None:
-                        failures.append(Failure(str(path), "no camera image and bev_fallback is off", scene=scene.token, field="camera"))
-                        continue
                     prompt = scene_user_prompt(scene)
                 except ValueError as exc:
                     failures.append(Failure(str(path), str(exc), scene=scene.token, field="ego.history_poses"))
                     continue
-                facts[scene.token] = _SceneFacts(image[0], image[1], prompt, scene.ego.future_poses, scene.source, scene.license)
+                image = scene_image(scene, view, config)
+                facts[scene.token] = _SceneFacts(image, view, prompt, scene.ego.future_poses, scene.source, scene.license, scene)
         return facts
 
     @staticmethod
@@ -312,5 +402,40 @@ class ExportStage(Stage):
                 failures.append(Failure(source, f"sample {ids[i]!r}: {exc}", scene=token, field="answer"))
                 continue
             f = facts[token]
-            records.append(sft_record(token, ids[i], kinds[i], f.image, f.prompt, answer))
+            records.append(sft_record(token, ids[i], kinds[i], f.image, f.prompt, answer, f.view))
         return records
+
+    @staticmethod
+    def _rescore(
+        records: list[dict], facts: dict[str, _SceneFacts], stats: TrajectoryStats, config: ExportConfig,
+        source: str, failures: list[Failure], report: dict,
+    ) -> list[dict]:
+        """The records whose answer, as the reward reads it, passes ``rescore_min`` (human GT rows always stay).
+
+        Scores every answer's parsed, de-normalized trajectory with ``rescore_metric`` (one scorer call per scene);
+        adds the counts and every dropped expansion to ``report``.
+        """
+        if config.rescore_metric == "none":
+            return records
+        by_token: dict[str, list[dict]] = defaultdict(list)
+        for r in records:
+            by_token[r["id"]].append(r)
+        kept = []
+        for token, rows in by_token.items():
+            try:
+                scores = answer_scores(facts[token].scene, [r["conversations"][1]["value"] for r in rows], stats,
+                                       config.rescore_metric)
+            except ScoringInputError as exc:
+                failures.append(Failure(source, f"answers cannot be re-scored: {exc}", scene=token, field="answer"))
+                scores = np.full(len(rows), -np.inf)
+            for r, score in zip(rows, scores):
+                human = r["kind"] == HUMAN_KIND
+                report["checked_human" if human else "checked_expansions"] += 1
+                if score > config.rescore_min:
+                    kept.append(r)
+                elif human:
+                    report["human_at_or_below"] += 1
+                    kept.append(r)
+                else:
+                    report["dropped"].append({"candidate_id": r["candidate_id"], "score": round(float(score), 6)})
+        return kept

@@ -16,6 +16,7 @@ trajectory looks like one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from dataclasses import dataclass
@@ -89,6 +90,12 @@ class TrajectoryStats:
 
     def to_json(self) -> str:
         return json.dumps(self.to_json_dict(), indent=2) + "\n"
+
+    def fingerprint(self) -> str:
+        """``"sha256:<hex>"`` of the values (mean, std, num_points; canonical JSON, float repr), independent of
+        the file's layout: the same statistics always give the same fingerprint, any changed value another."""
+        canonical = json.dumps(self.to_json_dict(), sort_keys=True, separators=(",", ":"))
+        return "sha256:" + hashlib.sha256(canonical.encode()).hexdigest()
 
     @classmethod
     def from_json_dict(cls, data: dict, where: str = "stats") -> "TrajectoryStats":
