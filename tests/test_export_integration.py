@@ -116,7 +116,9 @@ def test_verl_and_easyr1_rewards_on_exported_answers(tail, monkeypatch):
     module = _reward_module(run)
     inputs, kinds = export_answers(run / "export")
     easyr1 = module.compute_score_easyr1(inputs)
-    verl = [module.compute_score("fte_navsim", s["response"], s["ground_truth"], {"split": "train"}) for s in inputs]
+    # verl's NaiveRewardManager call form: keywords, plus reward-router keywords when it has a reward model
+    verl = [module.compute_score(data_source="fte_navsim", solution_str=s["response"], ground_truth=s["ground_truth"],
+                                 extra_info={"split": "train"}, reward_router_address=None) for s in inputs]
     assert module.REWARD_TYPE == "batch" and len(easyr1) == len(verl) == len(inputs)
     scorer = local_group_scorer(scenes)
     for sample, kind, e, v in zip(inputs, kinds, easyr1, verl):

@@ -123,14 +123,27 @@ def easyr1_compute_score(reward_inputs: Sequence[Mapping[str, Any]], **backend_k
 
 
 def verl_compute_score(
-    data_source: str, solution_str: str, ground_truth: Any, extra_info: Any = None, **backend_kwargs: Any
+    data_source: str,
+    solution_str: str,
+    ground_truth: Any,
+    extra_info: Any = None,
+    stats_path: str | Path | None = None,
+    scenes: str | Sequence[str | Path] | None = None,
+    scorer_url: str | None = None,
+    default_stats_path: str | Path | None = None,
+    expected_fingerprint: str | None = None,
+    **_verl_kwargs: Any,
 ) -> dict[str, float]:
     """verl reward for one response: ``{"score": SDR, "pdms": released raw PDMS, "parsed": 1.0 / 0.0}``.
 
-    ``ground_truth`` is the exported ``reward_model.ground_truth`` (the EasyR1 answer struct); ``data_source`` and
-    ``extra_info`` are accepted as verl passes them and not needed.
+    ``ground_truth`` is the exported ``reward_model.ground_truth`` (the EasyR1 answer struct); ``data_source``,
+    ``extra_info`` and the keywords verl adds for reward-model routing (``reward_router_address``, ...) are
+    accepted and not needed.
     """
-    (reward,) = easyr1_compute_score([{"response": solution_str, "ground_truth": ground_truth}], **backend_kwargs)
+    (reward,) = easyr1_compute_score(
+        [{"response": solution_str, "ground_truth": ground_truth}], stats_path=stats_path, scenes=scenes,
+        scorer_url=scorer_url, default_stats_path=default_stats_path, expected_fingerprint=expected_fingerprint,
+    )
     return {"score": reward["overall"], "pdms": reward["pdms"], "parsed": reward["format"]}
 
 
