@@ -122,7 +122,9 @@ def test_verl_and_easyr1_rewards_on_exported_answers(tail, monkeypatch):
     assert module.REWARD_TYPE == "batch" and len(easyr1) == len(verl) == len(inputs)
     scorer = local_group_scorer(scenes)
     for sample, kind, e, v in zip(inputs, kinds, easyr1, verl):
-        assert e["overall"] == e["accuracy"] == v["score"] and e["pdms"] == v["pdms"] and e["format"] == v["parsed"] == 1.0
+        # the EasyR1 batch scores a token's answers in one call, verl one by one: equal up to float summation order
+        assert e["overall"] == e["accuracy"] and e["format"] == v["parsed"] == 1.0
+        assert v["score"] == pytest.approx(e["overall"], abs=1e-12) and v["pdms"] == pytest.approx(e["pdms"], abs=1e-12)
         if kind == "human":
             token = sample["ground_truth"]["token"]
             pdms, sdr = scorer(token, scenes[token].ego.future_poses[None])[0]
