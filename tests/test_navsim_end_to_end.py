@@ -13,6 +13,7 @@ from fte_pipeline.sources.navsim_log import read_log
 SMALL = {
     "train-planner": {"epochs": 1, "d_model": 32, "num_layers": 1},
     "expand": {"k": 4, "k_inter": 2, "noise_scales": [1.0]},
+    "stats": {"source": "navtrain"},  # the fixture's few GT futures are below the stats stage's min_points
 }
 
 
