@@ -308,3 +308,34 @@ def test_agrees_with_the_navsim_devkit_when_installed(fixture, tmp_path, monkeyp
                 b = boxes[tid]
                 local = scene.agents.poses[k, AGENT_T0_INDEX]
                 assert np.allclose(local[:2], b[:2], atol=1e-6)
+
+
+def test_segment_interpolation_matches_per_track_interp1d():
+    """The vectorised interpolation equals NAVSIM's per-track ``interp1d`` over each track's own sightings."""
+    from scipy.interpolate import interp1d
+
+    from fte_pipeline.sources.navsim import interpolate_segment
+
+    rng = np.random.default_rng(3)
+    n, f = 40, 11
+    times = np.arange(f) * 0.5
+    grid = np.round(np.arange(51) * 0.1, 6)
+    state = rng.normal(size=(n, f, 5)) * [20, 20, 3, 5, 5]
+    state[..., 2] = np.angle(np.exp(1j * np.cumsum(rng.normal(0, 1.5, (n, f)), axis=1)))  # headings crossing +-pi
+    seen = rng.random((n, f)) < 0.6
+    seen[0] = False
+    seen[1] = np.arange(f) == 4  # a single sighting
+    out, valid = interpolate_segment(state, seen, times, grid)
+    assert not valid[0].any() and valid[1].all() and np.allclose(out[1], state[1, 4])
+    for i in range(2, n):
+        t = times[seen[i]]
+        if len(t) < 2:
+            continue
+        s = state[i, seen[i]].copy()
+        s[:, 2] = np.unwrap(s[:, 2])
+        inside = (grid >= t[0]) & (grid <= t[-1])
+        assert np.array_equal(valid[i], inside)
+        ref = interp1d(t, s, axis=0)(grid[inside])
+        ref[:, 2] = np.arctan2(np.sin(ref[:, 2]), np.cos(ref[:, 2]))
+        assert np.allclose(out[i, inside, :2], ref[:, :2]) and np.allclose(out[i, inside, 3:], ref[:, 3:])
+        assert np.allclose(np.exp(1j * out[i, inside, 2]), np.exp(1j * ref[:, 2]))

@@ -107,40 +107,52 @@ def _frame_boxes(frame: dict, pose: np.ndarray, path: Path, token: str) -> tuple
     }, failures
 
 
-def _interpolate_tracks(sightings: list[dict], frame_times: np.ndarray, grid: np.ndarray, order: dict[str, int],
-                        out_pose: np.ndarray, out_vel: np.ndarray, out_valid: np.ndarray, columns: np.ndarray) -> None:
-    """Fills ``out_*[track, columns]`` (the grid steps ``grid`` (G,) seconds) from 2 Hz sightings at ``frame_times``."""
-    per_track: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {}
-    for t, frame in zip(frame_times, sightings):
-        for k, tid in enumerate(frame["ids"]):
-            per_track.setdefault(tid, []).append((float(t), frame["centres"][k], frame["vel"][k]))
-    for tid, rows in per_track.items():
-        i = order[tid]
-        times = np.array([r[0] for r in rows])
-        state = np.array([np.r_[r[1], r[2]] for r in rows])  # x, y, heading, vx, vy
-        if len(rows) == 1:
-            out_pose[i, columns] = state[0, :3]
-            out_vel[i, columns] = state[0, 3:]
-            out_valid[i, columns] = True
-            continue
-        state[:, 2] = np.unwrap(state[:, 2])
-        inside = (grid >= times[0] - 1e-9) & (grid <= times[-1] + 1e-9)
-        cols = columns[inside]
-        interp = np.stack([np.interp(grid[inside], times, state[:, d]) for d in range(5)], axis=1)
-        interp[:, 2] = wrap_angle(interp[:, 2])
-        out_pose[i, cols] = interp[:, :3]
-        out_vel[i, cols] = interp[:, 3:]
-        out_valid[i, cols] = True
+def interpolate_segment(state: np.ndarray, seen: np.ndarray, frame_times: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NAVSIM's ``StateInterpolator`` for N tracks at once.
+
+    Args:
+        state: (N, F, 5) x, y, heading, vx, vy at the F frames (meaningless where not ``seen``).
+        seen: (N, F) bool, the track was annotated in that frame.
+        frame_times: (F,) increasing nominal frame times, s.
+        grid: (G,) query times within [frame_times[0], frame_times[-1]], s.
+
+    Returns:
+        (N, G, 5) states linearly interpolated between consecutive sightings (heading unwrapped over the
+        sightings, result wrapped), and (N, G) validity: inside [first, last] sighting, or everywhere for a
+        track seen once (held constant, as NAVSIM's metric cache does).
+    """
+    n, f = seen.shape
+    idx = np.arange(f)
+    prev = np.maximum.accumulate(np.where(seen, idx, -1), axis=1)  # last sighting at or before each frame
+    nxt = np.minimum.accumulate(np.where(seen, idx, f)[:, ::-1], axis=1)[:, ::-1]  # first at or after
+    # unwrap heading over the sightings only: fill gaps with the previous sighting (zero steps), then unwrap
+    fill = np.where(prev >= 0, prev, np.where(nxt < f, nxt, 0))
+    rows = np.arange(n)[:, None]
+    heading = np.unwrap(state[rows, fill, 2], axis=1)
+    st = state.copy()
+    st[..., 2] = heading
+    left = np.clip(np.searchsorted(frame_times, grid, side="right") - 1, 0, f - 1)  # frame at or before t
+    exact = np.isclose(frame_times[left], grid)
+    right = np.where(exact, left, np.minimum(left + 1, f - 1))
+    a, b = prev[:, left], nxt[:, right]  # (N, G)
+    valid = (a >= 0) & (b < f)
+    a_safe, b_safe = np.maximum(a, 0), np.minimum(b, f - 1)
+    span = frame_times[b_safe] - frame_times[a_safe]
+    w = np.divide(grid[None] - frame_times[a_safe], span, out=np.zeros_like(span), where=span > 0)
+    out = st[rows, a_safe] * (1 - w[..., None]) + st[rows, b_safe] * w[..., None]
+    once = seen.sum(axis=1) == 1
+    if once.any():
+        only = np.argmax(seen[once], axis=1)
+        out[once] = st[np.flatnonzero(once), only][:, None, :]
+        valid[once] = True
+    out[..., 2] = wrap_angle(out[..., 2])
+    return out, valid
 
 
-def window_agents(frames: list[dict], poses: np.ndarray, path: Path, token: str, radius: float) -> tuple[Agents, list[Failure]]:
-    """Agents of a 14-frame window on ``AGENT_TIMES`` in the ego t0 frame (global ``poses`` (14, 3) of the frames)."""
+def window_agents(boxes: list[dict], poses: np.ndarray, path: Path, token: str, radius: float) -> tuple[Agents, list[Failure]]:
+    """Agents of a 14-frame window on ``AGENT_TIMES`` in the ego t0 frame, from the frames' global boxes
+    (``_frame_boxes``) and ego ``poses`` (14, 3)."""
     failures: list[Failure] = []
-    boxes = []
-    for frame, pose in zip(frames, poses):
-        b, f = _frame_boxes(frame, pose, path, token)
-        boxes.append(b)
-        failures += f
     first: dict[str, tuple[str, np.ndarray]] = {}
     for b in boxes[T0_FRAME:] + boxes[:T0_FRAME]:  # size and class from the first sighting, future first
         for k, tid in enumerate(b["ids"]):
@@ -149,19 +161,21 @@ def window_agents(frames: list[dict], poses: np.ndarray, path: Path, token: str,
     if not ids:
         return Agents.empty(), failures
     order = {tid: i for i, tid in enumerate(ids)}
-    n = len(ids)
-    pose_g = np.zeros((n, NUM_AGENT_STEPS, 3))
-    vel_g = np.zeros((n, NUM_AGENT_STEPS, 2))
-    valid = np.zeros((n, NUM_AGENT_STEPS), dtype=bool)
-    times = (np.arange(len(frames)) - T0_FRAME) * FRAME_S
-    steps = np.arange(NUM_AGENT_STEPS)
+    n, f = len(ids), len(boxes)
+    state = np.zeros((n, f, 5))
+    seen = np.zeros((n, f), dtype=bool)
+    for j, b in enumerate(boxes):
+        rows = np.array([order[t] for t in b["ids"]], dtype=np.int64)
+        if len(rows):
+            state[rows, j] = np.column_stack([b["centres"], b["vel"]])
+            seen[rows, j] = True
+    times = (np.arange(f) - T0_FRAME) * FRAME_S
     future = AGENT_TIMES >= -1e-9
-    _interpolate_tracks(boxes[T0_FRAME:], times[T0_FRAME:], AGENT_TIMES[future], order, pose_g, vel_g, valid, steps[future])
-    past = ~future
-    pv = np.zeros_like(valid)
-    pp, pvel = np.zeros_like(pose_g), np.zeros_like(vel_g)
-    _interpolate_tracks(boxes[: T0_FRAME + 1], times[: T0_FRAME + 1], AGENT_TIMES[past], order, pp, pvel, pv, steps[past])
-    pose_g[:, past], vel_g[:, past], valid[:, past] = pp[:, past], pvel[:, past], pv[:, past]
+    fut, fut_ok = interpolate_segment(state[:, T0_FRAME:], seen[:, T0_FRAME:], times[T0_FRAME:], AGENT_TIMES[future])
+    pst, pst_ok = interpolate_segment(state[:, : T0_FRAME + 1], seen[:, : T0_FRAME + 1], times[: T0_FRAME + 1], AGENT_TIMES[~future])
+    full = np.concatenate([pst, fut], axis=1)
+    valid = np.concatenate([pst_ok, fut_ok], axis=1)
+    pose_g, vel_g = full[..., :3], full[..., 3:]
     types = np.array([first[t][0] for t in ids], dtype=object)
     sizes = np.array([first[t][1] for t in ids], dtype=np.float64).reshape(n, 3)
     ego_xy = np.stack([np.interp(AGENT_TIMES, times, poses[:, d]) for d in (0, 1)], axis=1)
@@ -225,12 +239,12 @@ def _footprint(pose: np.ndarray) -> Polygon:
     return Polygon(rotate(corners, pose[2]) + pose[:2])
 
 
-def build_navsim_scene(frames: list[dict], path: Path, nmap: NuPlanMap, log_map: MapData, sensor_root: Path | None,
-                       map_radius: float, agent_radius: float) -> tuple[Scene, list[Failure]]:
-    """The canonical scene of one 14-frame NAVSIM window (``frames[3]`` is t0)."""
+def build_navsim_scene(frames: list[dict], poses: np.ndarray, boxes: list[dict], path: Path, nmap: NuPlanMap, log_map: MapData,
+                       sensor_root: Path | None, map_radius: float, agent_radius: float) -> tuple[Scene, list[Failure]]:
+    """The canonical scene of one 14-frame NAVSIM window (``frames[3]`` is t0), given the frames' global ego
+    ``poses`` (14, 3) and global boxes (``_frame_boxes``)."""
     current = frames[T0_FRAME]
     token = str(current["token"])
-    poses = np.array([ego_pose(f, path) for f in frames])
     dyn = []
     for f in frames[: T0_FRAME + 1]:
         d = np.asarray(f["ego_dynamic_state"], dtype=np.float64).reshape(-1)
@@ -255,7 +269,7 @@ def build_navsim_scene(frames: list[dict], path: Path, nmap: NuPlanMap, log_map:
         global_pose=origin.copy(),
         rear_axle_to_center=PACIFICA_REAR_AXLE_TO_CENTER,
     )
-    agents, failures = window_agents(frames, poses, path, token, agent_radius)
+    agents, failures = window_agents(boxes, poses, path, token, agent_radius)
     local_map = transform_map(crop_map(log_map, origin[:2], map_radius), origin)
     route_g = navsim_route(nmap, [str(x) for x in current["roadblock_ids"]], origin, _footprint(origin))
     if len(route_g.centerline) >= 2:
@@ -368,18 +382,29 @@ class NavsimAdapter(SourceAdapter):
         sensor_root = self._sensor_root(item)
         scenes, failures = [], []
         num = self.scene_filter.num_frames
+        per_frame: dict[int, tuple[np.ndarray, dict, list[Failure]]] = {}  # each frame is in up to 14 windows
+
+        def frame_data(k: int) -> tuple[np.ndarray, dict, list[Failure]]:
+            if k not in per_frame:
+                pose = ego_pose(frames[k], item)
+                per_frame[k] = (pose, *_frame_boxes(frames[k], pose, item, str(frames[k]["token"])))
+            return per_frame[k]
+
         for start, token in windows:
             window = frames[start : start + num]
             if str(window[T0_FRAME]["map_location"]) != location:
                 failures.append(Failure(str(item), f"map_location changes within the log ({location!r} -> {window[T0_FRAME]['map_location']!r})", token, "map_location"))
                 continue
             try:
-                scene, dropped = build_navsim_scene(window, item, nmap, log_map, sensor_root, config.map_radius, config.agent_radius)
+                data = [frame_data(start + k) for k in range(num)]
+                scene, dropped = build_navsim_scene(window, np.array([d[0] for d in data]), [d[1] for d in data], item, nmap, log_map,
+                                                    sensor_root, config.map_radius, config.agent_radius)
             except SourceError as exc:
                 failures.append(Failure(exc.source, exc.detail, exc.scene or token, exc.field))
                 continue
             scenes.append(scene)
             failures += dropped
+        failures += [f for k in sorted(per_frame) for f in per_frame[k][2]]  # dropped boxes, once per frame
         return scenes, failures
 
 
