@@ -92,6 +92,10 @@ def test_token_selection_equals_navsim_windowing(fixture, tmp_path):
     names = sorted(logs)
     for k in (5, 6, 7):
         logs[names[0]][k]["roadblock_ids"] = []
+    del logs[names[0]][20]  # a dropped frame (time gap): NAVSIM never checks timestamps
+    empty = logs[names[1]][9]  # a frame without boxes, written as OpenScene does (gt_names float64)
+    empty["anns"] = {"gt_boxes": np.zeros((0, 7)), "gt_names": np.array([]), "gt_velocity_3d": np.zeros((0, 3)),
+                     "instance_tokens": [], "track_tokens": []}
     root = tmp_path / "logs"
     for name, frames in logs.items():
         write_log(root / f"{name}.pkl", frames)
@@ -118,7 +122,13 @@ def test_token_selection_equals_navsim_windowing(fixture, tmp_path):
         assert [s.token for s in scenes] == expected, case
         assert len(expected) > 0
     # the scene token is the current frame's token: frame index 3 of the window
-    scenes, _ = _scenes(fixture, _write_filter(tmp_path / "f.yaml"), root=root)
+    scenes, failures = _scenes(fixture, _write_filter(tmp_path / "f.yaml"), root=root)
+    assert not failures
+    at_empty = next(s for s in scenes if s.token == empty["token"])
+    # no box at t0: an agent valid there can only be one seen once in the future frames, held constant (NAVSIM)
+    held = at_empty.agents.valid[:, AGENT_T0_INDEX]
+    future = at_empty.agents.poses[held, AGENT_T0_INDEX:]
+    assert at_empty.agents.valid.any() and np.allclose(future, future[:, :1])
     first = [s for s in scenes if s.log_id == logs[names[1]][0]["log_name"]][0]
     assert first.token == logs[names[1]][3]["token"] and first.timestamp_us == logs[names[1]][3]["timestamp"]
     # --max-scenes overrides and caps across logs (sorted order)
