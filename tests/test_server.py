@@ -134,3 +134,44 @@ def test_concurrent_requests(server):
     for t in threads:
         t.join(30)
     assert results == [200] * 8
+
+
+def _raw_exchange(port: int, head: bytes, body: bytes = b"", wait_s: float = 10.0) -> bytes:
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=wait_s) as sock:
+        sock.sendall(head + body)
+        out = b""
+        while chunk := sock.recv(65536):
+            out += chunk
+        return out
+
+
+def test_oversized_body_is_refused_before_it_is_read(server):
+    from fte_pipeline.scoring import server as srv
+
+    port = int(server[0].rsplit(":", 1)[1])
+    head = f"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: {50 * 1024 * 1024}\r\n\r\n".encode()
+    reply = _raw_exchange(port, head)  # headers only: the server must answer without waiting for 50 MB
+    assert reply.startswith(b"HTTP/1.1 413") and str(srv.MAX_BODY_BYTES).encode() in reply
+
+
+def test_stalled_body_is_dropped_after_the_read_timeout(tmp_path, monkeypatch):
+    import time
+
+    from fte_pipeline.scoring import server as srv
+
+    monkeypatch.setattr(srv._Handler, "timeout", 0.5)
+    write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
+    httpd = make_server(ScoringService(SceneStore(scene_shards(tmp_path / "r"))), "127.0.0.1", 0)
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    try:
+        head = b"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n"
+        t0 = time.perf_counter()
+        reply = _raw_exchange(httpd.server_address[1], head, b'{"token": ')  # 10 of 1000 bytes, then silence
+        assert time.perf_counter() - t0 < 5.0 and b"200 OK" not in reply
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+        thread.join(5)

@@ -24,7 +24,7 @@ from fte_pipeline.scoring.context import SceneContext, ScoringInputError, build_
 from fte_pipeline.scoring.metrics.evaluate import raw_metrics
 from fte_pipeline.scoring.simulation import interpolate_poses, simulate, simulate_poses
 
-__all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_human", "simulate_candidates",
+__all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_columns", "score_human", "simulate_candidates",
            "scene_context", "SCORE_COLUMNS"]
 
 SCORE_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
@@ -138,7 +138,23 @@ def score_trajectories(
     previous_states: np.ndarray | None = None,
     previous_dt: float = 0.5,
 ) -> pd.DataFrame:
-    """Scores (K, 8, 3) ego-frame candidates (x, y, heading at 0.5..4.0 s, rear axle) of ``scene``.
+    """The :func:`score_columns` of (K, 8, 3) candidates as a K-row DataFrame (module docstring columns)."""
+    return pd.DataFrame(
+        score_columns(scene, candidates, reference, config, previous_states=previous_states, previous_dt=previous_dt)
+    )
+
+
+def score_columns(
+    scene: Scene,
+    candidates: np.ndarray,
+    reference: np.ndarray | None = None,
+    config: ScorerConfig | None = None,
+    *,
+    previous_states: np.ndarray | None = None,
+    previous_dt: float = 0.5,
+) -> dict[str, np.ndarray]:
+    """Scores (K, 8, 3) ego-frame candidates (x, y, heading at 0.5..4.0 s, rear axle) of ``scene``; returns
+    the module docstring's columns as (K,) arrays (no DataFrame: the per-call path of the reward server).
 
     Args:
         reference: (8, 3) EP normalisation reference (both versions); None -> PDM-Closed, planned per NAVSIM
@@ -183,7 +199,7 @@ def score_trajectories(
     data["valid"] = valid
     data["error"] = np.array(errors, dtype=object)
     data["ep_reference"] = np.array(["pdm_closed" if reference is None else "given"] * k, dtype=object)
-    return pd.DataFrame(data)
+    return data
 
 
 def score_human(scene: Scene, config: ScorerConfig | None = None) -> pd.DataFrame:

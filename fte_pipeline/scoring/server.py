@@ -18,8 +18,11 @@ and ``pdms_scaled`` (SDR, the RL reward). ``verbose: true`` adds ``token`` and `
 computable (NaN) are JSON ``null``.
 
 Errors are JSON ``{"detail": message}``: 400 malformed body / wrong shape / non-finite poses, 404 unknown
-token or path, 405 wrong method, 413 body too large, 422 a scene that cannot be scored (no drivable area /
-route) or a trajectory the scorer rejects (absurd values). Standard library only (``ThreadingHTTPServer``).
+token or path, 405 wrong method, 411 a body without Content-Length, 413 body too large (over
+``MAX_BODY_BYTES``, refused from its Content-Length before reading it), 422 a scene that cannot be scored (no
+drivable area / route) or a trajectory the scorer rejects (absurd values). Standard library only
+(``ThreadingHTTPServer`` with a listen backlog of ``LISTEN_BACKLOG`` and a ``READ_TIMEOUT_S`` socket timeout, so
+a stalled or oversized body costs neither a thread forever nor memory).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from collections import OrderedDict
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 import pandas as pd
@@ -42,13 +45,19 @@ import pandas as pd
 from fte_pipeline.runner.manifest import completed_outputs
 from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
-from fte_pipeline.scoring.reward import SDR_VARIANTS, released_pdms, score_with_sdr
+from fte_pipeline.scoring.reward import SDR_VARIANTS, released_pdms, spanning_driving_reward
 
 log = logging.getLogger("fte.serve-scorer")
 
 DEFAULT_PORT = 8901
-MAX_BODY_BYTES = 64 * 1024 * 1024
 MAX_GROUP = 4096
+#: Largest accepted body: MAX_GROUP trajectories of 24 numbers in full float precision plus slack.
+MAX_BODY_BYTES = 4 * 1024 * 1024
+READ_CHUNK = 64 * 1024
+#: Seconds a connection may stall (headers or body) before the server drops it.
+READ_TIMEOUT_S = 30.0
+#: Pending connections the kernel queues before refusing (the socketserver default of 5 resets bursts).
+LISTEN_BACKLOG = 1024
 
 
 class RequestError(Exception):
@@ -118,25 +127,30 @@ def _json_value(x: Any) -> Any:
     return None if math.isnan(x) else x
 
 
-def response_rows(table: pd.DataFrame, weights: list[float], token: str, verbose: bool) -> list[dict[str, Any]]:
-    """The released flat score dicts for a scored table (one per row)."""
+def response_rows(
+    table: pd.DataFrame | Mapping[str, np.ndarray], weights: list[float], token: str, verbose: bool
+) -> list[dict[str, Any]]:
+    """The released flat score dicts for scored columns (a DataFrame or column -> (K,) arrays; one per row)."""
     rows = []
-    for r, pdms in zip(table.itertuples(index=False), released_pdms(table)):
+    col = {c: np.asarray(table[c], dtype=np.float64).tolist()
+           for c in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms", "sdr")}
+    for i, pdms in enumerate(released_pdms(table).tolist()):
+        r = {c: v[i] for c, v in col.items()}
         row = {
-            "no_at_fault_collisions": _json_value(r.nc),
-            "drivable_area_compliance": _json_value(r.dac),
-            "driving_direction_compliance": _json_value(r.ddc),
-            "traffic_light_compliance": _json_value(r.tlc),
-            "ego_progress": _json_value(r.ep),
-            "time_to_collision_within_bound": _json_value(r.ttc),
-            "lane_keeping": _json_value(r.lk),
-            "history_comfort": _json_value(r.hc),
-            "multiplicative_metrics_prod": _json_value(r.nc * r.dac * r.ddc * r.tlc),
-            "weighted_metrics": [_json_value(v) for v in (r.ep, r.ttc, r.lk, r.hc, r.ec)],
+            "no_at_fault_collisions": _json_value(r["nc"]),
+            "drivable_area_compliance": _json_value(r["dac"]),
+            "driving_direction_compliance": _json_value(r["ddc"]),
+            "traffic_light_compliance": _json_value(r["tlc"]),
+            "ego_progress": _json_value(r["ep"]),
+            "time_to_collision_within_bound": _json_value(r["ttc"]),
+            "lane_keeping": _json_value(r["lk"]),
+            "history_comfort": _json_value(r["hc"]),
+            "multiplicative_metrics_prod": _json_value(r["nc"] * r["dac"] * r["ddc"] * r["tlc"]),
+            "weighted_metrics": [_json_value(r[c]) for c in ("ep", "ttc", "lk", "hc", "ec")],
             "weighted_metrics_array": list(weights),
-            "pdm_score": _json_value(r.epdms),
+            "pdm_score": _json_value(r["epdms"]),
             "pdms": _json_value(pdms),
-            "pdms_scaled": _json_value(r.sdr),
+            "pdms_scaled": _json_value(r["sdr"]),
         }
         if verbose:
             row["token"] = token
@@ -195,7 +209,7 @@ class ScoringService:
         self._lock = threading.Lock()
 
     def score(self, body: bytes, group: bool) -> Any:
-        from fte_pipeline.scoring.api import ScoringInputError
+        from fte_pipeline.scoring.api import ScoringInputError, score_columns
 
         token, poses, verbose = parse_request(body, group)
         try:
@@ -204,13 +218,14 @@ class ScoringService:
             raise RequestError(HTTPStatus.NOT_FOUND, f"unknown token {token!r} ({len(self.store)} scenes served)") from None
         try:
             with self._lock:
-                table = score_with_sdr(scene, poses, config=self.config, variant=self.variant)
+                table = score_columns(scene, poses, config=self.config)
         except ScoringInputError as exc:
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"scene {token} cannot be scored: {exc}") from exc
-        invalid = np.flatnonzero(~table["valid"].to_numpy(bool))
+        table["sdr"] = spanning_driving_reward(table, self.variant)
+        invalid = np.flatnonzero(~table["valid"])
         if len(invalid):
             i = int(invalid[0])
-            raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"trajectory {i} rejected by the scorer: {table['error'].iloc[i]}")
+            raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"trajectory {i} rejected by the scorer: {table['error'][i]}")
         rows = response_rows(table, self.weights, token, verbose)
         return rows if group else rows[0]
 
@@ -218,6 +233,7 @@ class ScoringService:
 class _Handler(BaseHTTPRequestHandler):
     service: ScoringService  # set on the subclass made by make_server
     protocol_version = "HTTP/1.1"
+    timeout = READ_TIMEOUT_S  # socket timeout: a stalled client costs a thread for at most this long
 
     def _send(self, status: HTTPStatus, payload: Any) -> None:
         body = json.dumps(payload, allow_nan=False).encode()
@@ -241,11 +257,17 @@ class _Handler(BaseHTTPRequestHandler):
             length = int(self.headers.get("Content-Length") or 0)
         except ValueError:
             length = -1
-        if length < 0 or length > MAX_BODY_BYTES:
+        if "Content-Length" not in self.headers and self.headers.get("Transfer-Encoding"):
+            self.close_connection = True
+            self._send(HTTPStatus.LENGTH_REQUIRED, {"detail": "send the body with a Content-Length header"})
+            return
+        if length < 0 or length > MAX_BODY_BYTES:  # refused before reading a byte of it
             self.close_connection = True
             self._send(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, {"detail": f"body must be 0..{MAX_BODY_BYTES} bytes"})
             return
-        body = self.rfile.read(length)
+        body = self._read_body(length)
+        if body is None:
+            return
         if route not in ("/score", "/score_group"):
             status = HTTPStatus.METHOD_NOT_ALLOWED if route == "/ping" else HTTPStatus.NOT_FOUND
             self._send(status, {"detail": f"no POST route {self.path}; routes: GET /ping, POST /score, POST /score_group"})
@@ -258,16 +280,38 @@ class _Handler(BaseHTTPRequestHandler):
             log.exception("scoring failed")
             self._send(HTTPStatus.INTERNAL_SERVER_ERROR, {"detail": f"{type(exc).__name__}: {exc}"})
 
+    def _read_body(self, length: int) -> bytes | None:
+        """The body in READ_CHUNK pieces (None, connection closed, if the client stalls or hangs up)."""
+        parts, left = [], length
+        try:
+            while left > 0:
+                chunk = self.rfile.read(min(left, READ_CHUNK))
+                if not chunk:
+                    break
+                parts.append(chunk)
+                left -= len(chunk)
+        except (TimeoutError, OSError):
+            left = -1
+        if left != 0:
+            self.close_connection = True
+            if left > 0:
+                self._send(HTTPStatus.BAD_REQUEST, {"detail": f"body ended after {length - left} of {length} bytes"})
+            return None
+        return b"".join(parts)
+
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (base-class signature)
         log.debug("%s %s", self.address_string(), format % args)
 
 
+class _Server(ThreadingHTTPServer):
+    request_queue_size = LISTEN_BACKLOG
+    daemon_threads = True
+
+
 def make_server(service: ScoringService, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> ThreadingHTTPServer:
-    """A ``ThreadingHTTPServer`` bound to ``host:port`` (port 0 = ephemeral); call ``serve_forever()``."""
-    handler = type("ScoringHandler", (_Handler,), {"service": service})
-    server = ThreadingHTTPServer((host, port), handler)
-    server.daemon_threads = True
-    return server
+    """A ``ThreadingHTTPServer`` bound to ``host:port`` (port 0 = ephemeral; listen backlog LISTEN_BACKLOG,
+    READ_TIMEOUT_S per connection); call ``serve_forever()``."""
+    return _Server((host, port), type("ScoringHandler", (_Handler,), {"service": service}))
 
 
 def main(argv: list[str] | None = None) -> int:
