@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[vlm,hf,test]'
+	$(BIN)/python -m fte_pipeline.scoring.warmup
 	rm -f $(VENV)/.installed-*; touch $@
 
 install: $(STAMP)

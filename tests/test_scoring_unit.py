@@ -211,3 +211,14 @@ def test_pdm_closed_stops_for_a_red_light():
     stop_short = np.stack([np.minimum(10.0 * t - 1.25 * t**2, 19.5), np.zeros(8), np.zeros(8)], 1)
     row = _one(scene, stop_short)
     assert row.tlc == 1.0 and 0.7 < row.ep <= 1.0  # normalised by the compliant reference, not by itself
+
+
+def test_warmup_scene_reaches_the_kernels_it_names():
+    from fte_pipeline.scoring.warmup import warmup, warmup_scene
+
+    scene = warmup_scene()
+    ctx = scene_context(scene)
+    assert len(ctx.forecast.ids) == 2 and ctx.red_lights.active.any()  # car + cone forecast, red route lane
+    df = score_trajectories(scene, np.stack([scene.ego.future_poses, scene.ego.future_poses * [1.5, 1.0, 1.0]]))
+    assert df.valid.all() and df.tlc[1] == 0.0  # the faster candidate enters the red lane by 4 s
+    assert warmup() < 60.0
