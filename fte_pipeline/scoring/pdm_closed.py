@@ -86,25 +86,31 @@ def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
     return [_Path.build(base + off * normal, heading) for off in config.pdm_lateral_offsets]
 
 
-def _objects(ctx: SceneContext) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
-    """Lead candidates per forecast step: (S, N + J) shapely polygons (objects then red lights), their
-    centroids (S, N + J, 2), t0 headings (N + J,) and speeds (N + J,) (0 for static objects and red lights).
-    Red lanes the t0 ego box lies within are dropped (NAVSIM's collided red lights)."""
+#: Steps at which the lead object is searched (NAVSIM updates it every second step; step 1 keeps the zeros).
+UPDATE_STEPS = np.arange(LEAD_UPDATE_STEPS, NUM_STEPS + 1, LEAD_UPDATE_STEPS)
+
+
+def _objects(ctx: SceneContext) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lead candidates at the UPDATE_STEPS: (U, N + J) shapely polygons (forecast objects, then red lights),
+    their centroids (U, N + J, 2), t0 headings (N + J,) and speeds (N + J,) (0 for static objects and red
+    lights). Red lanes the t0 ego box lies within are dropped (NAVSIM's collided red lights)."""
     obs, heading = ctx.forecast, ctx.forecast_heading
-    steps = obs.num_steps
-    polys = shapely.polygons(obs.corners) if len(obs.ids) else np.empty((0, steps), dtype=object)
+    n_u = len(UPDATE_STEPS)
+    polys = shapely.polygons(obs.corners[:, UPDATE_STEPS]).T if len(obs.ids) else np.empty((n_u, 0), dtype=object)
     red = ctx.red_lights
     ego0 = shapely.polygons(ego_geometry.ego_coords(np.zeros(3))[:4])
     lights = [shapely.Polygon(r) for j, r in enumerate(red.rings) if red.active[j, 0]]
     lights = [p for p in lights if not ego0.within(p)]
     light_c = np.array([[p.centroid.x, p.centroid.y] for p in lights]).reshape(-1, 2)
-    all_polys = np.concatenate([polys.T.reshape(steps, -1), np.tile(np.array(lights, dtype=object), (steps, 1))], 1)
-    centroids = np.concatenate([obs.centroids.transpose(1, 0, 2), np.broadcast_to(light_c, (steps,) + light_c.shape)], 1)
+    all_polys = np.concatenate([polys.reshape(n_u, -1), np.tile(np.array(lights, dtype=object), (n_u, 1))], 1)
+    centroids = np.concatenate(
+        [obs.centroids[:, UPDATE_STEPS].transpose(1, 0, 2), np.broadcast_to(light_c, (n_u,) + light_c.shape)], 1
+    )
     speeds = np.r_[np.where(obs.is_agent, obs.speed, 0.0), np.zeros(len(lights))]
     return all_polys, centroids, np.r_[heading, np.zeros(len(lights))], speeds
 
 
-def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects, config: ScorerConfig) -> np.ndarray:
+def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects: tuple, config: ScorerConfig) -> np.ndarray:
     """(P, 41, 3) path poses of P IDM policies (target speeds (P,)) on one path (NAVSIM ``PDMGenerator``)."""
     polys, centroids, obj_heading, obj_speed = objects
     n_p = len(targets)
@@ -112,35 +118,41 @@ def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects, config
     v = np.empty((n_p, NUM_STEPS + 1))
     s[:, 0] = shapely.line_locate_point(path.line, shapely.points(0.0, 0.0))
     v[:, 0] = ctx.start[VX]
-    poses = np.empty((n_p, NUM_STEPS + 1, 3))
-    poses[:, 0] = path.interpolate(s[:, 0])
+    # objects in the corridor at each update step and their progress along the path (all steps at once)
+    hits = np.zeros(polys.shape, dtype=bool)
+    obj_s = np.full(polys.shape, np.nan)
+    if polys.shape[1]:
+        corridor = path.corridor(s[0, 0], abs(float(targets.max())) * TRAJECTORY_STEPS * DT)
+        shapely.prepare(corridor)
+        hits = shapely.intersects(corridor, polys)
+        ui, oi = np.nonzero(hits)
+        obj_s[ui, oi] = shapely.line_locate_point(path.line, shapely.points(centroids[ui, oi]))
     lead = np.zeros((n_p, 3))  # progress, speed, rear length: zero until the first update (NAVSIM)
-    corridor = None
     root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
     for t in range(1, NUM_STEPS + 1):
         if t % LEAD_UPDATE_STEPS == 0:
-            if corridor is None:
-                corridor = path.corridor(s[0, 0], abs(float(targets.max())) * TRAJECTORY_STEPS * DT)
-            hit = np.flatnonzero(shapely.intersects(corridor, polys[t])) if polys.shape[1] else np.zeros(0, int)
-            obj_s = shapely.line_locate_point(path.line, shapely.points(centroids[t, hit])) if len(hit) else np.zeros(0)
-            for p in range(n_p):
-                ahead = hit[obj_s > s[p, t - 1]]
-                if len(ahead):
-                    ego = shapely.polygons(ego_geometry.ego_coords(poses[p, t - 1])[:4])
-                    gaps = shapely.distance(ego, polys[t, ahead])
-                    j = int(np.argmin(gaps))
-                    rel = wrap_angle(obj_heading[ahead[j]] - poses[p, t - 1, 2])
-                    lead[p] = (s[p, t - 1] + gaps[j], obj_speed[ahead[j]] * np.cos(rel), 0.0)
-                else:  # free driving: the path end is a standing obstacle
-                    lead[p] = (path.length, 0.0, EGO_LENGTH / 2)
+            u = t // LEAD_UPDATE_STEPS - 1
+            hit = np.flatnonzero(hits[u])
+            ahead = obj_s[u, hit][None, :] > s[:, t - 1][:, None]  # (P, M)
+            lead[:] = (path.length, 0.0, EGO_LENGTH / 2)  # free driving: the path end is a standing obstacle
+            rows = np.flatnonzero(ahead.any(axis=1))
+            if len(rows):
+                pose = path.interpolate(s[rows, t - 1])  # the ego's path pose at the previous step
+                ego = shapely.polygons(ego_geometry.ego_coords(pose)[:, :4])
+                gaps = np.where(ahead[rows], shapely.distance(ego[:, None], polys[u, hit][None, :]), np.inf)
+                j = np.argmin(gaps, axis=1)
+                nearest = hit[j]
+                rel = wrap_angle(obj_heading[nearest] - pose[:, 2])
+                lead[rows, 0] = s[rows, t - 1] + gaps[np.arange(len(rows)), j]
+                lead[rows, 1] = obj_speed[nearest] * np.cos(rel)
+                lead[rows, 2] = 0.0
         s_star = config.pdm_min_gap + v[:, t - 1] * config.pdm_headway + v[:, t - 1] * (v[:, t - 1] - lead[:, 1]) / root
         s_alpha = np.maximum(lead[:, 0] - s[:, t - 1] - lead[:, 2], config.pdm_min_gap)
         accel = config.pdm_accel_max * (1.0 - (v[:, t - 1] / targets) ** IDM_EXPONENT - (s_star / s_alpha) ** 2)
         accel = np.clip(accel, -config.pdm_decel_max, config.pdm_accel_max)
         s[:, t] = s[:, t - 1] + DT * v[:, t - 1]
         v[:, t] = v[:, t - 1] + DT * accel
-        poses[:, t] = path.interpolate(s[:, t])
-    return poses
+    return path.interpolate(s)
 
 
 def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
@@ -158,10 +170,9 @@ def _forecast_context(ctx: SceneContext) -> SceneContext:
     return dataclasses.replace(ctx, obs_v1=ctx.forecast, obs_v2=ctx.forecast, red_lights=held)
 
 
-def proposal_scores(ctx: SceneContext, states: np.ndarray, config: ScorerConfig, version: str) -> np.ndarray:
-    """(P,) PDM-Closed's own score of P simulated proposals on the forecast, ``version`` "v1" or "head"."""
-    fctx = _forecast_context(ctx)
-    m = raw_metrics(fctx, states, config, use_history=False, with_v1=version == "v1")
+def proposal_scores(m: dict[str, np.ndarray], config: ScorerConfig, version: str) -> np.ndarray:
+    """(P,) PDM-Closed's own score of P proposals from their forecast ``raw_metrics`` (with v1.1 columns),
+    ``version`` "v1" or "head"."""
     if version == "v1":
         mult = m["nc_v1"] * m["dac"]
         z = float(np.max(m["progress"] * mult))
@@ -177,8 +188,8 @@ def proposal_scores(ctx: SceneContext, states: np.ndarray, config: ScorerConfig,
 def pdm_closed_paths(ctx: SceneContext, config: ScorerConfig) -> dict[str, np.ndarray]:
     """{"v1": (41, 3), "head": (41, 3)}: the EP reference poses of each NAVSIM version (best proposal's path)."""
     proposals = pdm_closed_proposals(ctx, config)
-    states = simulate(proposals, ctx.start)
-    return {ver: proposals[int(np.argmax(proposal_scores(ctx, states, config, ver)))].copy() for ver in VERSIONS}
+    m = raw_metrics(_forecast_context(ctx), simulate(proposals, ctx.start), config, use_history=False)
+    return {ver: proposals[int(np.argmax(proposal_scores(m, config, ver)))].copy() for ver in VERSIONS}
 
 
 def pdm_closed_path(ctx: SceneContext, config: ScorerConfig, version: str = "head") -> np.ndarray:
