@@ -108,10 +108,10 @@ class NuPlanMap:
         left = np.full(m, None, dtype=object)
         right = np.full(m, None, dtype=object)
         lanes = np.flatnonzero(~self.is_connector)
-        by_slot = {(self.roadblock_ids[i], int(self.lane_index[i])): i for i in lanes}
-        for i in lanes:
-            left[i] = self.lane_ids[by_slot[(self.roadblock_ids[i], int(self.lane_index[i]) - 1)]] if (self.roadblock_ids[i], int(self.lane_index[i]) - 1) in by_slot else None
-            right[i] = self.lane_ids[by_slot[(self.roadblock_ids[i], int(self.lane_index[i]) + 1)]] if (self.roadblock_ids[i], int(self.lane_index[i]) + 1) in by_slot else None
+        by_slot = {(self.roadblock_ids[i], int(self.lane_index[i])): self.lane_ids[i] for i in lanes}
+        for i in lanes:  # same roadblock, lane_index -1 (left) / +1 (right)
+            left[i] = by_slot.get((self.roadblock_ids[i], int(self.lane_index[i]) - 1))
+            right[i] = by_slot.get((self.roadblock_ids[i], int(self.lane_index[i]) + 1))
         areas = []
         for k in np.flatnonzero(~self.block_is_connector):
             areas += [(str(self.block_ids[k]), MapLayer.ROADBLOCK, shell, holes) for shell, holes in polygon_rings(self.block_polygons[k])]

@@ -61,10 +61,11 @@ def _nearest_vertex(nmap: NuPlanMap, lane: int, xy: np.ndarray) -> tuple[float, 
 
 
 def _block_tree(nmap: NuPlanMap) -> shapely.STRtree:
+    """An STRtree of the map's roadblock / roadblock-connector polygons, built once per decoded map."""
     tree = getattr(nmap, "_block_tree", None)
     if tree is None:
         tree = shapely.STRtree(nmap.block_polygons)
-        object.__setattr__(nmap, "_block_tree", tree)
+        nmap._block_tree = tree  # type: ignore[attr-defined]
     return tree
 
 
