@@ -129,19 +129,9 @@ def _columns(
     return cols
 
 
-def score_trajectories(
-    scene: Scene,
-    candidates: np.ndarray,
-    reference: np.ndarray | None = None,
-    config: ScorerConfig | None = None,
-    *,
-    previous_states: np.ndarray | None = None,
-    previous_dt: float = 0.5,
-) -> pd.DataFrame:
-    """The :func:`score_columns` of (K, 8, 3) candidates as a K-row DataFrame (module docstring columns)."""
-    return pd.DataFrame(
-        score_columns(scene, candidates, reference, config, previous_states=previous_states, previous_dt=previous_dt)
-    )
+def score_trajectories(*args, **kwargs) -> pd.DataFrame:
+    """:func:`score_columns` (same arguments) as a K-row DataFrame with the module docstring's columns."""
+    return pd.DataFrame(score_columns(*args, **kwargs))
 
 
 def score_columns(
