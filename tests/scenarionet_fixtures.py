@@ -74,3 +74,17 @@ def with_nan_ego(scenario: dict[str, Any], steps: list[int]) -> dict[str, Any]:
     position[steps] = np.nan
     out["tracks"][sdc]["state"]["position"] = position
     return out
+
+
+def truncated(scenario: dict[str, Any], steps: int) -> dict[str, Any]:
+    """A copy of ``scenario`` cut to its first ``steps`` steps (tracks, timestamps, traffic lights)."""
+    out = copy.deepcopy(scenario)
+    out["length"] = steps
+    for track in out["tracks"].values():
+        track["state"] = {k: np.asarray(v)[:steps] for k, v in track["state"].items()}
+    for light in out.get("dynamic_map_states", {}).values():
+        light["state"] = {k: list(v)[:steps] for k, v in light["state"].items()}
+    meta = out["metadata"]
+    if meta.get("ts") is not None:
+        meta["ts"] = np.asarray(meta["ts"])[:steps]
+    return out

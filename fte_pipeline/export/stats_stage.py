@@ -7,7 +7,8 @@ GT + expansions, or the released navtrain statistics (for compatibility with rel
 
 Beside it, ``stats_provenance.json`` records where the statistics come from (source, trajectory set, point
 count, options) and their :meth:`TrajectoryStats.fingerprint`, which the export stamps on every RL row and
-the shipped reward functions check. Computing statistics from fewer than ``min_points`` trajectories is
+the shipped reward functions check. With no usable trajectory at all (a run whose every log failed) the
+released statistics are written and a ``Failure`` says so. Computing statistics from fewer than ``min_points`` trajectories is
 refused unless ``allow_few_points`` is set: such statistics differ from the released navtrain ones (mean x
 at 4 s 28.4 m on the bundled sample against 17.8 m), and a trainer that decodes with the wrong file gets
 trajectories metres off without any error.
@@ -15,6 +16,7 @@ trajectories metres off without any error.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -117,8 +119,15 @@ class StatsStage(Stage):
             stats = navtrain_stats()
         else:
             poses, failures = training_trajectories(task.input_paths("cot"), gt_only=config.trajectories == "gt")
-            check_point_count(len(poses), config)
-            stats = compute_stats(poses, ddof=config.ddof, min_std=config.min_std)
+            if len(poses) > config.ddof:
+                check_point_count(len(poses), config)
+                stats = compute_stats(poses, ddof=config.ddof, min_std=config.min_std)
+            else:  # nothing to compute from (e.g. every log of the run failed): carry on with the released stats
+                stats, config = navtrain_stats(), dataclasses.replace(config, source="navtrain")
+                failures.append(Failure(
+                    "cot", f"{len(poses)} usable {config.trajectories} trajectories, none to compute statistics from: "
+                    "stats.json holds the released navtrain statistics", field="poses",
+                ))
         provenance = stats_provenance(stats, config)
         atomic_write_text(ctx.stage_dir / STATS_FILE, stats.to_json())
         atomic_write_json(ctx.stage_dir / PROVENANCE_FILE, provenance)

@@ -93,7 +93,7 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
     reasons[invalid] = INVALID
 
     valid = cand & ~invalid
-    human_idx = np.array([human_row.get(t, -1) for t in tokens])
+    human_idx = np.array([human_row.get(t, -1) for t in tokens], dtype=np.int64)
     human_scores = np.where(human_idx >= 0, scores[np.maximum(human_idx, 0)], np.nan)
     tolerance = config.human_tolerance if config.require_not_below_human else None
     reasons[valid] = safety_reasons(scores[valid], human_scores[valid], config.min_score, tolerance)
