@@ -43,6 +43,18 @@ def _add_config_flags(parser: argparse.ArgumentParser, config_cls: type) -> list
     return names
 
 
+#: exceptions that mean "the user asked for something impossible" (missing or empty inputs, unknown names, bad
+#: option values, an unfinished upstream stage, a run held by another writer); anything else is a bug and keeps
+#: its traceback.
+USER_ERRORS = (OSError, KeyError, ValueError, RuntimeError, yaml.YAMLError)
+
+
+def _message(exc: BaseException) -> str:
+    """One line: the exception's message (a KeyError's without the repr quotes)."""
+    text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+    return " ".join(text.split()) or type(exc).__name__
+
+
 def _common_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default="demo", help="run name; outputs go to <runs-root>/<run>/<stage>/")
     parser.add_argument("--runs-root", default="runs", help="folder holding all runs (default: runs)")
@@ -85,19 +97,24 @@ def run_stage_cli(stage_name: str, argv: list[str]) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     options = {n: getattr(args, f"opt_{n}") for n in names if getattr(args, f"opt_{n}") is not None}
-    file_options = yaml.safe_load(args.config.read_text()) if args.config else None
-    manifest = run_stage(
-        stage_name,
-        Path(args.runs_root) / args.run,
-        options,
-        file_options,
-        force=args.force,
-        workers=args.workers,
-        executor=args.executor,
-        seed=args.seed,
-        device=args.device,
-        show_progress=not args.no_progress,
-    )
+    try:
+        file_options = yaml.safe_load(args.config.read_text()) if args.config else None
+        manifest = run_stage(
+            stage_name,
+            Path(args.runs_root) / args.run,
+            options,
+            file_options,
+            force=args.force,
+            workers=args.workers,
+            executor=args.executor,
+            seed=args.seed,
+            device=args.device,
+            show_progress=not args.no_progress,
+        )
+    except USER_ERRORS as exc:  # bad paths, options or run state: one line, no traceback (DEBUG shows it)
+        logging.getLogger("fte").debug("traceback", exc_info=True)
+        print(f"fte {stage_name}: error: {_message(exc)}", file=sys.stderr)
+        return 2
     print(_summary(manifest))
     for key in ("summary",):
         if key in manifest:

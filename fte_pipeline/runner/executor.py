@@ -55,6 +55,13 @@ def _entry_name(stage: Stage, task: ShardTask) -> str:
     return task.output or f"task-{task.index:05d}-of-{task.num_tasks:05d}"
 
 
+def task_inputs(task: ShardTask, limit: int = 3) -> str:
+    """The input files of ``task`` for messages: ``"a.parquet, b.parquet"`` (at most ``limit``, then a count)."""
+    paths = [str(p) for name in sorted(task.inputs) for p in task.inputs[name]]
+    more = f" and {len(paths) - limit} more" if len(paths) > limit else ""
+    return ", ".join(paths[:limit]) + more if paths else "no input files"
+
+
 def execute_task(stage_name: str, task: ShardTask, config: Any, ctx: RunContext) -> dict[str, Any]:
     """Runs one task in the current process and writes its output; returns its manifest entry."""
     stage = load_stage(stage_name)()
@@ -65,7 +72,7 @@ def execute_task(stage_name: str, task: ShardTask, config: Any, ctx: RunContext)
         return {
             "index": task.index,
             "status": "failed",
-            "error": f"{type(exc).__name__}: {exc}",
+            "error": f"{task_inputs(task)}: {type(exc).__name__}: {exc}",
             "traceback": traceback.format_exc(limit=8),
             "seconds": round(time.perf_counter() - start, 3),
             "failures": [],
@@ -190,7 +197,7 @@ def run_stage(
         manifest["shards"][name] = entry
         atomic_write_json(manifest_path(ctx.stage_dir), manifest)
         if entry["status"] != "done":
-            log.error("%s: task %d failed: %s", stage_name, task.index, entry.get("error"))
+            log.error("%s: %s failed: %s", stage_name, name, entry.get("error"))
         next(bar_iter, None)
     bar.close()
 

@@ -34,6 +34,8 @@ AV2_LICENSE = "CC BY-NC-SA 4.0 (Argoverse 2 terms of use)"
 #: AV2 ego vehicle cuboid (the EGO_VEHICLE rows of ``annotations_with_ego.feather``): length, width, height.
 AV2_EGO_SIZE = (4.877, 2.0, 1.473)
 STEP_NS = int(round(AGENT_DT * 1e9))
+#: files that make a folder an AV2 sensor log (any one suffices for discovery).
+LOG_MARKERS = ("city_SE3_egovehicle.feather", "annotations.feather", "annotations_with_ego.feather")
 #: a sweep may be this far from its 0.1 s grid step.
 MAX_JITTER_NS = 25_000_000
 
@@ -202,7 +204,8 @@ class AV2SensorAdapter(SourceAdapter):
     name = "av2"
 
     def discover(self, root: Path) -> list[Path]:
-        return sorted(p.parent for p in Path(root).rglob("city_SE3_egovehicle.feather"))
+        """Every log folder below ``root``: a folder holding any of ``LOG_MARKERS`` (a log missing the others fails at load)."""
+        return sorted({p.parent for name in LOG_MARKERS for p in Path(root).rglob(name)})
 
     def load(self, item: Path) -> Recording:
         item = Path(item)
@@ -211,6 +214,8 @@ class AV2SensorAdapter(SourceAdapter):
             raise SourceError(item, "no annotations.feather or annotations_with_ego.feather", field="annotations")
         ann = _read_feather(ann_path, _ANNOTATION_COLUMNS)
         pose_path = item / "city_SE3_egovehicle.feather"
+        if not pose_path.exists():
+            raise SourceError(pose_path, "missing: the log has no ego poses", field="city_SE3_egovehicle")
         pose = _read_feather(pose_path, _POSE_COLUMNS)
         map_path = _map_file(item / "map")
         city_map = load_av2_map(map_path)

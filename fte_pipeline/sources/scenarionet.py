@@ -171,15 +171,20 @@ def _time_axis(data: dict, path: Path, scene: str, length: int) -> np.ndarray:
     return ts
 
 
-#: a time axis whose steps are within this of 0.1 s (float32 timestamps) is taken as 10 Hz.
-GRID_TOLERANCE_S = 1e-4
+#: a time axis whose every stamp is within this of ``ts[0] + k * 0.1 s`` (step k) is taken as 10 Hz and snapped
+#: (float32 timestamps, logging jitter; AV2 sweeps jitter by milliseconds too); seconds.
+GRID_TOLERANCE_S = 5e-3
 
 
 def _resample_plan(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """For a non-10 Hz axis: (T',) new times, (T',) left source index, (T',) weight of the right one; None if already 10 Hz."""
-    if len(ts) < 2 or np.all(np.abs(np.diff(ts) - AGENT_DT) < GRID_TOLERANCE_S):
+    """For a non-10 Hz axis: (T',) new times, (T',) left source index, (T',) weight of the right one; None if already 10 Hz.
+
+    The new axis runs from ``ts[0]`` in 0.1 s steps up to ``ts[-1]`` (a last stamp up to ``GRID_TOLERANCE_S`` early
+    still counts, so that jitter never loses the last step).
+    """
+    if len(ts) < 2 or np.all(np.abs(ts - ts[0] - np.arange(len(ts)) * AGENT_DT) < GRID_TOLERANCE_S):
         return None
-    steps = int(np.floor((ts[-1] - ts[0]) / AGENT_DT + 1e-6)) + 1
+    steps = int(np.floor((ts[-1] - ts[0] + GRID_TOLERANCE_S) / AGENT_DT)) + 1
     new = ts[0] + np.arange(steps) * AGENT_DT
     left = np.clip(np.searchsorted(ts, new + 1e-9, side="right") - 1, 0, len(ts) - 2)
     w = np.clip((new - ts[left]) / (ts[left + 1] - ts[left]), 0.0, 1.0)
@@ -712,7 +717,7 @@ class ScenarioNetAdapter(SourceAdapter):
         light_ids, light_red = _traffic_lights(data.get("dynamic_map_states"), length, item, scene)
         plan = _resample_plan(ts)
         if plan is None:
-            ts = ts[0] + np.arange(len(ts)) * AGENT_DT  # exact grid (float32 sources jitter by microseconds)
+            ts = ts[0] + np.arange(len(ts)) * AGENT_DT  # snapped onto the exact grid
         else:
             ts, left, w = plan
             valid = _interp_valid(arrays["valid"], left, w)
@@ -738,11 +743,14 @@ class ScenarioNetAdapter(SourceAdapter):
         track_ids = np.empty(len(agent_ids), dtype=object)
         track_ids[:] = agent_ids
 
-        # map
-        extent = (ego_poses[:, :2].min(axis=0), ego_poses[:, :2].max(axis=0))
+        # map; non-finite ego poses stay NaN: windowing skips the windows touching them, naming scene, field and step
+        finite = np.isfinite(ego_poses).all(axis=1)
+        if not finite.any():
+            raise _err(item, "the ego pose is non-finite at every step", scene, f"tracks.{sdc}.state.position")
+        extent = (ego_poses[finite, :2].min(axis=0), ego_poses[finite, :2].max(axis=0))
         map_location = str(meta.get("map", "unknown"))
         # newer converters shift a scenario so that the ego starts at (0, 0): then it is not in map coordinates
-        global_frame = dataset == "nuscenes" and not np.allclose(arrays["position"][0, 0], 0.0)
+        global_frame = dataset == "nuscenes" and not np.allclose(arrays["position"][0, np.argmax(finite)], 0.0)
         raster = None
         if global_frame:
             raster_file = self.raster_file(item, map_location)
