@@ -88,3 +88,80 @@ def truncated(scenario: dict[str, Any], steps: int) -> dict[str, Any]:
     if meta.get("ts") is not None:
         meta["ts"] = np.asarray(meta["ts"])[:steps]
     return out
+
+
+def waymo_shaped(scenario: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``scenario`` shaped like a Waymo conversion: lanes carry per-point ``width`` instead of a polygon.
+
+    Every lane polygon is replaced by ScenarioNet's Waymo lane ``width`` (n, 2) (left, right half widths per
+    centerline point), here the polygon's mean half width; ``metadata.dataset`` becomes ``waymo``. With no
+    drivable-area raster the drivable area is then the union of the lane shapes, with the seams of real lane
+    geometry where consecutive lane segments meet at an angle.
+    """
+    out = copy.deepcopy(scenario)
+    out["metadata"]["dataset"] = "waymo"
+    for feature in out["map_features"].values():
+        if str(feature.get("type", "")).startswith("LANE_") and feature.get("polygon") is not None:
+            ring = np.asarray(feature.pop("polygon"), dtype=np.float64)[:, :2]
+            line = np.asarray(feature["polyline"], dtype=np.float64)[:, :2]
+            length = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+            x, y = ring[:, 0], ring[:, 1]
+            area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+            half = float(np.clip(area / (2.0 * length), 1.0, 3.0)) if length > 1.0 else 1.75
+            feature["width"] = np.full((len(line), 2), half, dtype=np.float32)
+    return out
+
+
+def seamed_bend_scenario(
+    num_segments: int = 6, radius: float = 30.0, turn: float = np.pi / 2, half_width: float = 1.6, gap: float = 0.3
+) -> dict[str, Any]:
+    """A Waymo-shaped ScenarioNet scenario: a road bending left, made of straight lane segments (chords of the arc).
+
+    Like a Waymo conversion it has no drivable-area polygon and lanes without polygons (``width`` per point),
+    so the drivable area is the union of lane shapes, with the two seams such unions have: each lane shape
+    ends square to its own segment, leaving a wedge on the outside of every joint (``turn / num_segments``),
+    and every segment starts ``gap`` metres after its predecessor ends (polylines that do not quite touch), a
+    crack across the whole lane. The ego (2.1 m wide, box centre positions) drives the joined centerline at
+    7 m/s for 12 s, starting on a straight approach.
+    """
+    approach = np.array([[-60.0, -radius], [0.0, -radius]])
+    angles = np.linspace(-np.pi / 2, -np.pi / 2 + turn, num_segments + 1)
+    arc = np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
+    exit_dir = np.array([np.cos(angles[-1] + np.pi / 2), np.sin(angles[-1] + np.pi / 2)])
+    leave = np.stack([arc[-1], arc[-1] + 60.0 * exit_dir])
+    pieces = [approach.copy()] + [arc[i : i + 2].copy() for i in range(num_segments)] + [leave.copy()]
+    for piece in pieces[1:]:
+        direction = (piece[1] - piece[0]) / np.linalg.norm(piece[1] - piece[0])
+        piece[0] = piece[0] + gap * direction
+    features: dict[str, Any] = {}
+    for i, piece in enumerate(pieces):
+        features[str(100 + i)] = {
+            "type": "LANE_SURFACE_STREET",
+            "polyline": np.concatenate([piece, np.zeros((2, 1))], axis=1),
+            "width": np.full((2, 2), half_width, dtype=np.float32),
+            "entry_lanes": [str(99 + i)] if i > 0 else [],
+            "exit_lanes": [str(101 + i)] if i < len(pieces) - 1 else [],
+        }
+    path = np.concatenate([approach[:1], arc, leave[1:]])  # the ego drives the seamless centerline
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    steps = 121
+    dist = 20.0 + 7.0 * np.arange(steps) * 0.1
+    x, y = np.interp(dist, s, path[:, 0]), np.interp(dist, s, path[:, 1])
+    heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
+    ego = {
+        "type": "VEHICLE",
+        "state": {
+            "position": np.stack([x, y, np.zeros(steps)], axis=1),
+            "heading": heading,
+            "velocity": np.stack([np.gradient(x) / 0.1, np.gradient(y) / 0.1], axis=1),
+            "length": np.full((steps, 1), 4.8), "width": np.full((steps, 1), 2.1), "height": np.full((steps, 1), 1.7),
+            "valid": np.ones(steps, dtype=bool),
+        },
+        "metadata": {"type": "VEHICLE"},
+    }
+    return {
+        "id": "seamed_bend", "version": "v1.2", "length": steps,
+        "metadata": {"dataset": "waymo", "map": "synthetic", "sdc_id": "ego", "ts": np.arange(steps) * 0.1, "sample_rate": 0.1},
+        "tracks": {"ego": ego}, "map_features": features, "dynamic_map_states": {},
+    }

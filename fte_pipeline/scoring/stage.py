@@ -16,6 +16,10 @@ candidates in expand order:
   scorer's bound) keeps its row with the scorer's documented zero scores (SDR 0) and is also reported as a
   ``Failure``.
 
+The manifest summary's ``human_dac_per_source`` gives, per source dataset and drivable-area provenance
+(:mod:`fte_pipeline.scene.provenance`), the fraction of scenes whose logged GT passes DAC (unfiltered
+``dac_v1``); below 1 it points at map defects rather than bad driving.
+
 A scene the scorer rejects (no drivable area / route: ``ScoringInputError``) or that fails otherwise gets no
 rows and one ``Failure``; candidates whose token is not in the scene shard are reported the same way.
 """
@@ -34,6 +38,7 @@ from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTas
 from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
+from fte_pipeline.scene.provenance import drivable_provenance
 from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA
 from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
 
@@ -137,6 +142,7 @@ class ScoreStage(Stage):
                 Failure(str(cand_path), f"{len(by_token[token])} candidates for a scene not in {scene_path}", scene=token, field="token")
             )
         counts = {"scenes": len(tokens), "scored_scenes": 0, "candidates": 0, "invalid_rows": 0}
+        human_dac: dict[str, list[int]] = {}  # "source/drivable provenance" -> [scored scenes, human DAC passes]
         for scene in ctx.progress(read_scenes(scene_path), desc=f"score {task.index}", total=len(tokens), unit="scene"):
             rows = by_token.get(scene.token, np.zeros(0, dtype=np.int64))
             try:
@@ -147,11 +153,16 @@ class ScoreStage(Stage):
             for cid, error in zip(out["candidate_id"][~out["valid"]], out["error"][~out["valid"]]):
                 failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
             counts["scored_scenes"] += 1
+            dac_key = f"{scene.source}/{drivable_provenance(scene.map)}"
+            scenes_dac = human_dac.setdefault(dac_key, [0, 0])
+            scenes_dac[0] += 1
+            scenes_dac[1] += int(out["dac_v1"].iloc[0] == 1.0)  # row 0: the human GT, unfiltered DAC
             counts["candidates"] += len(rows)
             counts["invalid_rows"] += int((~out["valid"]).sum())
             frames.append(out)
         table = _to_table(frames)
-        return ShardResult(table=table, failures=failures, stats={"rows": table.num_rows, **counts})
+        stats = {"rows": table.num_rows, **counts, "human_dac": dict(sorted(human_dac.items()))}
+        return ShardResult(table=table, failures=failures, stats=stats)
 
     def finalize(self, config: ScoreConfig, ctx: RunContext, manifest: dict[str, Any]) -> dict[str, Any]:
         """Summary: mean human PDMS / EPDMS / SDR and each sub-metric, candidate means, counts."""
@@ -174,5 +185,25 @@ class ScoreStage(Stage):
             "invalid_rows": int((~frame["valid"]).sum()),
             "failures": int(manifest.get("num_failures", 0)),
             "sdr_variant": config.sdr_variant,
+            "human_dac_per_source": human_dac_per_source(stats),
         }
         return {"summary": summary}
+
+
+def human_dac_per_source(shard_stats: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``{source: {drivable provenance: {scenes, human_dac}}}`` from the shards' ``human_dac`` counts.
+
+    ``human_dac`` is the fraction of scored scenes whose logged GT passes DAC (unfiltered ``dac_v1``): below 1
+    it shows map defects (e.g. cracks in a lane-union drivable area) rather than bad driving.
+    """
+    totals: dict[str, list[int]] = {}
+    for stats in shard_stats:
+        for key, (n, passed) in stats.get("human_dac", {}).items():
+            total = totals.setdefault(key, [0, 0])
+            total[0] += int(n)
+            total[1] += int(passed)
+    out: dict[str, dict[str, Any]] = {}
+    for key, (n, passed) in sorted(totals.items()):
+        source, _, provenance = key.partition("/")
+        out.setdefault(source, {})[provenance] = {"scenes": n, "human_dac": round(passed / n, 6) if n else None}
+    return out

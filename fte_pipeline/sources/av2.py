@@ -28,6 +28,7 @@ from fte_pipeline.geometry.se2 import vectors_to_local, wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_DT, MapData, MapLayer
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
+from fte_pipeline.scene.provenance import MAP_PREFIX
 from fte_pipeline.sources.map_ops import build_map, centerline_from_boundaries, lane_polygon
 
 AV2_LICENSE = "CC BY-NC-SA 4.0 (Argoverse 2 terms of use)"
@@ -176,7 +177,7 @@ def load_av2_map(path: Path) -> MapData:
     for key in order(data["drivable_areas"]):
         ring = _xy(data["drivable_areas"][key].get("area_boundary", []), path, f"drivable_areas.{key}.area_boundary")
         if len(ring) >= 3:
-            areas.append((f"drivable_{key}", MapLayer.DRIVABLE_AREA, ring, []))
+            areas.append((f"{MAP_PREFIX}{key}", MapLayer.DRIVABLE_AREA, ring, []))
     for key in order(data["pedestrian_crossings"]):
         xing = data["pedestrian_crossings"][key]
         e1 = _xy(xing.get("edge1", []), path, f"pedestrian_crossings.{key}.edge1")

@@ -57,17 +57,38 @@ def polygon_rings(geometry) -> list[tuple[np.ndarray, list[np.ndarray]]]:
     return out
 
 
-def intersection_areas(lane_polygons: Ragged, is_intersection: np.ndarray) -> list[tuple[np.ndarray, list[np.ndarray]]]:
-    """INTERSECTION area polygons: the union of the polygons of all intersection lanes, as (shell, holes) rings."""
-    idx = np.flatnonzero(is_intersection & (lane_polygons.lengths() >= 3))
-    if len(idx) == 0:
+#: lane-union drivable areas are closed morphologically with this radius (metres): cracks and notches narrower
+#: than twice it (the slivers between lane polygons where segments meet at an angle or widths disagree) are filled.
+CRACK_CLOSING_RADIUS = 0.5
+#: mitre limit of the closing (shapely ``buffer``): corners sharper than this ratio are bevelled.
+CLOSING_MITRE_LIMIT = 10.0
+
+
+def union_rings(rings: list[np.ndarray], closing_radius: float = 0.0) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """The union of (n_i, 2) polygon rings as (shell, holes) rings, optionally closed morphologically.
+
+    The closing is a dilation then an erosion by ``closing_radius`` with mitred joins: gaps, holes and notches
+    narrower than ``2 * closing_radius`` disappear, while straight edges and corners (up to
+    ``CLOSING_MITRE_LIMIT``) come back where they were, so the area grows only inside the closed gaps.
+    Output is normalised (canonical ring order and start points): deterministic.
+    """
+    rings = [r for r in rings if len(r) >= 3]
+    if not rings:
         return []
-    polys = shapely.make_valid(np.array([Polygon(lane_polygons[int(i)]) for i in idx], dtype=object))
-    union = shapely.union_all(polys)
-    union = shapely.normalize(union)  # canonical ring order and start points: deterministic output
+    union = shapely.union_all(shapely.make_valid(np.array([Polygon(r) for r in rings], dtype=object)))
+    if closing_radius > 0:
+        kwargs = {"join_style": "mitre", "mitre_limit": CLOSING_MITRE_LIMIT}
+        union = shapely.buffer(shapely.buffer(union, closing_radius, **kwargs), -closing_radius, **kwargs)
+    union = shapely.normalize(union)
     if not isinstance(union, (Polygon, MultiPolygon)):
         union = MultiPolygon([g for g in getattr(union, "geoms", []) if isinstance(g, Polygon)])
     return polygon_rings(union)
+
+
+def intersection_areas(lane_polygons: Ragged, is_intersection: np.ndarray) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """INTERSECTION area polygons: the union of the polygons of all intersection lanes, as (shell, holes) rings."""
+    idx = np.flatnonzero(is_intersection & (lane_polygons.lengths() >= 3))
+    return union_rings([lane_polygons[int(i)] for i in idx])
 
 
 def _mean_direction(centerline: np.ndarray) -> np.ndarray:

@@ -41,7 +41,10 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
   starts), neighbours (given, or the parallel same-direction lane one lane width to the side),
   crosswalks, and the drivable area: the nuScenes drivable-area raster of the
   map location when available (:mod:`fte_pipeline.sources.nuscenes_raster`), else the union of
-  the lane polygons (area ids ``drivable_area_<k>`` from the raster, ``lane_union_<k>`` otherwise).
+  the lane polygons, closed morphologically (``map_ops.union_rings`` with ``CRACK_CLOSING_RADIUS``) so that the
+  seams between lane segments (polylines that do not quite touch, wedges outside angled joints) are not
+  off-road; area ids ``drivable_area_<k>`` from the raster, ``lane_union_<k>`` otherwise
+  (:func:`fte_pipeline.scene.provenance.drivable_provenance` reads them back per scene).
 * **Traffic lights**: ``dynamic_map_states`` lane states; red = STOP / ARROW_STOP / RED.
 * **Camera**: nuScenes CAM_FRONT frames from an mmdetection3d info file are attached at the step
   whose ego pose they match (:mod:`fte_pipeline.sources.nuscenes_camera`).
@@ -53,16 +56,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import shapely
 from scipy.spatial import cKDTree
-from shapely.geometry import MultiPolygon, Polygon
 
 from fte_pipeline.geometry.se2 import rotate, wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_DT, EgoState, MapData, MapLayer
+from fte_pipeline.scene.provenance import LANE_UNION_PREFIX, RASTER_PREFIX
 from fte_pipeline.sources import nuscenes_camera, nuscenes_raster
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
-from fte_pipeline.sources.map_ops import build_map, polygon_rings
+from fte_pipeline.sources.map_ops import CRACK_CLOSING_RADIUS, build_map, union_rings
 from fte_pipeline.sources.safe_pickle import load_pickle
 
 #: ScenarioNet (MetaDrive) object type -> NAVSIM object class.
@@ -486,17 +488,6 @@ def _geometric_neighbors(centerlines: list[np.ndarray], half_widths: np.ndarray,
     return left, right
 
 
-def _union_areas(rings: list[np.ndarray], prefix: str, layer: MapLayer) -> list[tuple[str, MapLayer, np.ndarray, list[np.ndarray]]]:
-    """The union of polygon ``rings`` as (id, layer, shell, holes) areas (deterministic ring order)."""
-    rings = [r for r in rings if len(r) >= 3]
-    if not rings:
-        return []
-    union = shapely.normalize(shapely.union_all(shapely.make_valid([Polygon(r) for r in rings])))
-    if not isinstance(union, (Polygon, MultiPolygon)):
-        union = MultiPolygon([g for g in getattr(union, "geoms", []) if isinstance(g, Polygon)])
-    return [(f"{prefix}_{k}", layer, shell, holes) for k, (shell, holes) in enumerate(polygon_rings(union))]
-
-
 def _build_map(
     features: dict, dataset: str, path: Path, scene: str, raster: nuscenes_raster.PackedRaster | None, extent: tuple[np.ndarray, np.ndarray],
     raster_margin: float,
@@ -580,9 +571,10 @@ def _build_map(
     # drivable area
     if raster is not None:
         polys = nuscenes_raster.drivable_polygons(raster, extent[0], extent[1], margin=raster_margin)
-        areas += [(f"drivable_area_{k}", MapLayer.DRIVABLE_AREA, shell, holes) for k, (shell, holes) in enumerate(polys)]
+        areas += [(f"{RASTER_PREFIX}{k}", MapLayer.DRIVABLE_AREA, shell, holes) for k, (shell, holes) in enumerate(polys)]
     else:
-        areas += _union_areas(polygons, "lane_union", MapLayer.DRIVABLE_AREA)
+        union = union_rings([p for p in polygons if p is not None], CRACK_CLOSING_RADIUS)
+        areas += [(f"{LANE_UNION_PREFIX}{k}", MapLayer.DRIVABLE_AREA, shell, holes) for k, (shell, holes) in enumerate(union)]
     return build_map(
         lane_ids, centerlines, polygons, is_int, lane_types, left_marks, right_marks,
         successors, predecessors, left_neighbors, right_neighbors, areas,
@@ -622,7 +614,7 @@ class ScenarioNetAdapter(SourceAdapter):
     A folder holding a drivable-area PNG named as in ``nuscenes_raster.MAP_RASTER_FILES`` supplies
     that map's raster; a folder holding ``*__CAM_FRONT__*.jpg`` images supplies the CAM_FRONT frames of
     its mmdetection3d info pickles. Explicit ``raster_dir`` / ``camera_dir`` replace the search.
-    Without a raster (or for other datasets) the drivable area is the union of the lane polygons.
+    Without a raster (or for other datasets) the drivable area is the closed union of the lane polygons.
 
     Args:
         raster_dir: folder of nuScenes drivable-area PNGs.
