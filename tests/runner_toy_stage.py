@@ -42,3 +42,24 @@ class ToyStage(Stage):
             ids.append(f"s{task.index}-{r}")
             values.append(float(rng.normal()))
         return ShardResult(table=pa.table({"id": ids, "value": values}), failures=failures)
+
+
+@dataclass
+class CopyConfig:
+    scale: float = field(default=1.0, metadata={"help": "factor applied to every value"})
+
+
+class CopyStage(Stage):
+    """A map stage reading the toy stage's shards (importable as ``runner_toy_stage:CopyStage``)."""
+
+    name = "copy"
+    config_cls = CopyConfig
+    inputs = ("toy",)
+    output_prefix = "copy"
+
+    def run_shard(self, task: ShardTask, config: CopyConfig, ctx: RunContext) -> ShardResult:
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(task.input_path("toy"))
+        values = np.asarray(table.column("value").to_numpy(), dtype=np.float64) * config.scale
+        return ShardResult(table=pa.table({"id": table.column("id"), "value": values}))

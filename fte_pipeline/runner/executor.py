@@ -22,7 +22,8 @@ from typing import Any, Iterator
 from fte_pipeline import __version__
 from fte_pipeline.runner.atomic import atomic_write_json, atomic_write_parquet, file_sha256, tree_sha256
 from fte_pipeline.runner.config import build_config, config_hash
-from fte_pipeline.runner.manifest import load_manifest, manifest_path
+from fte_pipeline.runner.lock import holder_alive, read_lock, stage_lock, StageLockedError
+from fte_pipeline.runner.manifest import UpstreamMismatchError, load_manifest, manifest_path, recorded_hashes, task_key
 from fte_pipeline.runner.registry import load_stage
 from fte_pipeline.runner.stage import RunContext, ShardTask, Stage, config_to_dict
 
@@ -44,11 +45,6 @@ def _input_hashes(task: ShardTask, cache: dict[Path, str]) -> dict[str, list[str
             hashes.append(cache[p])
         out[name] = hashes
     return out
-
-
-def _task_key(cfg_hash: str, input_hashes: dict[str, list[str]]) -> str:
-    blob = json.dumps({"config": cfg_hash, "inputs": input_hashes, "version": __version__}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:24]
 
 
 def _entry_name(stage: Stage, task: ShardTask) -> str:
@@ -153,9 +149,45 @@ def run_stage(
     cfg_hash = config_hash(config)
     ctx = RunContext(Path(run_dir), stage_cls.name, seed=seed, device=device, show_progress=show_progress)
     ctx.stage_dir.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
+    with stage_lock(ctx.stage_dir, f"fte {stage_cls.name} --run {run_dir}"):
+        return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed)
 
+
+def _upstream_expected(stage: Stage, ctx: RunContext) -> dict[Path, str]:
+    """sha256 of every upstream output as its manifest records it; refuses upstream stages being written now."""
+    expected: dict[Path, str] = {}
+    for name in stage.inputs + stage.optional_inputs:
+        upstream = ctx.stage_output_dir(name)
+        holder = read_lock(upstream)
+        if holder is not None and holder_alive(holder):
+            raise StageLockedError(f"stage {name!r} (input of {stage.name!r}) is being written right now: pid "
+                                   f"{holder.get('pid', '?')} on host {holder.get('host', '?')}; wait for it to finish")
+        manifest = load_manifest(upstream)
+        if manifest is not None:
+            expected.update(recorded_hashes(upstream, manifest))
+    return expected
+
+
+def _verify_inputs(task: ShardTask, hashes: dict[str, list[str]], expected: dict[Path, str]) -> None:
+    """Raises UpstreamMismatchError when an input file's content hash is not the one its manifest records."""
+    for name, paths in sorted(task.inputs.items()):
+        for path, actual in zip(paths, hashes[name]):
+            want = expected.get(Path(path))
+            if want is not None and want != actual:
+                raise UpstreamMismatchError(
+                    f"{path}: content differs from what the {name!r} manifest records (sha256 {actual[:12]} != "
+                    f"{want[:12]}: changed since, or written by two runs at once); re-run `fte {name} --force`"
+                )
+
+
+def _run_locked(
+    stage: Stage, stage_name: str, config: Any, cfg_hash: str, ctx: RunContext, force: bool, workers: int, executor: str, seed: int
+) -> dict[str, Any]:
+    """:func:`run_stage` while holding the stage's lock."""
+    started = time.perf_counter()
+    stage_cls = type(stage)
     tasks = stage.plan(config, ctx)
+    expected = _upstream_expected(stage, ctx)
     previous = None if force else load_manifest(ctx.stage_dir)
     old_shards = (previous or {}).get("shards", {})
     hash_cache: dict[Path, str] = {}
@@ -177,7 +209,8 @@ def run_stage(
     keys: dict[int, str] = {}
     for task in tasks:
         hashes = _input_hashes(task, hash_cache)
-        key = keys[task.index] = _task_key(cfg_hash, hashes)
+        _verify_inputs(task, hashes, expected)
+        key = keys[task.index] = task_key(cfg_hash, hashes, __version__)
         name = _entry_name(stage, task)
         if _is_done(old_shards.get(name), key, ctx.stage_dir, name):
             manifest["shards"][name] = {**old_shards[name], "skipped": True}

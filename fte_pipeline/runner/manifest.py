@@ -8,6 +8,7 @@ Schema (documented in manifests/run-manifest.schema.json):
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -51,3 +52,37 @@ def completed_outputs(stage_dir: Path) -> list[Path] | None:
         else:
             outputs.append(Path(stage_dir) / name)
     return outputs
+
+
+def task_key(cfg_hash: str, input_hashes: dict[str, list[str]], version: str) -> str:
+    """The key a shard entry is recorded under: its stage config hash, input content hashes and package version."""
+    blob = json.dumps({"config": cfg_hash, "inputs": input_hashes, "version": version}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+class UpstreamMismatchError(RuntimeError):
+    """An upstream stage's files disagree with its manifest (changed, or mixed by concurrent writers)."""
+
+
+def recorded_hashes(stage_dir: Path, manifest: dict[str, Any]) -> dict[Path, str]:
+    """Output file / artifact path -> the sha256 the manifest records for it (entries without one are left out).
+
+    Also checks that every recorded shard was produced under the manifest's own config: its ``key`` must be
+    :func:`task_key` of the manifest's ``config_hash``, the entry's ``input_hashes`` and ``package_version``.
+    """
+    stage_dir = Path(stage_dir)
+    out: dict[Path, str] = {}
+    for name, entry in manifest.get("shards", {}).items():
+        if {"key", "input_hashes"} <= set(entry) and "config_hash" in manifest:
+            expected = task_key(manifest["config_hash"], entry["input_hashes"], manifest.get("package_version", ""))
+            if entry["key"] != expected:
+                raise UpstreamMismatchError(
+                    f"{manifest_path(stage_dir)}: shard {name} was not produced with the config the manifest names "
+                    f"(config_hash {manifest['config_hash']}); re-run `fte {manifest.get('stage', stage_dir.name)} --force`"
+                )
+        sha = entry.get("sha256")
+        if isinstance(sha, str):
+            out[stage_dir / name] = sha
+        elif isinstance(sha, dict):
+            out.update((stage_dir / artifact, h) for artifact, h in sha.items() if isinstance(h, str))
+    return out

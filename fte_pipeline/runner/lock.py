@@ -1,0 +1,112 @@
+"""One writer per stage: a lock file ``runs/<run>/<stage>/_lock.json`` holding the writer's pid and host.
+
+:func:`stage_lock` writes the file for the duration of a stage run and removes it afterwards; taking and
+releasing happen under an ``flock`` on the stage folder (so two takers never both win). A second writer finds it and gets a :class:`StageLockedError` naming the holder. A lock
+left by a writer that died (SIGKILL, power loss) is *stale*: on the same host its pid no longer runs (or now
+belongs to a process started after the lock), and it is taken over with a warning. A lock from another host
+cannot be checked from here; the message says which file to delete once that host's run is known to be gone.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import os
+import socket
+import time
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+LOCK_NAME = "_lock.json"
+log = logging.getLogger("fte.runner")
+
+
+class StageLockedError(RuntimeError):
+    """Another live writer holds the stage's lock."""
+
+
+def lock_path(stage_dir: Path) -> Path:
+    return Path(stage_dir) / LOCK_NAME
+
+
+def read_lock(stage_dir: Path) -> dict[str, Any] | None:
+    """The holder record of ``stage_dir``'s lock, or None when unlocked (an unreadable record reads as {})."""
+    try:
+        return json.loads(lock_path(stage_dir).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return {}
+
+
+def _process_start(pid: int) -> float | None:
+    """Start time of ``pid`` in seconds since the epoch (Linux ``/proc``: boot time + start ticks), or None."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+        boot = next(float(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line.startswith("btime"))
+        return boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+
+
+def holder_alive(holder: dict[str, Any]) -> bool:
+    """Whether the lock's holder may still run: False only when it provably does not (same host, pid gone)."""
+    if holder.get("host") != socket.gethostname() or not isinstance(holder.get("pid"), int):
+        return bool(holder)  # another host (or an unreadable record): assume alive
+    pid = int(holder["pid"])
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    started = _process_start(pid)
+    return started is None or started <= float(holder.get("time", started)) + 2.0  # a reused pid started later
+
+
+def describe(holder: dict[str, Any], path: Path) -> str:
+    return (
+        f"pid {holder.get('pid', '?')} on host {holder.get('host', '?')} since {holder.get('since', '?')} "
+        f"({holder.get('command', '?')}); lock file {path}"
+    )
+
+
+@contextmanager
+def _guard(stage_dir: Path) -> Iterator[None]:
+    """Serialises lock taking and releasing among processes (``flock`` on the stage folder, freed if one dies)."""
+    fd = os.open(stage_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the flock
+
+
+@contextmanager
+def stage_lock(stage_dir: Path, command: str) -> Iterator[Path]:
+    """Holds ``stage_dir``'s lock while the block runs; raises StageLockedError if a live writer holds it."""
+    path = lock_path(stage_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {
+        "pid": os.getpid(), "host": socket.gethostname(), "time": time.time(),
+        "since": datetime.now(timezone.utc).isoformat(timespec="seconds"), "command": command,
+    }
+    with _guard(stage_dir):
+        holder = read_lock(stage_dir)
+        if holder is not None:
+            if holder_alive(holder):
+                raise StageLockedError(
+                    f"{stage_dir} is being written by another run: {describe(holder, path)}; wait for it to finish, "
+                    "or delete the lock file if that process is gone"
+                )
+            log.warning("taking over the stale lock of %s", describe(holder, path))
+        path.write_text(json.dumps(record, sort_keys=True) + "\n")
+    try:
+        yield path
+    finally:
+        with _guard(stage_dir):
+            if read_lock(stage_dir) == record:
+                path.unlink(missing_ok=True)
