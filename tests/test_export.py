@@ -215,3 +215,45 @@ def test_test_tokens_file_sets_the_rl_test_split(run, tmp_path):
     test = pq.read_table(run / "export" / "rl" / "data" / "test-00000-of-00001.parquet")
     assert not any(s.get("skipped") for s in m["shards"].values())
     assert [a["token"] for a in test.column("answer").to_pylist()] == [TOKENS[0], TOKENS[3]]
+
+
+KILL_DURING_EXPORT = """
+import os, sys
+from pathlib import Path
+import fte_pipeline.export.stage as export_stage
+from fte_pipeline.runner.executor import run_stage
+
+def die(card):  # every shard is written by now: SIGKILL-equivalent exit before the card
+    os._exit(137)
+
+export_stage.render_card = die
+run_stage("export", Path(sys.argv[1]), {"verl": True, "test_fraction": 0.25}, force=True, show_progress=False)
+"""
+
+
+def _tree(folder):
+    return {str(p.relative_to(folder)): file_sha256(p) for p in sorted(folder.rglob("*")) if p.is_file() and p.name not in ("_manifest.json", "_lock.json")}
+
+
+def test_a_killed_export_force_leaves_the_previous_export_whole(run, monkeypatch):
+    """Before: a kill during ``export --force`` left rl/ mixing old and new shards; now the export is swapped in whole."""
+    import os
+    import subprocess
+    import sys
+
+    from fte_pipeline.runner import atomic
+
+    run, _ = run
+    exp = run / "export"
+    run_stage("export", run, {"verl": True, "test_fraction": 0.25}, force=True, show_progress=False)
+    before = _tree(exp)
+    proc = subprocess.run([sys.executable, "-c", KILL_DURING_EXPORT, str(run)], env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert proc.returncode == 137
+    assert _tree(exp) == before  # the half-built export stayed in the staging folder
+    assert (run / ".export.staging" / "sft").is_dir()
+    assert (exp / "_lock.json").exists()  # the dead writer's lock, stale
+    # the rerun takes over the dead writer's lock, rebuilds and swaps in one step (also without RENAME_EXCHANGE)
+    monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)
+    manifest = run_stage("export", run, {"verl": True, "test_fraction": 0.25}, force=True, show_progress=False)
+    assert manifest["status"] == "complete"
+    assert _tree(exp) == before and not (run / ".export.staging").exists() and not (run / ".export.old").exists()

@@ -10,14 +10,17 @@ Writes under ``runs/<run>/export/``::
     rl/data/test-00000-of-00001.parquet       (if the test split is not empty)
     rl/verl/{train,test}-*.parquet            (with verl: true)
 
-Empty shards are never written (``datasets`` cannot read a Parquet file without rows).
+Empty shards are never written (``datasets`` cannot read a Parquet file without rows). The whole export is
+built in ``runs/<run>/.export.staging/`` and swapped in for the old one in one step
+(:func:`fte_pipeline.runner.atomic.replace_dir`): a run killed at any point leaves the previous export whole,
+never a mix of old and new shards.
 Every answer's ``future_trajectory`` is re-rendered from the sample's poses with ``stats.json``, then re-scored
 as the RL reward reads it (rounded, de-normalized; :mod:`fte_pipeline.export.answer_check`): an expansion whose
 answer does not pass ``rescore_min`` is dropped and listed in ``rescore.json``. Each scene's image follows
 ``image_policy``; the view is recorded per row. Every RL row carries the stats fingerprint, which the shipped
 ``reward.py`` checks against the statistics it de-normalizes with. Rows are
-ordered by (token, candidate_id); same inputs and config give byte-identical files, and a rerun rewrites the
-folders (stale shards of an earlier plan are deleted), so no row is ever duplicated.
+ordered by (token, candidate_id); same inputs and config give byte-identical files, and a rerun replaces the
+folder (no stale shard of an earlier plan survives), so no row is ever duplicated.
 """
 
 from __future__ import annotations
@@ -44,8 +47,9 @@ from fte_pipeline.export.sft import dataset_info_entry, render_answer, sft_recor
 from fte_pipeline.export.reward_file import REWARD_FILE, reward_module_source
 from fte_pipeline.export.stats_stage import PROVENANCE_FILE, STATS_FILE
 from fte_pipeline.export.trajectory_text import TrajectoryStats
-from fte_pipeline.runner.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text
-from fte_pipeline.runner.manifest import load_manifest
+from fte_pipeline.runner.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, replace_dir
+from fte_pipeline.runner.lock import LOCK_NAME
+from fte_pipeline.runner.manifest import MANIFEST_NAME, load_manifest
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
@@ -221,15 +225,6 @@ class _SplitWriter:
         return set(names)
 
 
-def _clean(folder: Path, keep: set[str]) -> None:
-    """Deletes Parquet shards of an earlier plan and leftover temporary files in ``folder``."""
-    if not folder.is_dir():
-        return
-    for p in folder.iterdir():
-        if p.is_file() and ((p.suffix == ".parquet" and p.name not in keep) or p.name.endswith(".tmp")):
-            p.unlink()
-
-
 class ExportStage(Stage):
     name = "export"
     config_cls = ExportConfig
@@ -246,7 +241,9 @@ class ExportStage(Stage):
         return tasks
 
     def run_shard(self, task: ShardTask, config: ExportConfig, ctx: RunContext) -> ShardResult:
-        out = ctx.stage_dir
+        out = ctx.run_dir / f".{self.name}.staging"  # the whole export is built here, then swapped in
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
         stats_path = next(p for p in task.input_paths("stats") if Path(p).name == STATS_FILE)
         stats = TrajectoryStats.load(stats_path)
         provenance = _stats_provenance(task, stats)
@@ -268,7 +265,6 @@ class ExportStage(Stage):
         rescore = {"metric": config.rescore_metric, "min": config.rescore_min, "checked_human": 0,
                    "checked_expansions": 0, "human_at_or_below": 0, "dropped": []}
         rl_train_counts, rl_test = 0, []
-        shutil.rmtree(out / ".staging", ignore_errors=True)
         writers = [_SplitWriter(out, SFT_DIR, "train"), _SplitWriter(out, RL_DIR, "train"), _SplitWriter(out, RL_DIR, "test")]
         if config.verl:
             writers += [_SplitWriter(out, VERL_DIR, "train"), _SplitWriter(out, VERL_DIR, "test")]
@@ -299,13 +295,8 @@ class ExportStage(Stage):
         rl_test_w.add(easyr1_table(rl_test))
         if config.verl:
             writers[4].add(verl_table([verl_record(r, "test", j, config.data_source) for j, r in enumerate(rl_test)]))
-        keep: dict[str, set[str]] = defaultdict(set)
-        finished = [w.finish() for w in writers]
-        for w, names in zip(writers, finished):
-            keep[str(w.folder)] |= names
+        finished = [w.finish() for w in writers]  # a fresh folder: no stale shard of an earlier plan
         verl_files = {"train": sorted(finished[3]), "test": sorted(finished[4])} if config.verl else {}
-        for folder in (SFT_DIR, RL_DIR, VERL_DIR):
-            _clean(out / folder, keep.get(str(out / folder), set()))
         shutil.rmtree(out / ".staging", ignore_errors=True)
 
         atomic_write_bytes(out / STATS_FILE, Path(stats_path).read_bytes())
@@ -335,6 +326,7 @@ class ExportStage(Stage):
             failures=len(failures),
         )
         atomic_write_text(out / "README.md", render_card(card))
+        replace_dir(out, ctx.stage_dir, carry=(MANIFEST_NAME, LOCK_NAME))
         artifacts = ["README.md", "dataset_info.json", STATS_FILE, PROVENANCE_FILE, REWARD_FILE, RESCORE_FILE, "sft", "rl"]
         summary = {
             "rows": sft_counts["human"] + sft_counts["expansion"],

@@ -78,3 +78,56 @@ def tree_sha256(path: str | Path) -> str:
         h.update(str(f.relative_to(path)).encode())
         h.update(file_sha256(f).encode())
     return h.hexdigest()
+
+
+#: ``renameat2`` flag: exchange two paths atomically (Linux >= 3.15; ext4, xfs, btrfs, tmpfs, overlayfs).
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swaps the paths ``a`` and ``b`` (both exist); False where the platform cannot."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    errno = ctypes.get_errno()
+    if errno in (22, 38, 95):  # EINVAL / ENOSYS / EOPNOTSUPP: this file system or kernel cannot exchange
+        return False
+    raise OSError(errno, os.strerror(errno), str(a))
+
+
+def replace_dir(new: str | Path, target: str | Path, carry: tuple[str, ...] = ()) -> Path:
+    """Puts the fully built folder ``new`` at ``target`` in one step; the old ``target`` is deleted.
+
+    The files named in ``carry`` (e.g. the stage's manifest and lock) are first copied from ``target`` into
+    ``new`` so that they survive the swap. With ``renameat2(RENAME_EXCHANGE)`` a reader sees the old or the
+    new folder, never a mix; where that is unavailable the old folder is renamed aside and the new one
+    renamed in (for an instant ``target`` is missing, still never mixed). ``new`` must be on the same file
+    system as ``target``; the old contents end up at ``new`` and are removed.
+    """
+    import shutil
+
+    new, target = Path(new), Path(target)
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(new, target)
+        return target
+    for name in carry:
+        if (target / name).is_file():
+            shutil.copy2(target / name, new / name)
+    if not _exchange(new, target):
+        aside = target.with_name(f".{target.name}.old")
+        shutil.rmtree(aside, ignore_errors=True)
+        os.replace(target, aside)
+        os.replace(new, target)
+        new = aside
+    shutil.rmtree(new, ignore_errors=True)
+    return target
