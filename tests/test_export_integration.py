@@ -29,7 +29,8 @@ TOKENS = ["a1" * 8, "b2" * 8, "c3" * 8]
 @pytest.fixture(scope="module")
 def tail(tmp_path_factory):
     run = tmp_path_factory.mktemp("tail") / "run"
-    scenes = [road_scene(t, speed=s) for t, s in zip(TOKENS, (5.0, 7.0, 9.0))]
+    # a registered source: the export refuses scenes whose dataset has no known licence
+    scenes = [dataclasses.replace(road_scene(t, speed=s), source="nuscenes") for t, s in zip(TOKENS, (5.0, 7.0, 9.0))]
     scenes[0] = dataclasses.replace(scenes[0], camera=Camera("CAM_F0", jpeg_bytes((10, 20, 30)), 32, 24, np.eye(3), np.eye(4)),
                                     log_id="log-with-camera")  # image_policy auto: camera for that log, BEV for the other
     write_upstream(run, "ingest", {"scenes-00000-of-00002.parquet": scene_table(scenes[:2]), "scenes-00001-of-00002.parquet": scene_table(scenes[2:])})

@@ -11,7 +11,6 @@ from typing import Any
 
 from fte_pipeline.export.trajectory_text import TrajectoryStats
 
-DATA_LICENSE = "CC BY-NC-SA 4.0"
 CODE_LICENSE = "Apache-2.0"
 
 
@@ -21,7 +20,8 @@ class CardFacts:
 
     Attributes:
         run: run name.
-        sources: per source dataset: {"scenes": int, "licenses": sorted list of license strings}.
+        sources: per source dataset: {"scenes": int, "license": licence name, "hub_id": Hugging Face licence id,
+            "terms": terms-of-use URL, "commercial": bool} (``sources.licenses.DatasetLicense`` fields).
         stage_counts: per pipeline stage (pipeline order): {"status", "rows", "skipped_items"} from its manifest.
         drop_reasons: select-stage counts per drop reason ("kept" for kept rows), {} if unknown.
         sft_rows: {"human": int, "expansion": int}.
@@ -57,10 +57,16 @@ class CardFacts:
     failures: int = 0
 
 
+def card_license(sources: dict[str, dict[str, Any]]) -> str:
+    """The card's ``license`` id: the one every source shares, else ``other`` (the body lists them)."""
+    ids = {v["hub_id"] for v in sources.values()}
+    return ids.pop() if len(ids) == 1 else "other"
+
+
 def _front_matter(facts: CardFacts) -> str:
     lines = [
         "---",
-        "license: cc-by-nc-sa-4.0",
+        f"license: {card_license(facts.sources)}",
         f"pretty_name: FTE driving VLA data ({facts.run})",
         "task_categories:",
         "- image-text-to-text",
@@ -110,12 +116,13 @@ def render_card(facts: CardFacts) -> str:
         "",
         "## Sources and licenses",
         "",
-        f"Data license: **{DATA_LICENSE}** (non-commercial, share-alike; the licenses of the source datasets "
-        f"below also apply). Pipeline code: {CODE_LICENSE}.",
+        "Each source dataset keeps its own data licence and terms of use, listed below; using this export binds "
+        "you to every one of them" + ("" if all(v.get("commercial") for v in facts.sources.values()) else
+                                       " (not all permit commercial use)") + f". Pipeline code: {CODE_LICENSE}.",
         "",
         _table(
-            ["source", "scenes", "license"],
-            [[name, v["scenes"], ", ".join(v["licenses"])] for name, v in sorted(facts.sources.items())],
+            ["source", "scenes", "license", "terms of use"],
+            [[name, v["scenes"], v["license"], v["terms"]] for name, v in sorted(facts.sources.items())],
         ),
         "",
         "## Counts per stage",

@@ -29,7 +29,7 @@ import hashlib
 import json
 import shutil
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,7 @@ from fte_pipeline.runner.manifest import MANIFEST_NAME, load_manifest
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
+from fte_pipeline.sources.licenses import dataset_license
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
 from fte_pipeline.scoring.context import ScoringInputError
@@ -275,9 +276,8 @@ class ExportStage(Stage):
                                       str(cot_path), failures)
             for f in facts.values():
                 views[f.view] += 1
-                entry = sources.setdefault(f.source, {"scenes": 0, "licenses": set()})
+                entry = sources.setdefault(f.source, {"scenes": 0, **asdict(dataset_license(f.source, str(cot_path), "source"))})
                 entry["scenes"] += 1
-                entry["licenses"].add(f.license)
             records = self._sft_records(cot, facts, stats, str(cot_path), failures)
             records = self._rescore(records, facts, stats, config, str(cot_path), failures, rescore)
             for r in records:
@@ -308,7 +308,7 @@ class ExportStage(Stage):
         policy_skips = sum(1 for f in failures if f.field == "camera" and f.error.startswith(POLICY_SKIP))
         card = CardFacts(
             run=ctx.run_dir.name,
-            sources={k: {"scenes": v["scenes"], "licenses": sorted(v["licenses"])} for k, v in sources.items()},
+            sources=dict(sorted(sources.items())),
             stage_counts=counts,
             drop_reasons=reasons,
             sft_rows=sft_counts,
@@ -333,6 +333,7 @@ class ExportStage(Stage):
             "sft": sft_counts,
             "rl": {"train": rl_train_counts, "test": len(rl_test)},
             "views": views,
+            "licenses": {name: {k: v for k, v in entry.items() if k != "hub_id"} for name, entry in sorted(sources.items())},
             "stats_fingerprint": fingerprint,
             "rescore_dropped": len(rescore["dropped"]),
         }

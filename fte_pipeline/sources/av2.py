@@ -29,9 +29,10 @@ from fte_pipeline.scene.datatypes import AGENT_DT, MapData, MapLayer
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
 from fte_pipeline.scene.provenance import MAP_PREFIX
+from fte_pipeline.sources.licenses import license_text
 from fte_pipeline.sources.map_ops import build_map, centerline_from_boundaries, lane_polygon
 
-AV2_LICENSE = "CC BY-NC-SA 4.0 (Argoverse 2 terms of use)"
+AV2_LICENSE = license_text("av2")
 #: AV2 ego vehicle cuboid (the EGO_VEHICLE rows of ``annotations_with_ego.feather``): length, width, height.
 AV2_EGO_SIZE = (4.877, 2.0, 1.473)
 STEP_NS = int(round(AGENT_DT * 1e9))

@@ -64,6 +64,7 @@ from fte_pipeline.scene.provenance import LANE_UNION_PREFIX, RASTER_PREFIX
 from fte_pipeline.sources import nuscenes_camera, nuscenes_raster
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
+from fte_pipeline.sources.licenses import license_text
 from fte_pipeline.sources.map_ops import CRACK_CLOSING_RADIUS, build_map, union_rings
 from fte_pipeline.sources.safe_pickle import load_pickle
 
@@ -114,12 +115,6 @@ RED_STATES = frozenset({"LANE_STATE_STOP", "LANE_STATE_ARROW_STOP", "TRAFFIC_LIG
 REAR_AXLE_EGO_DATASETS = frozenset({"nuscenes", "av2"})
 #: datasets whose converter derives velocities from positions (recomputed here by central differences).
 DERIVED_VELOCITY_DATASETS = frozenset({"nuscenes"})
-LICENSES = {
-    "nuscenes": "CC BY-NC-SA 4.0 (nuScenes terms of use)",
-    "waymo": "Waymo Open Dataset License Agreement (non-commercial)",
-    "nuplan": "CC BY-NC-SA 4.0 (nuPlan terms of use)",
-    "av2": "CC BY-NC-SA 4.0 (Argoverse 2 terms of use)",
-}
 #: the nuScenes ego (Renault Zoe): length, width, height in metres.
 NUSCENES_EGO_SIZE = (4.08, 1.73, 1.56)
 
@@ -694,6 +689,7 @@ class ScenarioNetAdapter(SourceAdapter):
         meta = data["metadata"]
         scene = str(data.get("id", meta.get("scenario_id", item.stem)))
         dataset = str(meta.get("dataset", "unknown")).lower()
+        data_license = license_text(dataset, item, "metadata.dataset")  # an unknown dataset is refused, not guessed
         tracks = data["tracks"]
         sdc = str(meta.get("sdc_id", ""))
         if sdc not in tracks:
@@ -753,7 +749,7 @@ class ScenarioNetAdapter(SourceAdapter):
             log_id=scene,
             source=dataset,
             map_location=map_location,
-            license=LICENSES.get(dataset, f"see the {dataset} dataset terms"),
+            license=data_license,
             origin_file=str(item),
             timestamps_us=np.round(ts * 1e6).astype(np.int64),
             ego_poses=ego_poses,

@@ -185,16 +185,26 @@ class IngestStage(Stage):
         return ShardResult(
             table=table,
             failures=failures,
-            stats={"scenes_per_source": dict(sorted(Counter(s.source for s in scenes).items())), "logs": len(items), "rows": len(scenes)},
+            stats={
+                "scenes_per_source": dict(sorted(Counter(s.source for s in scenes).items())),
+                "licenses": dict(sorted({s.source: s.license for s in scenes}.items())),
+                "logs": len(items),
+                "rows": len(scenes),
+            },
         )
 
     def finalize(self, config: IngestConfig, ctx: RunContext, manifest: dict[str, Any]) -> dict[str, Any]:
         counts: dict[str, int] = {}
+        licenses: dict[str, str] = {}
         for entry in manifest["shards"].values():
+            licenses.update(entry.get("stats", {}).get("licenses", {}))
             for dataset, n in entry.get("stats", {}).get("scenes_per_source", {}).items():
                 counts[dataset] = counts.get(dataset, 0) + int(n)
         counts = dict(sorted(counts.items()))
         log = ctx.logger()
         for dataset, n in counts.items():
             log.info("ingest: %d scenes from %s", n, dataset)
-        return {"summary": {"scenes_per_source": counts, "num_scenes": sum(counts.values()), "num_failures": manifest["num_failures"]}}
+        return {"summary": {
+            "scenes_per_source": counts, "licenses": dict(sorted(licenses.items())), "num_scenes": sum(counts.values()),
+            "num_failures": manifest["num_failures"],
+        }}
