@@ -1,4 +1,7 @@
-"""Atomic file writes: write to a temporary name in the same folder, fsync, then rename."""
+"""Atomic file writes: write to a temporary name in the same folder, fsync, then rename.
+
+Files get the mode of a plain ``open`` (``0o666 & ~umask``), not the owner-only mode of ``mkstemp``.
+"""
 
 from __future__ import annotations
 
@@ -16,10 +19,27 @@ import pyarrow.parquet as pq
 ROW_GROUP_SIZE = 64
 
 
+def current_umask() -> int:
+    """The process umask (from ``/proc/self/status`` where available; else set-and-restore)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _tmp_path(path: Path) -> Path:
+    """A new empty temporary file beside ``path``, with the mode a plain ``open`` would give (0o666 & ~umask)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp creates 0o600; outputs follow the umask like any file
+    finally:
+        os.close(fd)
     return Path(tmp)
 
 

@@ -342,16 +342,25 @@ def _feature_ids(value: Any) -> list[str]:
     return out
 
 
-def _boundary_mark(boundaries: Any) -> str | None:
-    """Mark type of the boundary covering most of a lane (Waymo-style ``left/right_boundaries``), or None."""
+def _boundary_mark(boundaries: Any, features: dict) -> str | None:
+    """Mark type of the boundary covering most of a lane (Waymo-style ``left/right_boundaries``), or None.
+
+    A boundary typed ``UNKNOWN_LINE`` (Waymo's TYPE_UNKNOWN, e.g. a curb) takes the type of the feature it
+    names (``boundary_feature_id``): a ``ROAD_EDGE_*`` feature is a road edge. Still unknown: None, so that
+    the geometric association decides.
+    """
     if not boundaries:
         return None
     best, best_len = None, -1
     for b in boundaries:
         span = int(b.get("lane_end_index", 0)) - int(b.get("lane_start_index", 0))
         if span > best_len:
-            best, best_len = str(b.get("boundary_type", "UNKNOWN_LINE")), span
-    return LINE_MARKS.get(best, "UNKNOWN")
+            best, best_len = b, span
+    mark = LINE_MARKS.get(str(best.get("boundary_type", "UNKNOWN_LINE")), "UNKNOWN")
+    if mark == "UNKNOWN":
+        feature = features.get(str(best.get("boundary_feature_id")))
+        mark = LINE_MARKS.get(str(feature.get("type")), "UNKNOWN") if isinstance(feature, dict) else "UNKNOWN"
+    return None if mark == "UNKNOWN" else mark
 
 
 def _densify(line: np.ndarray, step: float) -> np.ndarray:
@@ -543,8 +552,8 @@ def _build_map(
     # mark types: explicit boundaries first, geometry for the rest
     geo_left, geo_right = _associate_marks(centerlines, half_widths, lines)
     unmatched = ["NONE" if inside else "UNKNOWN" for inside in is_int]  # no paint inside intersections
-    left_marks = [_boundary_mark(f.get("left_boundaries")) or geo_left[i] or unmatched[i] for i, f in enumerate(lane_raw)]
-    right_marks = [_boundary_mark(f.get("right_boundaries")) or geo_right[i] or unmatched[i] for i, f in enumerate(lane_raw)]
+    left_marks = [_boundary_mark(f.get("left_boundaries"), features) or geo_left[i] or unmatched[i] for i, f in enumerate(lane_raw)]
+    right_marks = [_boundary_mark(f.get("right_boundaries"), features) or geo_right[i] or unmatched[i] for i, f in enumerate(lane_raw)]
 
     # topology
     has_topology = any("exit_lanes" in f or "entry_lanes" in f for f in lane_raw)
