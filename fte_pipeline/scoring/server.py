@@ -324,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=int(os.environ.get("REWARD_SERVER_PORT", DEFAULT_PORT)),
                         help="port (default $REWARD_SERVER_PORT or 8901)")
     parser.add_argument("--sdr-variant", choices=sorted(SDR_VARIANTS), default="pdms", help="what pdms_scaled is (default pdms)")
-    parser.add_argument("--cache-size", type=int, default=256, help="decoded scenes kept in memory (LRU)")
+    parser.add_argument("--cache-size", type=int, default=256,
+                        help="scenes kept in memory (LRU), decoded and with their scorer structures (~2-5 MB each)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -334,7 +335,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fte serve-scorer: {exc}")
         return 2
     store = SceneStore(shards, cache_size=args.cache_size)
-    server = make_server(ScoringService(store, args.sdr_variant), args.host, args.port)
+    from fte_pipeline.scoring.config import ScorerConfig
+
+    service = ScoringService(store, args.sdr_variant, ScorerConfig(pdm_cache_size=args.cache_size))
+    server = make_server(service, args.host, args.port)
     host, port = server.server_address[:2]
     log.info("serving %d scenes from %d shards on http://%s:%d (POST /score, POST /score_group, GET /ping)", len(store), len(shards), host, port)
     try:
