@@ -61,3 +61,10 @@ def test_a_run_with_no_rows_at_all_completes(tmp_path):
     assert json.loads((run / "stats" / "stats_provenance.json").read_text())["source"] == "navtrain"
     assert set(json.loads((run / "stats" / "stats.json").read_text())) >= {"mean", "std"}
     assert not list((run / "export" / "sft").glob("*.parquet"))
+
+
+def test_train_planner_trains_past_an_empty_scene_shard(mixed):
+    run, _ = mixed
+    tiny = {"epochs": 1, "train_stride_s": 0.5, "d_model": 32, "num_layers": 1}
+    manifest = run_stage("train-planner", run, tiny, show_progress=False)
+    assert manifest["status"] == "complete" and (run / "train-planner" / "planner.pt").stat().st_size > 0
