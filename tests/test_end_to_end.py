@@ -17,7 +17,7 @@ from fte_pipeline.runner.report import write_report
 
 FAST = {
     "train-planner": {"epochs": 3, "train_stride_s": 0.5, "d_model": 64, "num_layers": 2},
-    "expand": {"k": 8, "k_inter": 4, "noise_scales": [1.0]},
+    "expand": {"k": 8, "k_inter": 4, "noise_scales": [1.0], "sampler": "ddim"},
     "stats": {"source": "navtrain"},  # as `make demo`: the sample's 91 GT futures are below min_points
 }
 
@@ -92,3 +92,57 @@ def test_resumed_pipeline_skips_everything_and_adds_no_rows(demo_run):
         assert m["num_rows"] == first[name]["num_rows"], name
     after = _sft_ids(run)
     assert after == before and len(after) == len(set(after))
+
+
+def test_search_sampler_on_real_scenes(demo_run):
+    """The search sampler through the expand stage's code with the run's checkpoint: rounds and parents link up,
+    inter-intent groups exist only for feasible intents, the in-loop scores are the score stage's, deterministic."""
+    import numpy as np
+
+    from fte_pipeline.planner.expand_stage import ExpandConfig, ExpandStage, _challenging_from_filter
+    from fte_pipeline.planner.interface import DiffusionPlanner
+    from fte_pipeline.runner.stage import RunContext
+    from fte_pipeline.scene.codec import arrow_to_poses
+    from fte_pipeline.scene.io import read_scenes
+    from fte_pipeline.scoring.stage import ScoreConfig, score_scene
+    from fte_pipeline.sources.intent_route import intent_routes
+
+    run, _ = demo_run
+    challenging = set()
+    for p in sorted((run / "filter").glob("filter-*.parquet")):
+        challenging |= _challenging_from_filter(p)
+    scenes = [s for p in sorted((run / "ingest").glob("scenes-*.parquet")) for s in read_scenes(p)]
+    scenes = [s for s in scenes if s.token in challenging][:3] + [s for s in scenes if s.token not in challenging][:2]
+    planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
+    config = ExpandConfig(sampler="search", search_round_sizes=[4, 2, 2], search_noise_scales=[1.0, 0.6, 0.35])
+    ctx = RunContext(run_dir=run, stage="expand", show_progress=False)
+    table, failures, stats = ExpandStage().expand(planner, scenes, challenging, config, ctx, source="test")
+    again, _, _ = ExpandStage().expand(planner, scenes, challenging, config, ctx, source="test")
+    assert table.equals(again) and not failures
+    frame = table.to_pandas()
+    assert frame.candidate_id.is_unique and stats["scorer_calls"] == 8 * stats["groups"] == len(frame)
+    assert frame.groupby(["token", "intent"])["round"].apply(lambda r: sorted(r.value_counts().to_dict().items())).map(
+        lambda c: c == [(0, 4), (1, 2), (2, 2)]).all()
+    ids = set(frame.candidate_id)
+    later = frame[frame["round"] > 0]
+    assert later.parent.isin(ids).all() and frame[frame["round"] == 0].parent.str.startswith("anchor:").all()
+    parent_round = later.parent.map(dict(zip(frame.candidate_id, frame["round"])))
+    assert (parent_round < later["round"]).all()
+    for scene in scenes:
+        routes = intent_routes(scene)
+        inter = set(frame[(frame.token == scene.token) & (frame.kind == "inter")].intent)
+        if scene.token in challenging:
+            feasible = {i for i in ("left", "straight", "right") if routes[i].route is not None} - {scene.ego.command_name}
+            assert inter - {"unknown"} <= feasible and "unknown" in inter
+            recorded = {tuple(x) for x in stats["infeasible"] if x[0] == scene.token}
+            no_route = {(scene.token, i, routes[i].reason) for i in ("left", "straight", "right")
+                        if routes[i].route is None and i != scene.ego.command_name}
+            assert no_route <= recorded and all("geometry at 4 s" in r for _, _, r in recorded - no_route)
+            assert {i for _, i, _ in recorded}.isdisjoint(inter)
+        else:
+            assert not inter
+    scene = scenes[0]
+    rows = frame[frame.token == scene.token]
+    poses = arrow_to_poses(table.column("poses"))[rows.index.to_numpy()]
+    scored = score_scene(scene, rows.drop(columns="poses"), poses, ScoreConfig(), ScoreConfig().scorer_config())
+    assert np.isfinite(scored.pdms).all() and (scored["route"].iloc[1:][rows.kind.to_numpy() == "intra"] == "scene").all()

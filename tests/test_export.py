@@ -35,10 +35,10 @@ NO_RESCORE = {"rescore_metric": "none"}
 def _scores(token, speed):
     human = {"token": token, "candidate_id": f"{token}:human", "kind": "human", "poses": straight(speed), "pdms": 0.9}
     cands = [
-        {"token": token, "candidate_id": f"{token}:left:1:0", "kind": "inter", "poses": straight(speed, 3.0, 0.2), "pdms": 0.99},
+        {"token": token, "candidate_id": f"{token}:left:1:0", "kind": "inter", "intent": "left", "poses": straight(speed, 3.0, 0.2), "pdms": 0.99},
         {"token": token, "candidate_id": f"{token}:straight:1:0", "kind": "intra", "poses": straight(speed + 2.0), "pdms": 0.97},
         {"token": token, "candidate_id": f"{token}:straight:1:1", "kind": "intra", "poses": straight(speed + 2.1), "pdms": 0.96},
-        {"token": token, "candidate_id": f"{token}:right:1:0", "kind": "inter", "poses": straight(speed, -3.0), "pdms": 0.5},
+        {"token": token, "candidate_id": f"{token}:right:1:0", "kind": "inter", "intent": "right", "poses": straight(speed, -3.0), "pdms": 0.5},
     ]
     return [human] + cands
 

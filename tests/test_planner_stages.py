@@ -18,7 +18,7 @@ from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.runner.manifest import manifest_path
 from fte_pipeline.scene.codec import arrow_to_poses
 
-PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2}
+PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2, "sampler": "ddim"}
 TINY_TRAIN = {"epochs": 2, "d_model": 16, "num_heads": 2, "num_layers": 1, "num_agents": 4, "num_lanes": 4, "batch_size": 16,
               "warmup_steps": 2, "train_stride_s": 0.0, "threads": 1}
 
@@ -37,7 +37,8 @@ def test_expand_intra_and_inter_from_token_file(tmp_path):
     df = _rows(tmp_path / "run")
     # per scale: 6 scenes x 4 intra + 2 challenging scenes x 3 other intents x 2
     assert len(df) == 2 * (6 * 4 + 2 * 3 * 2) == m["num_rows"]
-    assert list(df.columns) == ["token", "candidate_id", "intent", "kind", "noise_scale", "sample_index", "seed", "poses"]
+    assert list(df.columns) == ["token", "candidate_id", "intent", "kind", "noise_scale", "sample_index", "seed", "round", "parent", "poses"]
+    assert (df["round"] == 0).all() and (df.parent == "").all()
     assert df.candidate_id.is_unique
     intra = df[df.kind == "intra"]
     own = {s.token: s.ego.command_name for s in scenes}
@@ -108,7 +109,7 @@ def test_train_planner_stage_then_expand_with_its_checkpoint(tmp_path):
     first = (stage_dir / "planner.pt").read_bytes()
     m2 = run_stage("train-planner", tmp_path / "run", TINY_TRAIN, seed=3, force=True, show_progress=False)
     assert m2["status"] == "complete" and (stage_dir / "planner.pt").read_bytes() == first  # deterministic training
-    e = run_stage("expand", tmp_path / "run", {"k": 3, "num_steps": 2, "noise_scales": [0.0, 1.0]}, show_progress=False)
+    e = run_stage("expand", tmp_path / "run", {"k": 3, "num_steps": 2, "noise_scales": [0.0, 1.0], "sampler": "ddim"}, show_progress=False)
     assert e["status"] == "complete" and e["num_rows"] == 2 * 3 * len(scenes)
     df = _rows(tmp_path / "run")
     zero = df[df.noise_scale == 0.0]

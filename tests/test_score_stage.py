@@ -13,6 +13,7 @@ from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.scoring.reward import spanning_driving_reward
+from fte_pipeline.sources.intent_route import intent_routes, route_label, scene_with_route
 from fte_pipeline.scoring.stage import METRIC_COLUMNS, SCORES_SCHEMA, ScoreConfig
 from score_stage_fixtures import candidates_table, road_scene, unscoreable_scene
 from scoring_fixtures import LANE_WIDTH, straight
@@ -66,11 +67,17 @@ def test_scores_equal_one_direct_call(run):
     run_dir, _, scenes, rows = run
     frame = _table(run_dir).to_pandas()
     poses = np.stack([scenes[0].ego.future_poses] + [r[5] for r in rows[:5]])
-    direct = score_trajectories(scenes[0], poses, config=ScoreConfig().scorer_config())
+    config = ScoreConfig().scorer_config()
+    direct = score_trajectories(scenes[0], poses, config=config)
+    left = intent_routes(scenes[0])["left"]  # row 2 is an inter-intent "left" sample: scored under its route
+    assert left.route is not None and left.lane_change  # the fixture's left neighbour lane
+    direct.iloc[2] = score_trajectories(scene_with_route(scenes[0], left), poses[2:3], config=config).iloc[0]
     got = frame[frame["token"] == A].reset_index(drop=True)
     for name in METRIC_COLUMNS[:-1]:
         np.testing.assert_array_equal(got[name].to_numpy(), direct[name].to_numpy(np.float64), err_msg=name)
     np.testing.assert_array_equal(got["sdr"].to_numpy(), spanning_driving_reward(direct))
+    assert got["route"].tolist() == ["scene", "scene", route_label(left), "scene", "scene", "scene"]
+    assert route_label(left) == " ".join(left.route.lane_ids)
     assert got.loc[2, "nc"] == 0.0 and got.loc[2, "sdr"] == 0.0  # collision with the parked car
     assert got.loc[4, "dac"] == 0.0 and got.loc[4, "sdr"] == 0.0  # off the road
 

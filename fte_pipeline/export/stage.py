@@ -41,7 +41,7 @@ from fte_pipeline.export.answer_check import RESCORE_METRICS, answer_scores
 from fte_pipeline.export.dataset_card import CardFacts, render_card
 from fte_pipeline.filter.bev_view import bev_png
 from fte_pipeline.export.hf import image_cell, shard_name
-from fte_pipeline.export.prompt import scene_user_prompt
+from fte_pipeline.export.prompt import scene_user_prompt, user_prompt
 from fte_pipeline.export.rl import easyr1_record, easyr1_table, verl_record, verl_table
 from fte_pipeline.export.sft import dataset_info_entry, render_answer, sft_record, sft_table
 from fte_pipeline.export.reward_file import REWARD_FILE, reward_module_source
@@ -54,7 +54,7 @@ from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.sources.licenses import dataset_license
-from fte_pipeline.scene.datatypes import Scene
+from fte_pipeline.scene.datatypes import COMMANDS, Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
 from fte_pipeline.scoring.context import ScoringInputError
 
@@ -65,6 +65,7 @@ HUMAN_KIND = "human"
 POLICY_SKIP = "image policy"
 RESCORE_FILE = "rescore.json"
 IMAGE_POLICIES = ("auto", "camera", "bev", "any")
+INTER_KIND = "inter"  # inter-intent samples: the prompt carries the intent they were scored under
 
 
 @dataclass
@@ -117,6 +118,12 @@ class _SceneFacts:
     source: str
     license: str
     scene: Scene
+
+    def prompt_for(self, intent: str) -> str:
+        """The user prompt with ``intent`` as the command (an inter-intent sample's), else the scene's own."""
+        if intent == self.scene.ego.command_name or intent not in COMMANDS:
+            return self.prompt
+        return user_prompt(self.scene.ego.history_poses, np.eye(len(COMMANDS), dtype=np.int8)[COMMANDS.index(intent)])
 
 
 def camera_logs(ingest_paths) -> set[tuple[str, str]]:
@@ -378,6 +385,7 @@ class ExportStage(Stage):
         tokens = cot.column("token").to_pylist()
         ids = cot.column("candidate_id").to_pylist()
         kinds = cot.column("kind").to_pylist()
+        intents = cot.column("intent").to_pylist() if "intent" in cot.column_names else [""] * len(kinds)
         answers = cot.column("answer").to_pylist()
         poses = arrow_to_poses(cot.column("poses"))
         records, seen = [], set()
@@ -395,7 +403,8 @@ class ExportStage(Stage):
                 failures.append(Failure(source, f"sample {ids[i]!r}: {exc}", scene=token, field="answer"))
                 continue
             f = facts[token]
-            records.append(sft_record(token, ids[i], kinds[i], f.image, f.prompt, answer, f.view))
+            prompt = f.prompt_for(str(intents[i])) if kinds[i] == INTER_KIND else f.prompt
+            records.append(sft_record(token, ids[i], kinds[i], f.image, prompt, answer, f.view))
         return records
 
     @staticmethod

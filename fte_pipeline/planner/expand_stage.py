@@ -28,12 +28,18 @@ import pyarrow.parquet as pq
 import torch
 
 from fte_pipeline.planner.interface import PRECISIONS, Planner, load_planner, sample_seeds
+from fte_pipeline.planner.search import AnchorSettings, Group, GroupResult, SearchSettings, build_groups, candidate_id, search
 from fte_pipeline.planner.train_stage import CHECKPOINT_NAME
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.candidates import CANDIDATE_SCHEMA
 from fte_pipeline.scene.codec import poses_to_arrow
 from fte_pipeline.scene.datatypes import COMMANDS, Scene
 from fte_pipeline.scene.io import read_scenes
+from fte_pipeline.scoring.config import ScorerConfig
+
+SAMPLERS = ("search", "ddim")
+#: the scorer configuration of the in-loop scores (the score stage's default: PDMS is the same either way).
+SCORER_CONFIG = ScorerConfig(human_penalty_filter=True)
 
 
 @dataclass
@@ -53,6 +59,14 @@ class ExpandConfig:
     batch_groups: int = field(default=32, metadata={"help": "(scene, intent) groups per planner call"})
     precision: str = field(default="fp32", metadata={"help": "network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)"})
+    sampler: str = field(default="ddim", metadata={"help": "search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's scaled-noise DDIM)"})
+    search_round_sizes: list[int] = field(default_factory=lambda: [32, 16, 16], metadata={"help": "search: samples per (scene, intent) in each round (their sum is the scorer budget per group)"})
+    search_noise_scales: list[float] = field(default_factory=lambda: [1.0, 0.6, 0.35], metadata={"help": "search: noise scale of each round (shrinking)"})
+    search_start_steps: list[int] = field(default_factory=lambda: [2, 3, 3], metadata={"help": "search: DDIM step index each round noises its anchors / parents to (2 of 5 steps: t=40)"})
+    search_temperature: float = field(default=0.05, metadata={"help": "search: softmax temperature of the PDMS resampling weights"})
+    anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
+    anchor_speed_fractions: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8, 1.0], metadata={"help": "search: anchor target speeds as fractions of the speed limit (fallback 15 m/s)"})
+    anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
 
 
 @functools.lru_cache(maxsize=4)
@@ -106,6 +120,10 @@ class ExpandStage(Stage):
                 raise ValueError(f"expand: inter_intents has {intent!r}; expected names from {COMMANDS}")
         if config.k < 0 or config.k_inter < 0 or not config.noise_scales or any(s < 0 for s in config.noise_scales):
             raise ValueError("expand: k and k_inter must be >= 0 and noise_scales a non-empty list of values >= 0")
+        if config.sampler not in SAMPLERS:
+            raise ValueError(f"expand: sampler {config.sampler!r}; expected one of {SAMPLERS}")
+        SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales), tuple(config.search_start_steps),
+                       config.search_temperature)  # validates the search options
         if config.precision not in PRECISIONS:
             raise ValueError(f"expand: precision {config.precision!r}; expected one of {PRECISIONS}")
         tasks = super().plan(config, ctx)
@@ -141,6 +159,36 @@ class ExpandStage(Stage):
             challenging |= _challenging_from_filter(task.input_path("filter"))
         if config.challenging_tokens_file:
             challenging |= _read_tokens_file(config.challenging_tokens_file)
+        ckpt = self.checkpoint_path(config, ctx)
+        planner = _cached_planner(config.planner, ckpt, _file_stamp(ckpt), ctx.device, self._sampler_options(config))
+        table, failures, stats = self.expand(planner, scenes, challenging, config, ctx, source, f"expand shard {task.index}")
+        return ShardResult(table=table, failures=failures, stats=stats)
+
+    def expand(self, planner: Planner, scenes: list[Scene], challenging: set[str], config: ExpandConfig, ctx: RunContext,
+               source: str, desc: str = "expand") -> tuple[pa.Table, list[Failure], dict[str, Any]]:
+        """Candidates of ``scenes`` (``challenging``: tokens that also get inter-intent groups) with
+        ``config.sampler``: the candidates table, per-item failures and the shard stats."""
+        failures: list[Failure] = []
+        columns: dict[str, list] = {name: [] for name in CANDIDATE_SCHEMA.names if name != "poses"}
+        poses: list[np.ndarray] = []
+        extra: dict[str, Any] = {}
+        start = time.perf_counter()
+        if config.sampler == "ddim":
+            self._run_ddim(desc, config, ctx, planner, scenes, challenging, source, failures, columns, poses)
+        else:
+            extra = self._run_search(desc, config, ctx, planner, scenes, challenging, source, failures, columns, poses)
+        seconds = time.perf_counter() - start
+        arrays = [pa.array(columns[name], type=CANDIDATE_SCHEMA.field(name).type) for name in CANDIDATE_SCHEMA.names if name != "poses"]
+        pose_arr = poses_to_arrow(np.concatenate(poses) if poses else np.zeros((0, 8, 3)))
+        table = pa.Table.from_arrays(arrays + [pose_arr], schema=CANDIDATE_SCHEMA)
+        rows = table.num_rows
+        stats = {"rows": rows, "scenes": len(scenes), "challenging": len({s.token for s in scenes} & challenging),
+                 "samples_per_s": round(rows / seconds, 1) if seconds > 0 else None, "sampler": config.sampler, **extra}
+        return table, failures, stats
+
+    def _run_ddim(self, desc: str, config: ExpandConfig, ctx: RunContext, planner: Planner, scenes: list[Scene],
+                  challenging: set[str], source: str, failures: list[Failure], columns: dict[str, list], poses: list[np.ndarray]) -> None:
+        """The paper's sampler: k (k_inter) scaled-noise DDIM samples per (scene, intent) and noise scale."""
         jobs: list[tuple[Scene, str, str, int]] = []  # (scene, intent, kind, k)
         for scene in scenes:
             own = scene.ego.command_name
@@ -148,15 +196,9 @@ class ExpandStage(Stage):
                 jobs.append((scene, own, "intra", config.k))
             if scene.token in challenging and config.k_inter:
                 jobs += [(scene, intent, "inter", config.k_inter) for intent in config.inter_intents if intent != own]
-        ckpt = self.checkpoint_path(config, ctx)
-        planner = _cached_planner(config.planner, ckpt, _file_stamp(ckpt), ctx.device, self._sampler_options(config))
-        failures: list[Failure] = []
         failed_tokens: set[str] = set()
-        columns: dict[str, list] = {name: [] for name in CANDIDATE_SCHEMA.names if name != "poses"}
-        poses: list[np.ndarray] = []
-        start = time.perf_counter()
         total = len(config.noise_scales) * len(jobs)
-        bar = ctx.progress(range(total), desc=f"expand shard {task.index}", total=total, unit="group")
+        bar = ctx.progress(range(total), desc=desc, total=total, unit="group")
         for scale in config.noise_scales:
             for b in range(0, len(jobs), config.batch_groups):
                 batch = [j for j in jobs[b : b + config.batch_groups] if j[0].token not in failed_tokens]
@@ -169,20 +211,56 @@ class ExpandStage(Stage):
                     columns["noise_scale"] += [float(scale)] * k
                     columns["sample_index"] += list(range(k))
                     columns["seed"] += seeds.tolist()
+                    columns["round"] += [0] * k
+                    columns["parent"] += [""] * k
                     poses.append(out)
                 bar.update(len(jobs[b : b + config.batch_groups]))
         bar.close()
-        seconds = time.perf_counter() - start
-        arrays = [pa.array(columns[name], type=CANDIDATE_SCHEMA.field(name).type) for name in CANDIDATE_SCHEMA.names if name != "poses"]
-        pose_arr = poses_to_arrow(np.concatenate(poses) if poses else np.zeros((0, 8, 3)))
-        table = pa.Table.from_arrays(arrays + [pose_arr], schema=CANDIDATE_SCHEMA)
-        rows = table.num_rows
-        return ShardResult(
-            table=table,
-            failures=failures,
-            stats={"rows": rows, "scenes": len(scenes), "challenging": len({s.token for s in scenes} & challenging),
-                   "samples_per_s": round(rows / seconds, 1) if seconds > 0 else None},
-        )
+
+    def _run_search(self, desc: str, config: ExpandConfig, ctx: RunContext, planner: Planner, scenes: list[Scene],
+                    challenging: set[str], source: str, failures: list[Failure], columns: dict[str, list], poses: list[np.ndarray]) -> dict[str, Any]:
+        """Route-anchored truncated diffusion with the scorer in the loop (planner/search.py); returns the stats."""
+        if not hasattr(planner, "refine_features"):
+            raise TypeError(f"expand: --sampler search needs a planner with features() and refine_features() (got {type(planner).__name__})")
+        settings = SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales),
+                                  tuple(config.search_start_steps), config.search_temperature)
+        anchors = AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales))
+        groups, infeasible, failed = build_groups(scenes, challenging, config.k > 0, config.inter_intents if config.k_inter else [],
+                                                  anchors, SCORER_CONFIG)
+        failures += [Failure(source=source, error=error, scene=token, field="scene") for token, error in failed]
+        bar = ctx.progress(range(len(groups)), desc=desc, total=len(groups), unit="group")
+        done: list[tuple[Group, GroupResult]] = []
+        for b in range(0, len(groups), config.batch_groups):
+            batch = groups[b : b + config.batch_groups]
+            try:
+                done += list(zip(batch, search(planner, batch, settings, ctx.seed, SCORER_CONFIG)))
+            except Exception:  # isolate the bad group(s)
+                for g in batch:
+                    try:
+                        done += list(zip([g], search(planner, [g], settings, ctx.seed, SCORER_CONFIG)))
+                    except Exception as exc:
+                        failures.append(Failure(source=source, error=f"{type(exc).__name__}: {exc}", scene=g.scene.token, field=getattr(exc, "field", None)))
+            bar.update(len(batch))
+        bar.close()
+        for g, res in done:
+            n = len(res.rounds)
+            columns["token"] += [g.scene.token] * n
+            columns["candidate_id"] += [candidate_id(g.scene.token, g.intent, int(r), int(i)) for r, i in zip(res.rounds, res.indices)]
+            columns["intent"] += [g.intent] * n
+            columns["kind"] += [g.kind] * n
+            columns["noise_scale"] += res.scales.tolist()
+            columns["sample_index"] += res.indices.tolist()
+            columns["seed"] += res.seeds.tolist()
+            columns["round"] += res.rounds.tolist()
+            columns["parent"] += res.parents
+            poses.append(res.poses)
+        per_intent: dict[str, dict[str, int]] = {}
+        for g in groups:
+            per_intent.setdefault(f"{g.kind}:{g.intent}", {"groups": 0, "infeasible": 0})["groups"] += 1
+        for _, intent, _ in infeasible:
+            per_intent.setdefault(f"inter:{intent}", {"groups": 0, "infeasible": 0})["infeasible"] += 1
+        return {"groups": len(groups), "scorer_calls": settings.budget * len(done), "intents": dict(sorted(per_intent.items())),
+                "infeasible": [list(x) for x in infeasible]}
 
     @staticmethod
     def _sample_batch(

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
-from typing import Any, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 import torch
@@ -101,9 +101,8 @@ class DiffusionPlanner:
         feats = stack_features([scene_features(s, self.model.feature_cfg, command=i) for s, i in zip(scenes, intents)])
         return {key: torch.from_numpy(v).to(self.device) for key, v in feats.items() if key != "target"}
 
-    @torch.inference_mode()
-    def sample_features(self, feats: dict[str, torch.Tensor], noise: torch.Tensor, noise_scale: float) -> torch.Tensor:
-        """Features of B groups and (B, k, steps + 1, 8, 3) noise -> (B, k, 8, 3) metres/radians (float32)."""
+    def _run_chain(self, feats: dict[str, torch.Tensor], chain: Callable[[Callable[[torch.Tensor, int], torch.Tensor]], torch.Tensor]) -> torch.Tensor:
+        """Encodes the scenes once and runs ``chain(denoise)`` (a reverse chain) -> metres/radians (float32)."""
         command = feats["command"]
         b = command.shape[0]
         with torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
@@ -112,8 +111,37 @@ class DiffusionPlanner:
             def denoise(x: torch.Tensor, t: int) -> torch.Tensor:
                 return self.model(x, torch.full((b,), t, dtype=torch.long, device=x.device), command, ctx).float()
 
-            x = self.sampler.sample(denoise, noise, noise_scale, self.alphas_cumprod)
+            x = chain(denoise)
         return self.normalizer.denormalize(x.float())
+
+    @torch.inference_mode()
+    def sample_features(self, feats: dict[str, torch.Tensor], noise: torch.Tensor, noise_scale: float) -> torch.Tensor:
+        """Features of B groups and (B, k, steps + 1, 8, 3) noise -> (B, k, 8, 3) metres/radians (float32)."""
+        return self._run_chain(feats, lambda denoise: self.sampler.sample(denoise, noise, noise_scale, self.alphas_cumprod))
+
+    @torch.inference_mode()
+    def refine_features(
+        self, feats: dict[str, torch.Tensor], anchors: np.ndarray, start: int, noise_scale: float, seeds: np.ndarray
+    ) -> np.ndarray:
+        """Truncated diffusion from anchors (:meth:`DDIMSampler.sample_from`).
+
+        Args:
+            feats: features of B (scene, intent) groups (:meth:`features`).
+            anchors: (B, k, 8, 3) metres / radians, ego frame.
+            start: DDIM step index the anchors are noised to (2 of 5: from t = 40).
+            noise_scale: multiplier of the anchor noise and the injected noise std.
+            seeds: (B, k) one generator seed per sample.
+        Returns:
+            (B, k, 8, 3) float64 trajectories.
+        """
+        seeds = np.asarray(seeds, dtype=np.int64)
+        anchors = np.asarray(anchors, dtype=np.float64)
+        if anchors.shape[:2] != seeds.shape or anchors.shape[2:] != (NUM_FUTURE, 3):
+            raise ValueError(f"anchors {anchors.shape} and seeds {seeds.shape} must be (B, k, 8, 3) and (B, k)")
+        noise = draw_noise(seeds, self.sampler.num_steps - start + 1, self.device)
+        x0 = self.normalizer.normalize(torch.as_tensor(anchors, dtype=torch.float32, device=self.device))
+        out = self._run_chain(feats, lambda denoise: self.sampler.sample_from(denoise, x0, start, noise, noise_scale, self.alphas_cumprod))
+        return out.double().cpu().numpy()
 
     def sample(self, scenes: Sequence[Scene], intents: Sequence[str], k: int, noise_scale: float, seeds: np.ndarray) -> np.ndarray:
         seeds = np.asarray(seeds, dtype=np.int64)

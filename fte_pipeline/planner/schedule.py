@@ -81,14 +81,44 @@ class DDIMSampler:
         Returns:
             (B, k, 8, 3) normalised trajectories in [-x0_clip, x0_clip].
         """
+        ac, steps = self._schedule(noise_scale, alphas_cumprod)
+        x = noise[:, :, 0] * (noise_scale if self.scale_initial_noise else 1.0)
+        return self._reverse(denoise, x, steps, noise[:, :, 1:], noise_scale, ac)
+
+    def sample_from(self, denoise: Callable[[torch.Tensor, int], torch.Tensor], x0: torch.Tensor, start: int, noise: torch.Tensor,
+                    noise_scale: float, alphas_cumprod: torch.Tensor) -> torch.Tensor:
+        """Truncated chain (DiffusionDrive): noises ``x0`` to DDIM step ``start`` and denoises the rest.
+
+        Args:
+            x0: (B, k, 8, 3) normalised anchors.
+            start: index into the DDIM timesteps (0: the full chain from t = 80 of 5 steps; 2: from t = 40).
+            noise: (B, k, num_steps - start + 1, 8, 3) standard normals: index 0 noises the anchor
+                (``x_t = sqrt(a_t) x0 + sqrt(1 - a_t) noise_scale z``), index i + 1 is step i's injected noise.
+        Returns:
+            (B, k, 8, 3) normalised trajectories in [-x0_clip, x0_clip].
+        """
+        ac, steps = self._schedule(noise_scale, alphas_cumprod)
+        if not 0 <= start < len(steps):
+            raise ValueError(f"start must be in 0..{len(steps) - 1}, got {start}")
+        steps = steps[start:]
+        a = ac[steps[0]]
+        x = math.sqrt(a) * x0.clamp(-self.x0_clip, self.x0_clip) + math.sqrt(1 - a) * noise_scale * noise[:, :, 0]
+        return self._reverse(denoise, x, steps, noise[:, :, 1:], noise_scale, ac)
+
+    def _schedule(self, noise_scale: float, alphas_cumprod: torch.Tensor) -> tuple[list[float], list[int]]:
         if noise_scale < 0:
             raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
         ac = alphas_cumprod.double().tolist()
-        steps = ddim_timesteps(self.num_steps, len(ac))
-        x = noise[:, :, 0] * (noise_scale if self.scale_initial_noise else 1.0)
+        return ac, ddim_timesteps(self.num_steps, len(ac))
+
+    def _reverse(
+        self, denoise: Callable[[torch.Tensor, int], torch.Tensor], x: torch.Tensor, steps: list[int], noise: torch.Tensor,
+        noise_scale: float, ac: list[float],
+    ) -> torch.Tensor:
+        """Reverse steps ``steps`` from x at ``steps[0]``; ``noise[:, :, i]`` is step i's draw."""
         for i, t in enumerate(steps):
             a_prev = ac[steps[i + 1]] if i + 1 < len(steps) else 1.0
-            x = self.step(x, denoise(x, t), ac[t], a_prev, noise[:, :, i + 1], noise_scale)
+            x = self.step(x, denoise(x, t), ac[t], a_prev, noise[:, :, i], noise_scale)
         return x.clamp(-self.x0_clip, self.x0_clip)
 
     def step(self, x: torch.Tensor, eps: torch.Tensor, a: float, a_prev: float, z: torch.Tensor, noise_scale: float) -> torch.Tensor:

@@ -12,6 +12,9 @@ candidates in expand order:
 * ``nc, dac, ddc, tlc, ep, ttc, c, hc, lk, ec`` (NaN where not computable), ``pdms``, ``epdms``, the
   unfiltered v1.1 sub-scores PDMS is built from (``nc_v1, dac_v1, ddc_v1, ep_v1, ttc_v1, c_v1``) and ``sdr``;
 * ``ep_reference``: what EP was normalised against ("pdm_closed" here: the scorer's PDM-Closed reference);
+* ``route``: the route the row was scored under: "scene" (the scene's own) or, for an inter-intent candidate
+  of left / straight / right, the space-joined lane ids of that intent's route
+  (:mod:`fte_pipeline.sources.intent_route`; PDM-Closed on it is the EP reference, its lanes DDC's);
 * ``valid`` (bool) and ``error`` ("" when valid): a bad trajectory (NaN / inf / coordinates beyond the
   scorer's bound) keeps its row with the scorer's documented zero scores (SDR 0) and is also reported as a
   ``Failure``.
@@ -39,8 +42,10 @@ from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
 from fte_pipeline.scene.provenance import drivable_provenance
-from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA
+from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA, with_defaults
+from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS
 from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
+from fte_pipeline.sources.intent_route import SCENE_ROUTE, intent_routes, route_label, scene_with_route
 
 METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
                   "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1", "sdr")
@@ -49,7 +54,7 @@ HUMAN_KIND = "human"
 SCORES_SCHEMA = pa.schema(
     list(CANDIDATE_SCHEMA)
     + [(name, pa.float64()) for name in METRIC_COLUMNS]
-    + [("ep_reference", pa.string()), ("valid", pa.bool_()), ("error", pa.string())]
+    + [("ep_reference", pa.string()), ("route", pa.string()), ("valid", pa.bool_()), ("error", pa.string())]
 )
 
 
@@ -84,20 +89,45 @@ def _human_columns(scene: Scene) -> dict[str, Any]:
         "noise_scale": 0.0,
         "sample_index": -1,
         "seed": -1,
+        "round": -1,
+        "parent": "",
     }
 
 
 def score_scene(
     scene: Scene, candidates: pd.DataFrame, candidate_poses: np.ndarray, config: ScoreConfig, scorer_config: Any
 ) -> pd.DataFrame:
-    """Scores one scene's human GT plus its (K, 8, 3) candidates in one call; returns the K + 1 output rows."""
+    """Scores one scene's human GT plus its (K, 8, 3) candidates; returns the K + 1 output rows.
+
+    Inter-intent candidates of left / straight / right (other than the scene's command) are scored under
+    their intent's route (:func:`~fte_pipeline.sources.intent_route.intent_routes`: its PDM-Closed is the EP
+    reference, its lanes DDC's), one call per intent; everything else, and an intent without a route, in
+    one call under the scene's route. ``route`` records which ("scene" or the intent route's lane ids).
+    """
     poses = np.concatenate([scene.ego.future_poses[None].astype(np.float64), candidate_poses], axis=0)
-    scored = score_with_sdr(scene, poses, config=scorer_config, variant=config.sdr_variant)
+    intents = np.concatenate([[scene.ego.command_name], candidates["intent"].astype(str).to_numpy()])
+    kinds = np.concatenate([[HUMAN_KIND], candidates["kind"].astype(str).to_numpy()])
+    routed = (kinds == "inter") & np.isin(intents, GEOMETRIC_INTENTS) & (intents != scene.ego.command_name)
+    routes = intent_routes(scene) if routed.any() else {}
+    key = np.where(routed, intents, SCENE_ROUTE).astype(object)
+    for intent, ir in routes.items():
+        if ir.route is None or ir.own:
+            key[key == intent] = SCENE_ROUTE
+    parts = []
+    for k in [SCENE_ROUTE] + sorted(set(key) - {SCENE_ROUTE}):
+        rows = np.flatnonzero(key == k)
+        target = scene if k == SCENE_ROUTE else scene_with_route(scene, routes[k])
+        part = score_with_sdr(target, poses[rows], config=scorer_config, variant=config.sdr_variant)
+        part.index = rows
+        part["route"] = SCENE_ROUTE if k == SCENE_ROUTE else route_label(routes[k])
+        parts.append(part)
+    scored = pd.concat(parts).sort_index()
     ids = pd.concat([pd.DataFrame([_human_columns(scene)]), candidates.reset_index(drop=True)], ignore_index=True)
     out = ids[list(CANDIDATE_COLUMNS[:-1])].copy()
     for name in METRIC_COLUMNS:
         out[name] = scored[name].to_numpy(np.float64)
     out["ep_reference"] = scored["ep_reference"].astype(str).to_numpy()
+    out["route"] = scored["route"].astype(str).to_numpy()
     out["valid"] = scored["valid"].to_numpy(bool)
     out["error"] = scored["error"].fillna("").astype(str).to_numpy()
     out["poses"] = list(poses.reshape(len(poses), -1))
@@ -126,7 +156,7 @@ class ScoreStage(Stage):
 
     def run_shard(self, task: ShardTask, config: ScoreConfig, ctx: RunContext) -> ShardResult:
         scene_path, cand_path = task.input_path("ingest"), task.input_path("expand")
-        candidates = pq.read_table(cand_path)
+        candidates = with_defaults(pq.read_table(cand_path))
         missing = [c for c in CANDIDATE_COLUMNS if c not in candidates.column_names]
         if missing:
             raise KeyError(f"{cand_path}: candidates shard lacks columns {missing}")

@@ -4,7 +4,9 @@ Input: ``score`` shards (one row per candidate plus one ``kind="human"`` row per
 ``selected-0000i-of-0000N.parquet``: every input row, in input order, with the score columns unchanged plus
 ``selected`` (bool) and ``drop_reason`` (string, "" when kept). Human GT rows are always kept (they are the GT
 samples). Drop reasons, first failed check wins: ``invalid`` (non-finite poses or score, ``valid`` False from
-the scorer, or no valid human row for the scene), ``unsafe_pdms``, ``below_human``, ``near_human``, ``near_selected:<candidate_id>``, ``cap``.
+the scorer, or no valid human row for the scene), ``intent_geometry`` (an inter-intent candidate whose 4 s end
+pose does not show its intent, :mod:`fte_pipeline.geometry.intent`), ``unsafe_pdms``, ``below_human``,
+``near_human``, ``near_selected:<candidate_id>``, ``cap``.
 Greedy order within a scene: score descending, then ``candidate_id`` ascending.
 """
 
@@ -17,13 +19,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fte_pipeline.geometry.intent import agrees
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.selection.diversity import DISTANCES, greedy_diverse
 from fte_pipeline.selection.safety import safety_reasons
 
 HUMAN_KIND = "human"
+INTER_KIND = "inter"
 INVALID = "invalid"
+WRONG_GEOMETRY = "intent_geometry"
 SCORE_COLUMNS = ("pdms", "epdms")
 REQUIRED_COLUMNS = ("token", "candidate_id", "kind", "poses")
 
@@ -39,6 +44,9 @@ class SelectConfig:
     distance: str = field(default="ade", metadata={"help": "trajectory distance for diversity: ade, fde or max (metres, xy)"})
     margin: float = field(default=1.0, metadata={"help": "metres; candidates within this distance of the GT or a kept one are pruned"})
     max_per_scene: int = field(default=0, metadata={"help": "keep at most this many candidates per scene (0 = no cap)"})
+    intent_geometry: bool = field(
+        default=True, metadata={"help": "drop inter-intent candidates whose 4 s end pose does not show their intent (geometry/intent.py)"}
+    )
 
     def __post_init__(self) -> None:
         if self.score not in SCORE_COLUMNS:
@@ -97,6 +105,10 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
     human_scores = np.where(human_idx >= 0, scores[np.maximum(human_idx, 0)], np.nan)
     tolerance = config.human_tolerance if config.require_not_below_human else None
     reasons[valid] = safety_reasons(scores[valid], human_scores[valid], config.min_score, tolerance)
+    if config.intent_geometry and "intent" in table.column_names:
+        intents = np.array(table.column("intent").to_pylist(), dtype=object)
+        wrong = valid & (kinds == INTER_KIND) & ~agrees(intents, poses[:, -1])
+        reasons[wrong] = WRONG_GEOMETRY
 
     safe = np.flatnonzero(valid & (reasons == ""))
     # greedy order per scene: score descending, then candidate_id ascending

@@ -1,0 +1,188 @@
+"""Expansion benchmark: the paper's DDIM sampler against the search sampler, side by side, on held-out scenes.
+
+Uses a run that went through ``ingest``, ``filter`` and ``train-planner`` (default ``runs/demo``). The scenes
+are those of the planner's validation logs (``train-planner/training.json`` ``val_logs``: the checkpoint never
+trained on them); challenging flags come from the run's ``filter`` shards. Both samplers run through the
+expand stage's own code (``ExpandStage.expand``) with the same checkpoint and the same scorer budget per
+(scene, intent) group (ddim: k = 32 x noise scales 1.0, 1.5; search: rounds of 32 + 16 + 16), then the
+score stage's ``score_scene`` and the select stage's ``select_rows`` with their defaults.
+
+One line per sampler (``sampler=ddim ...``), the search sampler's last and without the prefix:
+``pass95=<share of scored samples with PDMS > 0.95 and >= human> kept_per_scene=<non-GT kept>
+pfde_kept=<mean pairwise FDE of each scene's kept set incl. the human, m, over scenes with a kept expansion>
+inter_scenes=<share of challenging scenes with a kept sample of a non-GT intent> calls_per_scene=<scorer calls>
+s_per_scene=<expand + score wall seconds>``. Before them: the per-intent table (groups, samples, kept), the
+intent-geometry confusion table of the kept samples and their jerk / lateral acceleration against the human's.
+``--pictures DIR`` also draws anchors, rounds and kept samples of three scenes (BEV PNGs).
+
+    .venv/bin/python benchmarks/bench_expansion.py [--run demo] [--threads 1] [--pictures docs/images]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from fte_pipeline.geometry.intent import geometric_intent  # noqa: E402
+from fte_pipeline.planner.expand_stage import ExpandConfig, ExpandStage, _challenging_from_filter  # noqa: E402
+from fte_pipeline.planner.interface import DiffusionPlanner  # noqa: E402
+from fte_pipeline.runner.stage import RunContext  # noqa: E402
+from fte_pipeline.scene.codec import arrow_to_poses  # noqa: E402
+from fte_pipeline.scene.datatypes import Scene  # noqa: E402
+from fte_pipeline.scene.io import read_scenes  # noqa: E402
+from fte_pipeline.scoring.stage import ScoreConfig, _to_table, score_scene  # noqa: E402
+from fte_pipeline.selection.stage import SelectConfig, select_rows  # noqa: E402
+
+SAMPLERS = {
+    "ddim": {"sampler": "ddim", "k": 32, "k_inter": 32, "noise_scales": [1.0, 1.5]},
+    "search": {"sampler": "search", "search_round_sizes": [32, 16, 16]},
+}
+
+
+def held_out(run: Path) -> tuple[list[Scene], set[str], list[str]]:
+    """The scenes of the planner's validation logs, the challenging tokens, the held-out log ids."""
+    val_logs = json.loads((run / "train-planner" / "training.json").read_text())["val_logs"]
+    if not val_logs:
+        raise SystemExit(f"{run}/train-planner/training.json has no val_logs: train with a validation split")
+    scenes = [s for p in sorted((run / "ingest").glob("scenes-*.parquet")) for s in read_scenes(p) if s.log_id in val_logs]
+    challenging: set[str] = set()
+    for p in sorted((run / "filter").glob("filter-*.parquet")):
+        challenging |= _challenging_from_filter(p)
+    return scenes, challenging & {s.token for s in scenes}, val_logs
+
+
+def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], challenging: set[str], run: Path, seed: int):
+    """Expand + score + select of one sampler: (selected frame, expand stats, wall seconds)."""
+    config = ExpandConfig(**SAMPLERS[name])
+    ctx = RunContext(run_dir=run, stage="expand", seed=seed, show_progress=False)
+    start = time.perf_counter()
+    table, failures, stats = ExpandStage().expand(planner, scenes, challenging, config, ctx, source=str(run / "ingest"))
+    cand = table.select([c for c in table.column_names if c != "poses"]).to_pandas()
+    poses = arrow_to_poses(table.column("poses"))
+    by_token = cand.groupby("token", sort=False).indices
+    frames = [score_scene(s, cand.iloc[by_token.get(s.token, [])], poses[by_token.get(s.token, [])], ScoreConfig(),
+                          ScoreConfig().scorer_config()) for s in scenes]
+    seconds = time.perf_counter() - start
+    selected, _ = select_rows(_to_table(frames), SelectConfig())
+    if failures:
+        print(f"# {name}: {len(failures)} failures, e.g. {failures[0].error}")
+    return selected.to_pandas(), stats, seconds
+
+
+def _kinematics(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|longitudinal jerk| (m/s^3) and |lateral acceleration| (m/s^2) of (K, 8, 3) trajectories from t0 (2 Hz)."""
+    xy = np.concatenate([np.zeros((len(poses), 1, 2)), poses[:, :, :2]], axis=1)
+    heading = np.unwrap(np.concatenate([np.zeros((len(poses), 1)), poses[:, :, 2]], axis=1), axis=1)
+    v = np.linalg.norm(np.diff(xy, axis=1), axis=2) / 0.5
+    yaw_rate = np.diff(heading, axis=1) / 0.5
+    jerk = np.abs(np.diff(v, n=2, axis=1)) / 0.25
+    return jerk.ravel(), np.abs(v * yaw_rate).ravel()
+
+
+def figures(name: str, frame: pd.DataFrame, scenes: list[Scene], challenging: set[str], stats: dict) -> str:
+    cand = frame[frame.kind != "human"]
+    human = frame[frame.kind == "human"].set_index("token")
+    human_pdms = cand.token.map(human.pdms)
+    pass95 = float(((cand.pdms > 0.95) & (cand.pdms >= human_pdms)).mean())
+    kept = cand[cand.selected]
+    all_poses = np.stack(frame.poses.to_numpy()).reshape(-1, 8, 3)
+    pfde = []
+    for token, rows in frame[frame.selected].groupby("token"):
+        if len(rows) < 2:
+            continue
+        end = all_poses[rows.index.to_numpy(), -1, :2]
+        d = np.linalg.norm(end[:, None] - end[None], axis=-1)
+        pfde.append(d[np.triu_indices(len(end), 1)].mean())
+    own = {s.token: s.ego.command_name for s in scenes}
+    inter_kept = {t for t, i, k in zip(kept.token, kept.intent, kept.kind) if k == "inter" and i != own[t]}
+    inter = len(inter_kept & challenging) / max(len(challenging), 1)
+    calls = len(cand) / len(scenes)
+    return (f"pass95={pass95:.3f} kept_per_scene={len(kept) / len(scenes):.2f} pfde_kept={np.mean(pfde) if pfde else 0.0:.2f} "
+            f"inter_scenes={inter:.2f} calls_per_scene={calls:.1f}")
+
+
+def tables(name: str, frame: pd.DataFrame) -> None:
+    cand = frame[frame.kind != "human"].copy()
+    print(f"# {name}: per (kind, intent): groups (scenes), samples, kept")
+    per = cand.groupby(["kind", "intent"]).agg(scenes=("token", "nunique"), samples=("token", "size"), kept=("selected", "sum"))
+    print(per.to_string())
+    kept = cand[cand.selected]
+    if len(kept):
+        geo = geometric_intent(np.stack(kept.poses.to_numpy()).reshape(-1, 8, 3)[:, -1])
+        print(f"# {name}: intent-geometry confusion of the kept samples (rows: label, columns: 4 s geometry)")
+        print(pd.crosstab([kept.kind.to_numpy(), kept.intent.to_numpy()], geo, rownames=["kind", "intent"], colnames=["geometry"]).to_string())
+        human = np.stack(frame[frame.kind == "human"].poses.to_numpy()).reshape(-1, 8, 3)
+        kj, kl = _kinematics(np.stack(kept.poses.to_numpy()).reshape(-1, 8, 3))
+        hj, hl = _kinematics(human)
+        q = [50, 90, 99]
+        print(f"# {name}: |jerk| m/s^3 p50/p90/p99 kept {np.percentile(kj, q).round(2).tolist()} human {np.percentile(hj, q).round(2).tolist()}; "
+              f"|lat acc| m/s^2 kept {np.percentile(kl, q).round(2).tolist()} human {np.percentile(hl, q).round(2).tolist()}")
+
+
+def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: Path) -> None:
+    """Anchors, rounds and kept samples of three scenes with kept inter-intent or many kept samples."""
+    from fte_pipeline.planner.anchors import build_anchors
+    from fte_pipeline.visualization.bev import plot_scene
+    import matplotlib.pyplot as plt
+
+    by_token = {s.token: s for s in scenes}
+    kept = frame[frame.selected & (frame.kind != "human")]
+    order = kept.groupby("token").agg(n=("token", "size"), inter=("kind", lambda k: (k == "inter").sum())).sort_values(["inter", "n"], ascending=False)
+    out.mkdir(parents=True, exist_ok=True)
+    for j, token in enumerate(order.index[:3]):
+        scene = by_token[token]
+        rows = frame[frame.token == token]
+        poses = np.stack(rows.poses.to_numpy()).reshape(-1, 8, 3)
+        anchors = build_anchors(scene, scene.route, [-0.5, 0.0, 0.5], [0.2, 0.4, 0.6, 0.8, 1.0], [0.8, 1.0, 1.2]).poses
+        fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
+        plot_scene(scene, anchors, ax=axes[0], colors="#7f7f7f", title="anchors (own intent)")
+        colours = np.array(["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728"])[np.clip(rows["round"].to_numpy(), 0, 3)]
+        plot_scene(scene, poses, ax=axes[1], colors=list(colours), title="rounds 0 / 1 / 2 (blue / orange / green)")
+        sel = rows.selected.to_numpy() & (rows.kind.to_numpy() != "human")
+        intent_colour = {"left": "#1f77b4", "straight": "#2ca02c", "right": "#9467bd", "unknown": "#7f7f7f"}
+        plot_scene(scene, poses[sel], ax=axes[2], colors=[intent_colour[i] for i in rows.intent[sel]],
+                   title=f"kept: {sel.sum()} (left blue, straight green, right purple)")
+        fig.tight_layout()
+        fig.savefig(out / f"search_bev_{j}.png", dpi=60)
+        plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", default="demo", help="run under runs/ with ingest, filter and train-planner done")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pictures", default="", help="folder for the BEV pictures of the search sampler (empty: none)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    run = REPO / "runs" / args.run
+    scenes, challenging, logs = held_out(run)
+    planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
+    print(f"# {len(scenes)} held-out scenes from {len(logs)} validation logs {logs}, {len(challenging)} challenging")
+    lines = {}
+    for name in ("ddim", "search"):
+        frame, stats, seconds = run_sampler(name, planner, scenes, challenging, run, args.seed)
+        tables(name, frame)
+        if name == "search":
+            print(f"# search: infeasible intents: {len(stats.get('infeasible', []))}; groups per intent: {stats.get('intents')}")
+            if args.pictures:
+                pictures(Path(args.pictures), frame, scenes, run)
+        lines[name] = f"sampler={name} " + figures(name, frame, scenes, challenging, stats) + f" s_per_scene={seconds / len(scenes):.2f}"
+    print(lines["ddim"])
+    print(lines["search"].removeprefix("sampler=search "))
+
+
+if __name__ == "__main__":
+    main()

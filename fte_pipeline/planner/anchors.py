@@ -1,0 +1,147 @@
+"""Route-consistent anchor trajectories of one (scene, intent) from the map, for the search sampler.
+
+Paths: the intent's route centerline shifted by each of ``offsets`` (metres, left positive), and the
+adjacent same-direction lanes of the route's first lane (lane changes,
+:func:`~fte_pipeline.sources.intent_route.lane_change_centerline`). The ego's own lateral offset from a path
+fades out over ``BLEND_S`` seconds (smoothstep), so every anchor starts at the ego.
+Speed profiles: PDM-Closed-style targets (``speed_fractions`` x the fallback speed limit, 15 m/s; our
+maps carry none) approached from the ego's speed at +1.5 / -3.0 m/s^2 (PDM-Closed's IDM limits), and
+the human's own arc-length profile scaled by each of ``human_scales``. On each path a profile is then
+followed behind the objects ahead (IDM interaction term with PDM-Closed's constants: objects on the path
+at t0 moving at their along-path t0 speed): ``a = min(a_profile, 1.5 (1 - (s* / gap)^2))``, ``s* = 1 m +
+1.5 s v + v dv / (2 sqrt(1.5 x 3))``, at most ``-BRAKE_MAX``; with nothing ahead the profile is kept exactly.
+Anchors = paths x profiles,
+(A, 8, 3) x, y, heading at 0.5 ... 4.0 s in the ego rear-axle frame at t0, vectorised over anchors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fte_pipeline.geometry.se2 import wrap_angle
+from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
+from fte_pipeline.sources.intent_route import lane_change_centerline
+
+DT = 0.1
+BLEND_S = 3.0
+ACCEL_MAX = 1.5
+DECEL_MAX = 3.0
+FALLBACK_SPEED_LIMIT = 15.0
+BRAKE_MAX = 4.0  # m/s^2, the hardest IDM braking of an anchor
+IDM_MIN_GAP = 1.0
+IDM_HEADWAY = 1.5
+#: rear axle -> front bumper and half width of the ego box, m (NAVSIM's vehicle parameters).
+EGO_FRONT = 2.588 + 1.461
+EGO_HALF_WIDTH = 1.1485
+_FINE = np.round(np.arange(0, EGO_FUTURE_TIMES[-1] + DT / 2, DT), 6)  # 0 .. 4 s
+_OUT = np.searchsorted(_FINE, EGO_FUTURE_TIMES - 1e-9)  # indices of 0.5 .. 4.0 s
+
+
+@dataclass
+class Anchors:
+    """``poses`` (A, 8, 3) and one ``name`` per anchor ("<path>|<profile>", e.g. "route+0.5|v0.6", "left-lane|h1.2")."""
+
+    poses: np.ndarray
+    names: list[str]
+
+
+def speed_profiles(scene: Scene, fractions: list[float], human_scales: list[float]) -> tuple[np.ndarray, list[str]]:
+    """(P, 41) arc length travelled at 0 .. 4 s every 0.1 s, metres, and the profile names."""
+    v0 = float(np.hypot(*scene.ego.velocity))
+    targets = np.asarray(fractions, dtype=np.float64) * FALLBACK_SPEED_LIMIT
+    v = np.full(len(targets), v0)
+    s = np.zeros((len(targets), len(_FINE)))
+    for i in range(1, len(_FINE)):
+        v = v + np.clip(targets - v, -DECEL_MAX * DT, ACCEL_MAX * DT)
+        s[:, i] = s[:, i - 1] + v * DT
+    future = np.concatenate([np.zeros((1, 2)), np.asarray(scene.ego.future_poses)[:, :2]])
+    human_s = np.interp(_FINE, np.concatenate([[0.0], EGO_FUTURE_TIMES]), np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(future, axis=0), axis=1))]))
+    scaled = np.asarray(human_scales, dtype=np.float64)[:, None] * human_s[None]
+    names = [f"v{f:g}" for f in fractions] + [f"h{c:g}" for c in human_scales]
+    return np.concatenate([s, scaled]), names
+
+
+def _leads(scene: Scene, path: np.ndarray, arc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Along-path position of the rear (M,) and along-path speed (M,) of the t0 objects on a (C, 3) path, ahead of the ego."""
+    ag = scene.agents
+    at0 = np.asarray(ag.valid[:, AGENT_T0_INDEX], dtype=bool)
+    if not at0.any():
+        return np.zeros(0), np.zeros(0)
+    centres = ag.poses[at0, AGENT_T0_INDEX, :2]
+    d = np.linalg.norm(centres[:, None] - path[None, :, :2], axis=-1)  # (M, C)
+    j = np.argmin(d, axis=1)
+    dist = d[np.arange(len(j)), j]
+    half_len, half_w = ag.sizes[at0, 0] / 2, ag.sizes[at0, 1] / 2
+    tangent = np.stack([np.cos(path[j, 2]), np.sin(path[j, 2])], axis=1)
+    speed = np.maximum(np.einsum("mc,mc->m", ag.velocities[at0, AGENT_T0_INDEX], tangent), 0.0)
+    rear = arc[j] - half_len
+    on = (dist <= EGO_HALF_WIDTH + half_w) & (rear > 0.0)
+    return rear[on], speed[on]
+
+
+def _behind_leads(s_free: np.ndarray, rear: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """(P, 41) arc lengths of the free profiles ``s_free`` followed behind leads (IDM interaction term, see the module docstring)."""
+    if len(rear) == 0:
+        return s_free
+    v_free = np.diff(s_free, axis=1) / DT  # (P, 40) speed over each step
+    sqrt_ab = np.sqrt(ACCEL_MAX * DECEL_MAX)
+    s = np.zeros_like(s_free)
+    v = v_free[:, 0].copy()
+    for i in range(1, s_free.shape[1]):
+        t = _FINE[i - 1]
+        ahead = rear[None] + speed[None] * t - s[:, i - 1 : i] - EGO_FRONT  # (P, M)
+        k = np.argmin(ahead, axis=1)
+        gap = np.maximum(ahead[np.arange(len(k)), k], 0.1)
+        dv = v - speed[k]
+        s_star = IDM_MIN_GAP + v * IDM_HEADWAY + v * dv / (2 * sqrt_ab)
+        a_free = (v_free[:, i - 1] - v) / DT if i > 1 else np.zeros(len(v))
+        a = np.maximum(np.minimum(a_free, ACCEL_MAX * (1 - (np.maximum(s_star, 0) / gap) ** 2)), -BRAKE_MAX)
+        v = np.maximum(v + a * DT, 0.0)
+        s[:, i] = s[:, i - 1] + v * DT
+    return s
+
+
+def _follow(scene: Scene, path: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
+    """(P, 8, 3) poses along a (C, 3) path following the free profiles ``s`` (P, 41) behind the leads, shifted
+    ``offset`` m left, blended from the ego."""
+    xy = path[:, :2]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    heading = np.unwrap(path[:, 2])
+    normal0 = np.array([-np.sin(heading[0]), np.cos(heading[0])])
+    d0 = float(-xy[0] @ normal0)  # the ego's lateral offset from the path start
+    w = np.clip(_FINE / BLEND_S, 0.0, 1.0)
+    lateral = offset + (d0 - offset) * (1.0 - w * w * (3.0 - 2.0 * w))  # (41,)
+    sc = np.clip(_behind_leads(s, *_leads(scene, path, arc)), 0.0, arc[-1])
+    h = np.interp(sc, arc, heading)
+    px, py = np.interp(sc, arc, xy[:, 0]), np.interp(sc, arc, xy[:, 1])
+    x = px - np.sin(h) * lateral[None]
+    y = py + np.cos(h) * lateral[None]
+    dx, dy = np.gradient(x, DT, axis=1), np.gradient(y, DT, axis=1)
+    moving = np.hypot(dx, dy) > 0.2
+    yaw = np.where(moving, np.arctan2(dy, dx), h)
+    return np.stack([x, y, wrap_angle(yaw)], axis=-1)[:, _OUT]
+
+
+def build_anchors(
+    scene: Scene, route: Route, offsets: list[float], fractions: list[float], human_scales: list[float]
+) -> Anchors:
+    """Anchors of one intent's ``route`` (see the module docstring); empty (0, 8, 3) when the route has no centerline."""
+    centerline = np.asarray(route.centerline, dtype=np.float64).reshape(-1, 3)
+    if len(centerline) < 2:
+        return Anchors(np.zeros((0, len(EGO_FUTURE_TIMES), 3)), [])
+    paths = [(f"route{o:+g}", centerline, o) for o in offsets]
+    m = scene.map
+    index = m.lane_index()
+    first = index.get(str(route.lane_ids[0])) if len(route.lane_ids) else None
+    if first is not None:
+        for side, nb in (("left", m.lane_left_neighbors[first]), ("right", m.lane_right_neighbors[first])):
+            if nb >= 0:
+                line = lane_change_centerline(scene, first, int(nb))
+                if len(line) >= 2:
+                    paths.append((f"{side}-lane", line, 0.0))
+    s, profile_names = speed_profiles(scene, fractions, human_scales)
+    poses = np.concatenate([_follow(scene, p, o, s) for _, p, o in paths])
+    names = [f"{pn}|{sn}" for pn, _, _ in paths for sn in profile_names]
+    return Anchors(poses, names)
