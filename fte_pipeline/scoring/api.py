@@ -13,19 +13,20 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
-from fte_pipeline.scoring import aggregate
+from fte_pipeline.scoring import aggregate, scene_cache
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext, ScoringInputError, build_context
 from fte_pipeline.scoring.metrics.evaluate import raw_metrics
 from fte_pipeline.scoring.simulation import interpolate_poses, simulate, simulate_poses
 
 __all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_columns", "score_human", "simulate_candidates",
-           "scene_context", "SCORE_COLUMNS"]
+           "scene_context", "scene_entry", "SCORE_COLUMNS"]
 
 SCORE_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
                  "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1")
@@ -57,10 +58,34 @@ _CONTEXTS: _LRU = _LRU()
 _BASELINES: _LRU = _LRU()
 
 
-def scene_context(scene: Scene, config: ScorerConfig | None = None) -> SceneContext:
-    """The cached per-scene structures (raises ScoringInputError for unscorable scenes)."""
+def scene_context(scene: Scene | str, config: ScorerConfig | None = None, cache_dir: str | Path | None = None) -> SceneContext:
+    """The per-scene structures, from memory (LRU), else from the persistent cache ``cache_dir``
+    (:mod:`scene_cache`, its baselines installed too), else built from ``scene``.
+
+    Raises:
+        ScoringInputError: unscorable scene.
+        KeyError: ``scene`` is a token that is neither in memory nor (current) in ``cache_dir``.
+    """
     config = config or ScorerConfig()
-    return _CONTEXTS.get_or((scene.token, config), config.pdm_cache_size, lambda: build_context(scene, config))
+    token = scene if isinstance(scene, str) else scene.token
+
+    def make() -> SceneContext:
+        loaded = None if cache_dir is None else scene_cache.load(cache_dir, token, config)
+        if loaded is not None:
+            _BASELINES.get_or((token, config), config.pdm_cache_size, lambda: dict(loaded[1]))
+            return loaded[0]
+        if isinstance(scene, str):
+            raise KeyError(f"scene {token}: not in the scorer's memory nor in the scene cache {cache_dir}")
+        return build_context(scene, config)
+
+    return _CONTEXTS.get_or((token, config), config.pdm_cache_size, make)
+
+
+def scene_entry(scene: Scene, config: ScorerConfig | None = None) -> tuple[SceneContext, dict[str, dict]]:
+    """(context, raw metrics of every baseline rollout) of ``scene``: what :func:`scene_cache.save` stores."""
+    config = config or ScorerConfig()
+    ctx = scene_context(scene, config)
+    return ctx, dict(_baselines(scene, ctx, config, need_pdm_closed=True))
 
 
 def simulate_candidates(scene: Scene, candidates: np.ndarray, config: ScorerConfig | None = None) -> np.ndarray:
@@ -70,15 +95,17 @@ def simulate_candidates(scene: Scene, candidates: np.ndarray, config: ScorerConf
     return simulate_poses(np.asarray(candidates, dtype=np.float64), ctx.start)
 
 
-def _baselines(scene: Scene, ctx: SceneContext, config: ScorerConfig, need_pdm_closed: bool) -> dict[str, dict]:
+def _baselines(scene: Scene | str, ctx: SceneContext, config: ScorerConfig, need_pdm_closed: bool) -> dict[str, dict]:
     """Raw metrics (scalars) of the per-scene baseline rollouts, simulated and scored together and cached per
     (token, config): "pdm_closed" / "pdm_closed_v1" (the HEAD / v1.1 EP references, each planned with its
     version's rules) and "human" (the logged future, for the penalty filter); all scored without history
     (HC 1), as NAVSIM does."""
-    key = (scene.token, config)
+    key = (ctx.token, config)
     cached = _BASELINES.get_or(key, config.pdm_cache_size, dict)
     wanted = (("pdm_closed", need_pdm_closed), ("pdm_closed_v1", need_pdm_closed), ("human", config.human_penalty_filter))
     missing = [name for name, need in wanted if need and name not in cached]
+    if missing and isinstance(scene, str):
+        raise KeyError(f"scene {scene}: baselines {missing} are not cached; score it with its Scene")
     if missing:
         from fte_pipeline.scoring.pdm_closed import pdm_closed_paths
 
@@ -135,18 +162,21 @@ def score_trajectories(*args, **kwargs) -> pd.DataFrame:
 
 
 def score_columns(
-    scene: Scene,
+    scene: Scene | str,
     candidates: np.ndarray,
     reference: np.ndarray | None = None,
     config: ScorerConfig | None = None,
     *,
     previous_states: np.ndarray | None = None,
     previous_dt: float = 0.5,
+    cache_dir: str | Path | None = None,
 ) -> dict[str, np.ndarray]:
     """Scores (K, 8, 3) ego-frame candidates (x, y, heading at 0.5..4.0 s, rear axle) of ``scene``; returns
     the module docstring's columns as (K,) arrays (no DataFrame: the per-call path of the reward server).
 
     Args:
+        scene: the Scene, or only its token when its structures are in memory or in ``cache_dir``.
+        cache_dir: a persistent scene cache (:mod:`scene_cache`) read, never written, on a memory miss.
         reference: (8, 3) EP normalisation reference (both versions); None -> PDM-Closed, planned per NAVSIM
             version (v1.1 rules for ``ep_v1`` / PDMS, HEAD rules for ``ep`` / EPDMS), cached per token.
         previous_states: (K, 41, 11) simulated states of the same candidates' previous-frame rollouts
@@ -154,22 +184,24 @@ def score_columns(
     Raises:
         ValueError: candidates not shaped (K, 8, 3) / reference not (8, 3).
         ScoringInputError: the scene has no drivable area or no route centerline.
+        KeyError: ``scene`` is a token whose structures are not cached.
     """
     config = config or ScorerConfig()
+    token = scene if isinstance(scene, str) else scene.token
     cand = np.asarray(candidates, dtype=np.float64)
     if cand.ndim != 3 or cand.shape[1:] != (NUM_FUTURE, 3):
-        raise ValueError(f"scene {scene.token}: candidates must be shaped (K, {NUM_FUTURE}, 3), got {cand.shape}")
+        raise ValueError(f"scene {token}: candidates must be shaped (K, {NUM_FUTURE}, 3), got {cand.shape}")
     if reference is not None:
         reference = np.asarray(reference, dtype=np.float64)
         if reference.shape != (NUM_FUTURE, 3) or not np.isfinite(reference).all():
             raise ValueError(
-                f"scene {scene.token}: reference must be a finite ({NUM_FUTURE}, 3) array, got {reference.shape}"
+                f"scene {token}: reference must be a finite ({NUM_FUTURE}, 3) array, got {reference.shape}"
             )
     if previous_states is not None and np.shape(previous_states) != (len(cand), 41, 11):
         raise ValueError(
-            f"scene {scene.token}: previous_states must be ({len(cand)}, 41, 11), got {np.shape(previous_states)}"
+            f"scene {token}: previous_states must be ({len(cand)}, 41, 11), got {np.shape(previous_states)}"
         )
-    ctx = scene_context(scene, config)
+    ctx = scene_context(scene, config, cache_dir)
     valid, errors = _validate_rows(cand)
     k = len(cand)
     data = {c: np.zeros(k) for c in SCORE_COLUMNS}

@@ -197,12 +197,13 @@ class ScoringService:
     thread-safe); for more throughput run several servers, as the released one runs gunicorn workers.
     """
 
-    def __init__(self, store: SceneStore, variant: str = "pdms", scorer_config: Any = None):
+    def __init__(self, store: SceneStore, variant: str = "pdms", scorer_config: Any = None,
+                 cache_dir: str | Path | None = None):
         from fte_pipeline.scoring.config import ScorerConfig
 
         if variant not in SDR_VARIANTS:
             raise ValueError(f"unknown SDR variant {variant!r}; known: {sorted(SDR_VARIANTS)}")
-        self.store, self.variant = store, variant
+        self.store, self.variant, self.cache_dir = store, variant, cache_dir
         self.config = scorer_config or ScorerConfig()
         c = self.config
         self.weights = [c.weight_ep, c.weight_ttc, c.weight_lk, c.weight_hc, c.weight_ec]
@@ -212,13 +213,14 @@ class ScoringService:
         from fte_pipeline.scoring.api import ScoringInputError, score_columns
 
         token, poses, verbose = parse_request(body, group)
-        try:
-            scene = self.store.get(token)
-        except KeyError:
-            raise RequestError(HTTPStatus.NOT_FOUND, f"unknown token {token!r} ({len(self.store)} scenes served)") from None
+        if token not in self.store:
+            raise RequestError(HTTPStatus.NOT_FOUND, f"unknown token {token!r} ({len(self.store)} scenes served)")
         try:
             with self._lock:
-                table = score_columns(scene, poses, config=self.config)
+                try:  # from memory or the persistent scene cache, without decoding the scene
+                    table = score_columns(token, poses, config=self.config, cache_dir=self.cache_dir)
+                except KeyError:  # not cached (or stale): decode the scene and build its structures
+                    table = score_columns(self.store.get(token), poses, config=self.config)
         except ScoringInputError as exc:
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"scene {token} cannot be scored: {exc}") from exc
         table["sdr"] = spanning_driving_reward(table, self.variant)
@@ -326,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sdr-variant", choices=sorted(SDR_VARIANTS), default="pdms", help="what pdms_scaled is (default pdms)")
     parser.add_argument("--cache-size", type=int, default=256,
                         help="scenes kept in memory (LRU), decoded and with their scorer structures (~2-5 MB each)")
+    parser.add_argument("--scene-cache", default=None,
+                        help="persistent scene cache folder (default: the run's score/cache, written by `fte score`)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -336,8 +340,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     store = SceneStore(shards, cache_size=args.cache_size)
     from fte_pipeline.scoring.config import ScorerConfig
+    from fte_pipeline.scoring.stage import CACHE_FOLDER
 
-    service = ScoringService(store, args.sdr_variant, ScorerConfig(pdm_cache_size=args.cache_size))
+    cache_dir = Path(args.scene_cache) if args.scene_cache else Path(args.runs_root) / args.run / "score" / CACHE_FOLDER
+    if not cache_dir.is_dir():
+        log.info("no scene cache at %s: scenes are built on their first request (run `fte score` to write it)", cache_dir)
+        cache_dir = None
+    service = ScoringService(store, args.sdr_variant, ScorerConfig(pdm_cache_size=args.cache_size), cache_dir)
     server = make_server(service, args.host, args.port)
     host, port = server.server_address[:2]
     log.info("serving %d scenes from %d shards on http://%s:%d (POST /score, POST /score_group, GET /ping)", len(store), len(shards), host, port)

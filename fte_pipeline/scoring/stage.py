@@ -23,6 +23,11 @@ The manifest summary's ``human_dac_per_source`` gives, per source dataset and dr
 (:mod:`fte_pipeline.scene.provenance`), the fraction of scenes whose logged GT passes DAC (unfiltered
 ``dac_v1``); below 1 it points at map defects rather than bad driving.
 
+With ``scene_cache`` (default), each scored scene's scorer structures (map indices, observations, both
+PDM-Closed references, baseline metrics) are also written to ``cache/<hash of token>.npz``
+(:mod:`fte_pipeline.scoring.scene_cache`; skipped when a current entry exists, rebuilt when stale), so
+``fte serve-scorer --run`` answers at full speed from its first request.
+
 A scene the scorer rejects (no drivable area / route: ``ScoringInputError``) or that fails otherwise gets no
 rows and one ``Failure``; candidates whose token is not in the scene shard are reported the same way.
 """
@@ -44,12 +49,16 @@ from fte_pipeline.scene.io import read_scene_tokens, read_scenes
 from fte_pipeline.scene.provenance import drivable_provenance
 from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA, with_defaults
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS
+from fte_pipeline.scoring import scene_cache
+from fte_pipeline.scoring.api import scene_entry
 from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
 from fte_pipeline.sources.intent_route import SCENE_ROUTE, intent_routes, route_label, scene_with_route
 
 METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
                   "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1", "sdr")
 HUMAN_KIND = "human"
+#: Sub-folder of the stage folder holding the persistent per-scene scorer cache (``scene_cache.cache_path``).
+CACHE_FOLDER = "cache"
 
 SCORES_SCHEMA = pa.schema(
     list(CANDIDATE_SCHEMA)
@@ -68,6 +77,11 @@ class ScoreConfig:
     )
     human_penalty_filter: bool = field(
         default=True, metadata={"help": "EPDMS human penalty filter of NAVSIM HEAD (ScorerConfig.human_penalty_filter)"}
+    )
+    scene_cache: bool = field(
+        default=True,
+        metadata={"help": "write each scored scene's scorer structures to score/cache/ (scoring.scene_cache), which "
+                          "`fte serve-scorer --run` loads instead of rebuilding scenes"},
     )
 
     def __post_init__(self) -> None:
@@ -165,6 +179,7 @@ class ScoreStage(Stage):
         by_token = cand_frame.groupby("token", sort=False).indices
         scorer_config = config.scorer_config()
         tokens = read_scene_tokens(scene_path)
+        cache_dir = ctx.stage_dir / CACHE_FOLDER
         failures: list[Failure] = []
         frames: list[pd.DataFrame] = []
         for token in sorted(set(by_token) - set(tokens)):
@@ -182,6 +197,8 @@ class ScoreStage(Stage):
                 continue
             for cid, error in zip(out["candidate_id"][~out["valid"]], out["error"][~out["valid"]]):
                 failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
+            if config.scene_cache and not scene_cache.is_current(cache_dir, scene.token, scorer_config):
+                scene_cache.save(cache_dir, *scene_entry(scene, scorer_config), scorer_config)
             counts["scored_scenes"] += 1
             dac_key = f"{scene.source}/{drivable_provenance(scene.map)}"
             scenes_dac = human_dac.setdefault(dac_key, [0, 0])
