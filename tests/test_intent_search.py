@@ -150,3 +150,31 @@ def test_inter_intent_export_prompt_carries_the_intent(scenes):
     prompt = facts.prompt_for(other)
     assert f"intent (string): {INTENT_TEXT[other]}\n" in prompt and f"intent (string): {INTENT_TEXT[own]}\n" not in prompt
     assert prompt.replace(INTENT_TEXT[other], INTENT_TEXT[own], 1) == facts.prompt  # only the command differs
+
+
+def test_export_rescore_uses_the_inter_intent_route(scenes):
+    """The export's answer re-score scores an inter-intent sample under its intent's route, like the score stage."""
+    from export_fixtures import answer_json
+    from fte_pipeline.export.answer_check import answer_scores
+    from fte_pipeline.export.stage import ExportConfig, ExportStage, _SceneFacts
+    from fte_pipeline.export.trajectory_text import navtrain_stats, trajectory_to_text
+
+    stats, config = navtrain_stats(), ExportConfig(rescore_metric="pdms")
+    differing = 0
+    for scene in scenes:
+        for intent, ir in intent_routes(scene).items():
+            if ir.route is None or ir.own:
+                continue
+            answers = [answer_json(trajectory_to_text(p, stats)) for p in build_anchors(scene, ir.route, **OPTS).poses[::4]]
+            on_route = answer_scores(scene_with_route(scene, ir), answers, stats, "pdms") > config.rescore_min
+            on_scene = answer_scores(scene, answers, stats, "pdms") > config.rescore_min
+            records = [{"id": scene.token, "candidate_id": f"c{j}", "kind": "inter", "conversations": [{}, {"value": a}]}
+                       for j, a in enumerate(answers)]
+            facts = {scene.token: _SceneFacts({}, "camera", "", scene.ego.future_poses, scene.source, scene.license, scene)}
+            report = {"checked_human": 0, "checked_expansions": 0, "human_at_or_below": 0, "dropped": []}
+            kept = ExportStage._rescore(records, facts, stats, config, "test", [], report, {r["candidate_id"]: intent for r in records})
+            assert [r["candidate_id"] for r in kept] == [r["candidate_id"] for r, ok in zip(records, on_route) if ok]
+            differing += int((on_route != on_scene).any())
+        if differing >= 2:
+            break
+    assert differing >= 2

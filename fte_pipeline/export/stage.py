@@ -53,6 +53,7 @@ from fte_pipeline.runner.manifest import MANIFEST_NAME, load_manifest
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
+from fte_pipeline.sources.intent_route import intent_routes, route_label, scene_with_route, scoring_route
 from fte_pipeline.sources.licenses import dataset_license
 from fte_pipeline.scene.datatypes import COMMANDS, Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
@@ -286,7 +287,9 @@ class ExportStage(Stage):
                 entry = sources.setdefault(f.source, {"scenes": 0, **asdict(dataset_license(f.source, str(cot_path), "source"))})
                 entry["scenes"] += 1
             records = self._sft_records(cot, facts, stats, str(cot_path), failures)
-            records = self._rescore(records, facts, stats, config, str(cot_path), failures, rescore)
+            inter = {c: str(i) for c, k, i in zip(cot.column("candidate_id").to_pylist(), cot.column("kind").to_pylist(),
+                     cot.column("intent").to_pylist() if "intent" in cot.column_names else [""] * cot.num_rows) if k == INTER_KIND}
+            records = self._rescore(records, facts, stats, config, str(cot_path), failures, rescore, inter)
             for r in records:
                 sft_counts["human" if r["kind"] == HUMAN_KIND else "expansion"] += 1
                 row_views[r["view"]] += 1
@@ -410,26 +413,35 @@ class ExportStage(Stage):
     @staticmethod
     def _rescore(
         records: list[dict], facts: dict[str, _SceneFacts], stats: TrajectoryStats, config: ExportConfig,
-        source: str, failures: list[Failure], report: dict,
+        source: str, failures: list[Failure], report: dict, inter_intents: dict[str, str] | None = None,
     ) -> list[dict]:
         """The records whose answer, as the reward reads it, passes ``rescore_min`` (human GT rows always stay).
 
-        Scores every answer's parsed, de-normalized trajectory with ``rescore_metric`` (one scorer call per scene);
+        Scores every answer's parsed, de-normalized trajectory with ``rescore_metric`` (one scorer call per scene
+        and route: an inter-intent sample, ``inter_intents`` candidate_id -> intent, under its intent's route as the
+        score stage did);
         adds the counts and every dropped expansion to ``report``.
         """
         if config.rescore_metric == "none":
             return records
+        inter_intents = inter_intents or {}
         by_token: dict[str, list[dict]] = defaultdict(list)
         for r in records:
             by_token[r["id"]].append(r)
         kept = []
         for token, rows in by_token.items():
-            try:
-                scores = answer_scores(facts[token].scene, [r["conversations"][1]["value"] for r in rows], stats,
-                                       config.rescore_metric)
-            except ScoringInputError as exc:
-                failures.append(Failure(source, f"answers cannot be re-scored: {exc}", scene=token, field="answer"))
-                scores = np.full(len(rows), -np.inf)
+            scene = facts[token].scene
+            routes = intent_routes(scene) if any(r["candidate_id"] in inter_intents for r in rows) else {}
+            target = [scoring_route(scene, r["kind"], inter_intents.get(r["candidate_id"], ""), routes) for r in rows]
+            scores = np.full(len(rows), -np.inf)
+            for key in dict.fromkeys(route_label(t) for t in target):  # the scene's route, then each intent route
+                part = [j for j, t in enumerate(target) if route_label(t) == key]
+                routed = target[part[0]]
+                try:
+                    scores[part] = answer_scores(scene if routed is None else scene_with_route(scene, routed),
+                                                 [rows[j]["conversations"][1]["value"] for j in part], stats, config.rescore_metric)
+                except ScoringInputError as exc:
+                    failures.append(Failure(source, f"answers cannot be re-scored: {exc}", scene=token, field="answer"))
             for r, score in zip(rows, scores):
                 human = r["kind"] == HUMAN_KIND
                 report["checked_human" if human else "checked_expansions"] += 1

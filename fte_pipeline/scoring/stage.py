@@ -52,7 +52,7 @@ from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS
 from fte_pipeline.scoring import scene_cache
 from fte_pipeline.scoring.api import scene_entry
 from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
-from fte_pipeline.sources.intent_route import SCENE_ROUTE, intent_routes, route_label, scene_with_route
+from fte_pipeline.sources.intent_route import SCENE_ROUTE, intent_routes, route_label, scene_with_route, scoring_route
 
 METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
                   "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1", "sdr")
@@ -121,12 +121,8 @@ def score_scene(
     poses = np.concatenate([scene.ego.future_poses[None].astype(np.float64), candidate_poses], axis=0)
     intents = np.concatenate([[scene.ego.command_name], candidates["intent"].astype(str).to_numpy()])
     kinds = np.concatenate([[HUMAN_KIND], candidates["kind"].astype(str).to_numpy()])
-    routed = (kinds == "inter") & np.isin(intents, GEOMETRIC_INTENTS) & (intents != scene.ego.command_name)
-    routes = intent_routes(scene) if routed.any() else {}
-    key = np.where(routed, intents, SCENE_ROUTE).astype(object)
-    for intent, ir in routes.items():
-        if ir.route is None or ir.own:
-            key[key == intent] = SCENE_ROUTE
+    routes = intent_routes(scene) if ((kinds == "inter") & np.isin(intents, GEOMETRIC_INTENTS)).any() else {}
+    key = np.array([SCENE_ROUTE if scoring_route(scene, k, i, routes) is None else i for k, i in zip(kinds, intents)], dtype=object)
     parts = []
     for k in [SCENE_ROUTE] + sorted(set(key) - {SCENE_ROUTE}):
         rows = np.flatnonzero(key == k)

@@ -170,3 +170,10 @@ def route_label(intent: IntentRoute | None) -> str:
     if intent is None or intent.own or intent.route is None:
         return SCENE_ROUTE
     return " ".join(str(x) for x in intent.route.lane_ids)
+
+
+def scoring_route(scene: Scene, kind: str, intent: str, routes: dict[str, IntentRoute]) -> IntentRoute | None:
+    """The intent route a candidate is scored under: an inter-intent ``kind`` of left / straight / right other
+    than the scene's command, with a route in ``routes`` (:func:`intent_routes`); None: the scene's own route."""
+    ir = routes.get(intent) if kind == "inter" and intent != scene.ego.command_name else None
+    return ir if ir is not None and ir.route is not None and not ir.own else None
