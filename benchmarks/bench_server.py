@@ -11,6 +11,12 @@ ingested into a temporary run. The server is started as a subprocess on an ephem
    ``--hot-tokens`` tokens (default 4), after one warm-up request per token;
 3. random: the same for ``--seconds`` on uniformly random tokens of all served scenes.
 
+``--scene-cache DIR`` serves from a persistent scene cache (:mod:`fte_pipeline.scoring.scene_cache`; the
+score stage writes ``runs/<run>/score/cache``, the default with ``--run`` when it exists): entries missing
+there are written first, the way the score stage writes them, and the server starts with ``--scene-cache DIR``,
+so ``first_request_s`` and the random phase measure a fresh server on a warm cache. ``--workers`` is passed to
+the server (default: its cores).
+
 Every request is bounded (``--timeout`` s); a refused / reset connection or a non-200 answer counts as an
 error (reported, and the connection is reopened). Loopback only, bounded in clients and time.
 The LAST line is ``hot_requests_per_s=<float> random_requests_per_s=<float> p99_ms=<float> first_request_s=<float>``
@@ -57,6 +63,23 @@ def _scene_shards(args) -> list[Path]:
     atexit.register(shutil.rmtree, tmp, ignore_errors=True)
     run_stage("ingest", tmp / "run", show_progress=False)
     return completed_outputs(tmp / "run" / "ingest") or sys.exit("bench_server: ingest failed")
+
+
+def _fill_cache(folder: Path, shards: list[Path]) -> int:
+    """Writes the scene-cache entries of ``shards``' scenes that ``folder`` lacks (as the score stage does)."""
+    from fte_pipeline.scoring import scene_cache
+    from fte_pipeline.scoring.api import ScorerConfig, ScoringInputError, scene_entry
+
+    config, written = ScorerConfig(), 0
+    for path in shards:
+        for scene in read_scenes(path):
+            if not scene_cache.is_current(folder, scene.token, config):
+                try:
+                    scene_cache.save(folder, *scene_entry(scene, config), config)
+                except ScoringInputError:
+                    continue
+                written += 1
+    return written
 
 
 def _free_port() -> int:
@@ -127,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=30.0, help="per-request bound, s")
     parser.add_argument("--server-cores", help="comma-separated cores for the server (default: all allowed)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scene-cache", help="persistent scene cache folder (filled first where entries are missing)")
+    parser.add_argument("--workers", type=int, help="server worker processes (default: the server's cores)")
     args = parser.parse_args(argv)
     if not 1 <= args.clients <= 64 or not 0 < args.seconds <= 120:
         sys.exit("bench_server: --clients must be 1..64 and --seconds 0..120")
@@ -143,6 +168,12 @@ def main(argv: list[str] | None = None) -> int:
     port = _free_port()
     cmd = [sys.executable, "-m", "fte_pipeline.cli", "serve-scorer", "--port", str(port), "--log-level", "WARNING",
            "--scenes", *map(str, shards)]
+    cache_dir = args.scene_cache or (args.run and Path(args.runs_root) / args.run / "score" / "cache")
+    if cache_dir and (args.scene_cache or Path(cache_dir).is_dir()):
+        print(f"bench_server: scene cache {cache_dir}: {_fill_cache(Path(cache_dir), shards)} entries written")
+        cmd += ["--scene-cache", str(cache_dir)]
+    workers = args.workers or (len(args.server_cores.split(",")) if args.server_cores else len(os.sched_getaffinity(0)))
+    cmd += ["--workers", str(workers)]
     env = dict(os.environ)
     if args.server_cores:
         cmd = ["taskset", "-c", args.server_cores, *cmd]
@@ -165,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     ok, first_s, why = _Client(port, 300.0).post("/score", single[tokens[0]])
     if not ok:
         sys.exit(f"bench_server: first request failed: {why}")
-    print(f"bench_server: {len(tokens)} scenes, {args.clients} clients, G=8, {args.seconds:g} s per phase; "
+    print(f"bench_server: {len(tokens)} scenes, {args.clients} clients, {workers} workers, G=8, {args.seconds:g} s per phase; "
           f"server ready after {ready_s:.2f} s, first /score {first_s:.3f} s")
     hot = tokens[: args.hot_tokens]
     warm = _Client(port, args.timeout)

@@ -175,3 +175,62 @@ def test_stalled_body_is_dropped_after_the_read_timeout(tmp_path, monkeypatch):
         httpd.shutdown()
         httpd.server_close()
         thread.join(5)
+
+
+def test_prefork_server_from_the_scene_cache_under_concurrency(tmp_path):
+    """``fte serve-scorer --run`` with 2 pre-forked workers on the score stage's scene cache: 8 concurrent
+    clients, each opening a new connection per request, all answered 200 with the API's scores; never a
+    refused or reset connection."""
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from fte_pipeline.runner.executor import run_stage
+    from score_stage_fixtures import candidates_table
+
+    run_dir = tmp_path / "runs" / "served"
+    write_upstream(run_dir, "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
+    write_upstream(run_dir, "expand", {"candidates-00000-of-00001.parquet": candidates_table(
+        [(A, "straight", "intra", 0.5, 0, straight(6.5, lateral=0.3))])})
+    run_stage("score", run_dir, show_progress=False)
+    assert any((run_dir / "score" / "cache").glob("*.npz"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "fte_pipeline.cli", "serve-scorer", "--run", "served", "--runs-root",
+                             str(tmp_path / "runs"), "--port", str(port), "--workers", "2", "--log-level", "WARNING"],
+                            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 60
+        while True:
+            try:
+                if _call(url, "/ping")[0] == 200:
+                    break
+            except OSError:
+                assert proc.poll() is None and time.time() < deadline, "server did not come up"
+                time.sleep(0.1)
+        outcomes: list = []
+
+        def client(i: int) -> None:
+            for j in range(6):
+                poses = [straight(5.0 + 0.1 * i, lateral=0.05 * j).tolist()] * 8
+                try:
+                    outcomes.append(_call(url, "/score_group", {"token": A, "poses": poses}))
+                except OSError as exc:  # refused / reset
+                    outcomes.append((type(exc).__name__, None))
+
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert [code for code, _ in outcomes] == [200] * 48
+        expected = score_trajectories(road_scene(A), np.stack([straight(5.0)] * 8))
+        first = next(body for code, body in outcomes if body[0]["ego_progress"] == float(expected["ep"][0]))
+        assert first[0]["pdm_score"] == float(expected["epdms"][0])
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0 or proc.returncode == -15

@@ -22,7 +22,13 @@ token or path, 405 wrong method, 411 a body without Content-Length, 413 body too
 ``MAX_BODY_BYTES``, refused from its Content-Length before reading it), 422 a scene that cannot be scored (no
 drivable area / route) or a trajectory the scorer rejects (absurd values). Standard library only
 (``ThreadingHTTPServer`` with a listen backlog of ``LISTEN_BACKLOG`` and a ``READ_TIMEOUT_S`` socket timeout, so
-a stalled or oversized body costs neither a thread forever nor memory).
+a stalled or oversized body costs neither a thread forever nor memory; ``--workers`` processes pre-forked on
+the one listening socket, as the released server runs several gunicorn workers).
+
+With ``--run``, scenes come from the persistent scene cache the ``score`` stage wrote
+(``runs/<run>/score/cache``, :mod:`fte_pipeline.scoring.scene_cache`): a request for a cached token is scored
+without decoding its scene or building its structures, so a fresh server answers at full speed from its
+first request; uncached or stale tokens are decoded and built once, then kept in memory.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import json
 import logging
 import math
 import os
+import signal
 import threading
 from collections import OrderedDict
 from http import HTTPStatus
@@ -193,8 +200,10 @@ def parse_request(body: bytes, group: bool) -> tuple[str, np.ndarray, bool]:
 class ScoringService:
     """Scores requests against a :class:`SceneStore`, one vectorized call per request.
 
-    Requests are parsed concurrently but scored one at a time (the scorer's per-scene caches are not
-    thread-safe); for more throughput run several servers, as the released one runs gunicorn workers.
+    Requests are scored concurrently, with no global lock: the scorer's per-scene caches are locked LRUs
+    whose racing misses compute the same values, so a slow scene build (PDM-Closed of a scene not in the
+    persistent cache) never holds up requests for other scenes. The scorer's kernels hold the GIL, so one
+    process uses about one core: :func:`serve` pre-forks ``workers`` processes on one listening socket.
     """
 
     def __init__(self, store: SceneStore, variant: str = "pdms", scorer_config: Any = None,
@@ -207,7 +216,6 @@ class ScoringService:
         self.config = scorer_config or ScorerConfig()
         c = self.config
         self.weights = [c.weight_ep, c.weight_ttc, c.weight_lk, c.weight_hc, c.weight_ec]
-        self._lock = threading.Lock()
 
     def score(self, body: bytes, group: bool) -> Any:
         from fte_pipeline.scoring.api import ScoringInputError, score_columns
@@ -216,11 +224,10 @@ class ScoringService:
         if token not in self.store:
             raise RequestError(HTTPStatus.NOT_FOUND, f"unknown token {token!r} ({len(self.store)} scenes served)")
         try:
-            with self._lock:
-                try:  # from memory or the persistent scene cache, without decoding the scene
-                    table = score_columns(token, poses, config=self.config, cache_dir=self.cache_dir)
-                except KeyError:  # not cached (or stale): decode the scene and build its structures
-                    table = score_columns(self.store.get(token), poses, config=self.config)
+            try:  # from memory or the persistent scene cache, without decoding the scene
+                table = score_columns(token, poses, config=self.config, cache_dir=self.cache_dir)
+            except KeyError:  # not cached (or stale): decode the scene and build its structures
+                table = score_columns(self.store.get(token), poses, config=self.config)
         except ScoringInputError as exc:
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"scene {token} cannot be scored: {exc}") from exc
         table["sdr"] = spanning_driving_reward(table, self.variant)
@@ -316,6 +323,47 @@ def make_server(service: ScoringService, host: str = "127.0.0.1", port: int = DE
     return _Server((host, port), type("ScoringHandler", (_Handler,), {"service": service}))
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def serve(server: ThreadingHTTPServer, workers: int = 1) -> None:
+    """Serves until interrupted (SIGINT / SIGTERM): in this process for ``workers`` 1, else in ``workers``
+    forked processes that all accept on the server's one listening socket (the kernel spreads connections;
+    the socket is non-blocking so a worker that loses the race for a connection goes back to waiting)."""
+    if workers <= 1:
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            pass
+        return
+    server.socket.setblocking(False)
+    children = []
+    for _ in range(workers):
+        pid = os.fork()
+        if pid == 0:  # worker: serve until the parent terminates it
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            try:
+                server.serve_forever()
+            finally:
+                os._exit(0)
+        children.append(pid)
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        for pid in children:
+            os.waitpid(pid, 0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for pid in children:
+            try:
+                os.kill(pid, signal.SIGTERM)
+                os.waitpid(pid, 0)
+            except (ProcessLookupError, ChildProcessError):
+                pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """``fte serve-scorer``: serve the scenes of a run (or of --scenes shards) until interrupted."""
     parser = argparse.ArgumentParser(prog="fte serve-scorer", description="HTTP PDM scoring service (Curious-VLA server API)")
@@ -330,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="scenes kept in memory (LRU), decoded and with their scorer structures (~2-5 MB each)")
     parser.add_argument("--scene-cache", default=None,
                         help="persistent scene cache folder (default: the run's score/cache, written by `fte score`)")
+    parser.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
+                        help="server processes pre-forked on the one listening socket (default: the usable cores)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -349,11 +399,10 @@ def main(argv: list[str] | None = None) -> int:
     service = ScoringService(store, args.sdr_variant, ScorerConfig(pdm_cache_size=args.cache_size), cache_dir)
     server = make_server(service, args.host, args.port)
     host, port = server.server_address[:2]
-    log.info("serving %d scenes from %d shards on http://%s:%d (POST /score, POST /score_group, GET /ping)", len(store), len(shards), host, port)
+    log.info("serving %d scenes from %d shards on http://%s:%d with %d workers (POST /score, POST /score_group, "
+             "GET /ping)", len(store), len(shards), host, port, max(1, args.workers))
     try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
+        serve(server, args.workers)
     finally:
         server.server_close()
     return 0
