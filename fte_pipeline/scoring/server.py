@@ -39,6 +39,7 @@ import logging
 import math
 import os
 import signal
+import socket
 import threading
 from collections import OrderedDict
 from http import HTTPStatus
@@ -243,6 +244,12 @@ class _Handler(BaseHTTPRequestHandler):
     service: ScoringService  # set on the subclass made by make_server
     protocol_version = "HTTP/1.1"
     timeout = READ_TIMEOUT_S  # socket timeout: a stalled client costs a thread for at most this long
+
+    def setup(self) -> None:
+        super().setup()
+        # headers and body go out as two writes: without TCP_NODELAY, Nagle + the client's delayed ACK add
+        # ~40 ms to every keep-alive response
+        self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def _send(self, status: HTTPStatus, payload: Any) -> None:
         body = json.dumps(payload, allow_nan=False).encode()
