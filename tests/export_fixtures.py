@@ -113,7 +113,7 @@ def scene_table(scenes: list[Scene]) -> pa.Table:
 
 def answer_json(trajectory_text: str, explanation: str = "The road ahead is clear, so the expert keeps its lane.") -> str:
     """A released-style strict JSON answer (default ``json.dumps`` separators, released key order)."""
-    from fte_pipeline.export.prompt import CRITICAL_OBJECT_CLASSES
+    from fte_pipeline.cot.prompt import CRITICAL_OBJECT_CLASSES
 
     return json.dumps(
         {

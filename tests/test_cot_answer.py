@@ -10,7 +10,7 @@ import pytest
 
 from fte_pipeline.cot import vocab
 from fte_pipeline.cot.answer import AnswerError, build_answer, dumps, parse_answer_text, validate_answer
-from fte_pipeline.export.trajectory_text import navtrain_stats
+from fte_pipeline.scene.trajectory_text import navtrain_stats
 
 STATS = navtrain_stats()
 POSES = np.column_stack([np.arange(1, 9) * 4.0, np.linspace(0, 0.4, 8), np.linspace(0, 0.02, 8)])

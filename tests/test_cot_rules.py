@@ -10,7 +10,7 @@ import pytest
 from cot_fixtures import agent, braking, left_change, make_scene, sample_scenes, straight_poses
 from fte_pipeline.cot.answer import dumps, validate_answer
 from fte_pipeline.cot.rules import derive
-from fte_pipeline.export.trajectory_text import find_numeric_triples, navtrain_stats, parse_trajectory
+from fte_pipeline.scene.trajectory_text import find_numeric_triples, navtrain_stats, parse_trajectory
 
 STATS = navtrain_stats()
 

@@ -16,7 +16,7 @@ from fte_pipeline.cot.answer import validate_answer
 from fte_pipeline.cot.rules import derive
 from fte_pipeline.cot.stage import OUTPUT_SCHEMA, CotConfig, CotStage
 from fte_pipeline.cot.teacher import Teacher, TeacherItem, draw_trajectory, teacher_prompt
-from fte_pipeline.export.trajectory_text import navtrain_stats
+from fte_pipeline.scene.trajectory_text import navtrain_stats
 from fte_pipeline.runner.stage import RunContext, ShardTask
 from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
 from fte_pipeline.scene.datatypes import Camera

@@ -10,8 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from export_fixtures import answer_json, cot_table, make_scene, scene_table, score_table, straight, write_upstream
-from fte_pipeline.export.prompt import SYSTEM_PROMPT, scene_user_prompt
-from fte_pipeline.export.trajectory_text import (
+from fte_pipeline.cot.prompt import SYSTEM_PROMPT, scene_user_prompt
+from fte_pipeline.scene.trajectory_text import (
     TrajectoryStats,
     find_numeric_triples,
     navtrain_stats,

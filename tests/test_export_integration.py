@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from export_fixtures import jpeg_bytes, scene_table, write_upstream
-from fte_pipeline.export.trajectory_text import TrajectoryStats, navtrain_stats, rounding_tolerance, text_to_trajectory
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, navtrain_stats, rounding_tolerance, text_to_trajectory
 from fte_pipeline.rl.reward_functions import export_answers
 from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.scene.codec import arrow_to_poses

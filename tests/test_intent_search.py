@@ -139,7 +139,7 @@ def test_resampling_prefers_the_fit_and_round0_spreads_over_anchors():
 
 
 def test_inter_intent_export_prompt_carries_the_intent(scenes):
-    from fte_pipeline.export.prompt import INTENT_TEXT, scene_user_prompt
+    from fte_pipeline.cot.prompt import INTENT_TEXT, scene_user_prompt
     from fte_pipeline.export.stage import _SceneFacts
 
     scene = scenes[0]
@@ -157,7 +157,7 @@ def test_export_rescore_uses_the_inter_intent_route(scenes):
     from export_fixtures import answer_json
     from fte_pipeline.export.answer_check import answer_scores
     from fte_pipeline.export.stage import ExportConfig, ExportStage, _SceneFacts
-    from fte_pipeline.export.trajectory_text import navtrain_stats, trajectory_to_text
+    from fte_pipeline.scene.trajectory_text import navtrain_stats, trajectory_to_text
 
     stats, config = navtrain_stats(), ExportConfig(rescore_metric="pdms")
     differing = 0

@@ -13,7 +13,7 @@ import pytest
 
 from export_fixtures import answer_json, cot_table, make_scene, scene_table, straight, write_upstream
 from fte_pipeline.export.dataset_card import card_license
-from fte_pipeline.export.trajectory_text import navtrain_stats, trajectory_to_text
+from fte_pipeline.scene.trajectory_text import navtrain_stats, trajectory_to_text
 from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.sources.base import SourceError
 from fte_pipeline.sources.licenses import LICENSES, dataset_license, license_text

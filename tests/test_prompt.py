@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fte_pipeline.export import prompt as P
+from fte_pipeline.cot import prompt as P
 
 SPEC = Path(__file__).resolve().parents[2] / "shared" / "specs" / "curious-vla-formats.md"
 

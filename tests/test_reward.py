@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from fte_pipeline.export.trajectory_text import TrajectoryStats, text_to_trajectory
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, text_to_trajectory
 from fte_pipeline.scoring.reward import focal, spanning_driving_reward, text_rewards
 
 

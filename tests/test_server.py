@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from export_fixtures import write_upstream
-from fte_pipeline.export.trajectory_text import navtrain_stats, trajectory_to_text
+from fte_pipeline.scene.trajectory_text import navtrain_stats, trajectory_to_text
 from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.scoring.reward import http_group_scorer, released_pdms, spanning_driving_reward, text_rewards

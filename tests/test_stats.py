@@ -9,7 +9,7 @@ import pytest
 
 from export_fixtures import answer_json, cot_table, straight, write_upstream
 from fte_pipeline.export.stats import compute_stats
-from fte_pipeline.export.trajectory_text import NAVTRAIN_NUM_POINTS, TrajectoryStats, navtrain_stats
+from fte_pipeline.scene.trajectory_text import NAVTRAIN_NUM_POINTS, TrajectoryStats, navtrain_stats
 from fte_pipeline.runner.executor import run_stage
 
 

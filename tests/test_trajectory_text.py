@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from fte_pipeline.export import trajectory_text as T
+from fte_pipeline.scene import trajectory_text as T
 
 #: The raw trajectory of the released answer example (helper.py __main__, curious-vla-formats §1.5).
 RAW_EXAMPLE_TEXT = (

@@ -2,7 +2,7 @@
 
 ``{"critical_objects": {12 classes: "yes" | "no"}, "explanation": str, "meta_behaviour": {"speed", "command"},
 "future_trajectory": "[PT, (z, z, z) x 8]"}`` serialized with default ``json.dumps`` separators on one line.
-``future_trajectory`` holds per-step z-scores (:mod:`fte_pipeline.export.trajectory_text`); the export stage
+``future_trajectory`` holds per-step z-scores (:mod:`fte_pipeline.scene.trajectory_text`); the export stage
 re-renders it with the run's statistics.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from fte_pipeline.cot.vocab import ANSWER_KEYS, CRITICAL_OBJECT_CLASSES, META_COMMANDS, META_KEYS, NO, SPEEDS, YES
-from fte_pipeline.export.trajectory_text import TRAJECTORY_KEY, TrajectoryStats, find_numeric_triples, parse_trajectory, trajectory_to_text
+from fte_pipeline.scene.trajectory_text import TRAJECTORY_KEY, TrajectoryStats, find_numeric_triples, parse_trajectory, trajectory_to_text
 
 
 class AnswerError(ValueError):

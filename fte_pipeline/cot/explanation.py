@@ -21,7 +21,7 @@ import numpy as np
 from fte_pipeline.cot.behaviour import MetaBehaviour
 from fte_pipeline.cot.objects import CriticalFacts, SceneObject
 from fte_pipeline.cot.vocab import INTENT_TEXT
-from fte_pipeline.export.trajectory_text import find_numeric_triples
+from fte_pipeline.scene.trajectory_text import find_numeric_triples
 from fte_pipeline.scene.datatypes import Scene
 
 #: Word-count window the composer aims for.

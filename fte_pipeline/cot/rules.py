@@ -17,7 +17,7 @@ from fte_pipeline.cot.answer import build_answer
 from fte_pipeline.cot.behaviour import MetaBehaviour, meta_behaviour
 from fte_pipeline.cot.explanation import compose
 from fte_pipeline.cot.objects import CriticalFacts, analyse
-from fte_pipeline.export.trajectory_text import TrajectoryStats
+from fte_pipeline.scene.trajectory_text import TrajectoryStats
 from fte_pipeline.scene.datatypes import Scene
 
 

@@ -25,7 +25,7 @@ from fte_pipeline.cot.answer import AnswerError, dumps, validate_answer
 from fte_pipeline.cot.explanation import sample_seed
 from fte_pipeline.cot.rules import Derived, derive
 from fte_pipeline.cot.teacher import Teacher, TeacherItem
-from fte_pipeline.export.trajectory_text import TrajectoryStats, navtrain_stats, trajectory_to_text
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, navtrain_stats, trajectory_to_text
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses, poses_to_arrow
 from fte_pipeline.scene.datatypes import Scene

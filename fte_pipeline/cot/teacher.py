@@ -24,7 +24,7 @@ from fte_pipeline.cot.behaviour import MetaBehaviour
 from fte_pipeline.cot.objects import CriticalFacts, SceneObject
 from fte_pipeline.cot.path import densify
 from fte_pipeline.cot.vocab import CRITICAL_OBJECT_CLASSES, INTENT_TEXT, META_COMMANDS, SPEEDS
-from fte_pipeline.export.prompt import format_number, history_text
+from fte_pipeline.cot.prompt import format_number, history_text
 from fte_pipeline.scene.datatypes import Camera, Scene
 from fte_pipeline.vlm.base import VLMBackend, VLMRequest
 

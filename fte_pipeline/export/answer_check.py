@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fte_pipeline.export.trajectory_text import TrajectoryStats, text_to_trajectory
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, text_to_trajectory
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scoring.reward import released_pdms, score_with_sdr
 

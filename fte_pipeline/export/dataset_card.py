@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from fte_pipeline.export.trajectory_text import TrajectoryStats
+from fte_pipeline.scene.trajectory_text import TrajectoryStats
 
 CODE_LICENSE = "Apache-2.0"
 

@@ -23,8 +23,8 @@ import pyarrow as pa
 
 from fte_pipeline.cot.answer import dumps, validate_answer
 from fte_pipeline.export.hf import IMAGE_LIST_TYPE, with_hf_features
-from fte_pipeline.export.prompt import SYSTEM_PROMPT
-from fte_pipeline.export.trajectory_text import TrajectoryStats, rounding_tolerance, text_to_trajectory, trajectory_to_text
+from fte_pipeline.cot.prompt import SYSTEM_PROMPT
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, rounding_tolerance, text_to_trajectory, trajectory_to_text
 
 TURN_TYPE = pa.struct([("from", pa.string()), ("value", pa.string())])
 SFT_SCHEMA = pa.schema(

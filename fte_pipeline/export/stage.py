@@ -41,12 +41,12 @@ from fte_pipeline.export.answer_check import RESCORE_METRICS, answer_scores
 from fte_pipeline.export.dataset_card import CardFacts, render_card
 from fte_pipeline.filter.bev_view import bev_png
 from fte_pipeline.export.hf import image_cell, shard_name
-from fte_pipeline.export.prompt import scene_user_prompt, user_prompt
+from fte_pipeline.cot.prompt import scene_user_prompt, user_prompt
 from fte_pipeline.export.rl import easyr1_record, easyr1_table, verl_record, verl_table
 from fte_pipeline.export.sft import dataset_info_entry, render_answer, sft_record, sft_table
 from fte_pipeline.export.reward_file import REWARD_FILE, reward_module_source
 from fte_pipeline.export.stats_stage import PROVENANCE_FILE, STATS_FILE
-from fte_pipeline.export.trajectory_text import TrajectoryStats
+from fte_pipeline.scene.trajectory_text import TrajectoryStats
 from fte_pipeline.runner.atomic import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text, replace_dir
 from fte_pipeline.runner.lock import LOCK_NAME
 from fte_pipeline.runner.manifest import MANIFEST_NAME, load_manifest

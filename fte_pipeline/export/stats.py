@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fte_pipeline.export.trajectory_text import NUM_STEPS, TrajectoryStats
+from fte_pipeline.scene.trajectory_text import NUM_STEPS, TrajectoryStats
 
 
 def compute_stats(poses: np.ndarray, ddof: int = 0, min_std: float = 1e-3) -> TrajectoryStats:

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from fte_pipeline.export.stats import compute_stats
-from fte_pipeline.export.trajectory_text import TrajectoryStats, navtrain_stats
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, navtrain_stats
 from fte_pipeline.runner.atomic import atomic_write_json, atomic_write_text
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses

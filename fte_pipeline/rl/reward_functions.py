@@ -34,7 +34,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pyarrow.parquet as pq
 
-from fte_pipeline.export.trajectory_text import TrajectoryStats
+from fte_pipeline.scene.trajectory_text import TrajectoryStats
 from fte_pipeline.scoring.reward import GroupScorer, http_group_scorer, local_group_scorer, text_rewards
 from fte_pipeline.scoring.server import DEFAULT_PORT, SceneStore, scene_shards
 

@@ -34,7 +34,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from fte_pipeline.export.trajectory_text import TrajectoryStats, text_to_trajectory
+from fte_pipeline.scene.trajectory_text import TrajectoryStats, text_to_trajectory
 from fte_pipeline.scene.datatypes import Scene
 
 log = logging.getLogger("fte.reward")
@@ -208,7 +208,7 @@ def text_rewards(
         samples: dicts with ``response`` (answer text) and ``ground_truth`` (a dict with ``token``).
         score_group: a :data:`GroupScorer` (in-process or HTTP).
         stats: the step-wise normalization statistics of the trajectory text (the parser and
-            de-normalization are :mod:`fte_pipeline.export.trajectory_text`, the released rules).
+            de-normalization are :mod:`fte_pipeline.scene.trajectory_text`, the released rules).
 
     Returns:
         One dict per sample: ``{"overall": sdr, "format": 1.0, "accuracy": sdr, "pdms": pdms}`` (``pdms`` as
