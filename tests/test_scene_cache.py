@@ -80,7 +80,7 @@ def test_same_entry_same_bytes(tmp_path):
     first = path.read_bytes()
     scene_cache.save(tmp_path, *scene_entry(scene, CONFIG), CONFIG)
     assert path.read_bytes() == first
-    assert np.load(path, allow_pickle=False)["__key__"].dtype.kind == "U"
+    assert first.startswith(scene_cache._MAGIC) and b"pickle" not in first.split(b"]]}", 1)[0]
 
 
 def test_stale_entry_is_not_used(tmp_path, monkeypatch):

@@ -195,7 +195,7 @@ def test_prefork_server_from_the_scene_cache_under_concurrency(tmp_path):
     write_upstream(run_dir, "expand", {"candidates-00000-of-00001.parquet": candidates_table(
         [(A, "straight", "intra", 0.5, 0, straight(6.5, lateral=0.3))])})
     run_stage("score", run_dir, show_progress=False)
-    assert any((run_dir / "score" / "cache").glob("*.npz"))
+    assert any((run_dir / "score" / "cache").glob("*.scene"))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -1,24 +1,24 @@
 """Persistent per-scene scorer cache (the role of NAVSIM's metric cache), written by the ``score`` stage.
 
-One ``.npz`` per scene in ``runs/<run>/score/cache/`` holds everything :func:`scoring.api.score_columns`
+One file per scene in ``runs/<run>/score/cache/`` holds everything :func:`scoring.api.score_columns`
 builds per scene before it sees a candidate: the :class:`~fte_pipeline.scoring.context.SceneContext` (map
 indices, v1.1 / HEAD observations, PDM-Closed forecast, history, speed limit) and the raw metrics of the
 baseline rollouts (both PDM-Closed references and the human GT). Arrays are stored flat under
-``/``-joined field paths (``drivable/edges``, ``red_lights/indices/0/bbox``, ``baseline/human/nc``); no pickle
-(object arrays are stored as unicode and restored). Every file carries a key (cache format, package version,
+``/``-joined field paths (``drivable/edges``, ``red_lights/indices/0/bbox``, ``baseline/human/nc``) as raw
+bytes after a JSON header of names, dtypes, shapes and offsets; no pickle (object arrays are stored as unicode
+and restored); same entry, same bytes. Every file carries a key (cache format, package version,
 hash of the scorer config); a file whose key differs from the reader's is stale: it is ignored and rebuilt,
-never used. Loading is lazy (one file per token, on first request) and the loaded structures are the ones
+never used. Loading is lazy (one file per token, on first request, one read and zero-copy views) and the loaded structures are the ones
 the scorer would build, so scores are bit-identical.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
-import io
 import json
 import typing
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +29,8 @@ from fte_pipeline.runner.atomic import atomic_write_bytes
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext
 
-CACHE_FORMAT = 1
-_KEY = "__key__"
+CACHE_FORMAT = 2
+_MAGIC = b"FTE-SCENE-CACHE\n"
 _OBJECT = "@object"  # suffix of an object (str) array stored as unicode
 _LEN = "@len"  # suffix of a list's length
 
@@ -44,7 +44,7 @@ def cache_key(config: ScorerConfig) -> str:
 
 def cache_path(folder: str | Path, token: str) -> Path:
     """The cache file of ``token`` in ``folder`` (name from a hash: tokens may hold any character)."""
-    return Path(folder) / f"{hashlib.sha256(token.encode()).hexdigest()[:32]}.npz"
+    return Path(folder) / f"{hashlib.sha256(token.encode()).hexdigest()[:32]}.scene"
 
 
 def _flatten(prefix: str, value: Any, out: dict[str, np.ndarray]) -> None:
@@ -66,9 +66,14 @@ def _flatten(prefix: str, value: Any, out: dict[str, np.ndarray]) -> None:
             out[prefix[:-1]] = array
 
 
+@functools.cache
+def _hints(kind: type) -> dict[str, Any]:
+    return typing.get_type_hints(kind)
+
+
 def _restore(prefix: str, kind: Any, data: Any) -> Any:
     if dataclasses.is_dataclass(kind):
-        hints = typing.get_type_hints(kind)
+        hints = _hints(kind)
         return kind(**{f.name: _restore(f"{prefix}{f.name}/", hints[f.name], data) for f in dataclasses.fields(kind)})
     if typing.get_origin(kind) is list:
         (item,) = typing.get_args(kind)
@@ -82,27 +87,41 @@ def _restore(prefix: str, kind: Any, data: Any) -> Any:
     return array
 
 
+def _header(path: Path) -> tuple[dict, int] | None:
+    """(JSON header, data offset) of a cache file; None when it is not one."""
+    with open(path, "rb") as fh:
+        if fh.read(len(_MAGIC)) != _MAGIC:
+            return None
+        size = int.from_bytes(fh.read(8), "little")
+        header = json.loads(fh.read(size))
+    return header, len(_MAGIC) + 8 + size
+
+
 def save(folder: str | Path, ctx: SceneContext, baselines: dict[str, dict[str, float]], config: ScorerConfig) -> Path:
     """Writes ``ctx`` and the baseline raw metrics (``{"pdm_closed" | "pdm_closed_v1" | "human": {metric:
-    value}}``) atomically to ``cache_path(folder, ctx.token)``."""
-    arrays: dict[str, np.ndarray] = {_KEY: np.asarray(cache_key(config))}
+    value}}``) atomically to ``cache_path(folder, ctx.token)``: magic, header length (8 bytes LE), JSON header
+    ``{"key", "arrays": [[name, dtype, shape, offset], ...]}``, then the raw arrays, each 64-byte aligned."""
+    arrays: dict[str, np.ndarray] = {}
     _flatten("ctx/", ctx, arrays)
     _flatten("baseline/", baselines, arrays)
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_STORED) as archive:  # np.savez layout, fixed timestamps
-        for name in sorted(arrays):
-            with archive.open(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), "w") as member:
-                np.lib.format.write_array(member, arrays[name], allow_pickle=False)
-    return atomic_write_bytes(cache_path(folder, ctx.token), buffer.getvalue())
+    table, blobs, offset = [], [], 0
+    for name in sorted(arrays):
+        array = np.asarray(arrays[name], order="C")  # (ascontiguousarray would make 0-d arrays 1-d)
+        table.append([name, array.dtype.str, list(array.shape), offset])
+        blob = array.tobytes()
+        blobs.append(blob + b"\0" * (-len(blob) % 64))
+        offset += len(blobs[-1])
+    header = json.dumps({"key": cache_key(config), "arrays": table}, separators=(",", ":")).encode()
+    return atomic_write_bytes(cache_path(folder, ctx.token), _MAGIC + len(header).to_bytes(8, "little") + header + b"".join(blobs))
 
 
 def is_current(folder: str | Path, token: str, config: ScorerConfig) -> bool:
-    """Whether ``token`` has a cache file with this reader's key (reads only the key)."""
+    """Whether ``token`` has a cache file with this reader's key (reads only the header)."""
     try:
-        with np.load(cache_path(folder, token), allow_pickle=False) as data:
-            return _KEY in data.files and str(data[_KEY]) == cache_key(config)
-    except (OSError, ValueError, KeyError):
+        found = _header(cache_path(folder, token))
+    except (OSError, ValueError):
         return False
+    return found is not None and found[0].get("key") == cache_key(config)
 
 
 def load(folder: str | Path, token: str, config: ScorerConfig) -> tuple[SceneContext, dict[str, dict[str, float]]] | None:
@@ -110,11 +129,13 @@ def load(folder: str | Path, token: str, config: ScorerConfig) -> tuple[SceneCon
     (format / package version / scorer config) is not this reader's: stale entries are never used."""
     path = cache_path(folder, token)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if _KEY not in data.files or str(data[_KEY]) != cache_key(config):
-                return None
-            arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, KeyError):
+        found = _header(path)
+        if found is None or found[0].get("key") != cache_key(config):
+            return None
+        data = bytearray(path.read_bytes())  # one read; arrays are writable views of it
+        arrays = {name: np.frombuffer(data, np.dtype(dtype), int(np.prod(shape)), found[1] + offset).reshape(tuple(shape))
+                  for name, dtype, shape, offset in found[0]["arrays"]}
+    except (OSError, ValueError, KeyError, TypeError):
         return None
     ctx = _restore("ctx/", SceneContext, arrays)
     if ctx.token != token:

@@ -24,7 +24,7 @@ The manifest summary's ``human_dac_per_source`` gives, per source dataset and dr
 ``dac_v1``); below 1 it points at map defects rather than bad driving.
 
 With ``scene_cache`` (default), each scored scene's scorer structures (map indices, observations, both
-PDM-Closed references, baseline metrics) are also written to ``cache/<hash of token>.npz``
+PDM-Closed references, baseline metrics) are also written to ``cache/<hash of token>.scene``
 (:mod:`fte_pipeline.scoring.scene_cache`; skipped when a current entry exists, rebuilt when stale), so
 ``fte serve-scorer --run`` answers at full speed from its first request.
 
