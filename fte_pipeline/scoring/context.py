@@ -142,7 +142,8 @@ def starting_lane_speed_limit(scene: Scene) -> float:
     least heading error at its nearest centerline vertex, else the on-route lane nearest to the rear axle."""
     m = scene.map
     limits = np.asarray(m.lane_speed_limits, dtype=np.float64)
-    lanes = [i for i, lane_id in enumerate(m.lane_ids) if str(lane_id) in route_lane_set(scene)]
+    on_route = route_lane_set(scene)
+    lanes = [i for i, lane_id in enumerate(m.lane_ids) if str(lane_id) in on_route]
     if not lanes or not np.isfinite(limits[lanes]).any():
         return float("nan")
     under, errors, dists = [], [], []
