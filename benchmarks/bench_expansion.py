@@ -46,7 +46,7 @@ from fte_pipeline.selection.stage import SelectConfig, select_rows  # noqa: E402
 
 SAMPLERS = {
     "ddim": {"sampler": "ddim", "k": 32, "k_inter": 32, "noise_scales": [1.0, 1.5]},
-    "search": {"sampler": "search", "search_round_sizes": [32, 16, 16]},
+    "search": {"sampler": "search"},  # the stage defaults: rounds of 32 + 16 + 16
 }
 
 
@@ -132,7 +132,8 @@ def tables(name: str, frame: pd.DataFrame) -> None:
 
 def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: Path) -> None:
     """Anchors, rounds and kept samples of three scenes with kept inter-intent or many kept samples."""
-    from fte_pipeline.planner.anchors import build_anchors
+    from fte_pipeline.planner.anchors import build_anchors, pdm_closed_anchors
+    from fte_pipeline.scoring.config import ScorerConfig
     from fte_pipeline.visualization.bev import plot_scene
     import matplotlib.pyplot as plt
 
@@ -144,9 +145,12 @@ def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: P
         scene = by_token[token]
         rows = frame[frame.token == token]
         poses = np.stack(rows.poses.to_numpy()).reshape(-1, 8, 3)
-        anchors = build_anchors(scene, scene.route, [-0.5, 0.0, 0.5], [0.2, 0.4, 0.6, 0.8, 1.0], [0.8, 1.0, 1.2]).poses
+        defaults = ExpandConfig()
+        pdm, limit = pdm_closed_anchors(scene, ScorerConfig())
+        own = build_anchors(scene, scene.route, defaults.anchor_offsets, defaults.anchor_speed_fractions, defaults.anchor_human_scales, limit)
+        anchors = np.concatenate([pdm.poses, own.poses])
         fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
-        plot_scene(scene, anchors, ax=axes[0], colors="#7f7f7f", title="anchors (own intent)")
+        plot_scene(scene, anchors, ax=axes[0], colors="#7f7f7f", title="anchors (own intent, PDM-Closed + map)")
         colours = np.array(["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728"])[np.clip(rows["round"].to_numpy(), 0, 3)]
         plot_scene(scene, poses, ax=axes[1], colors=list(colours), title="rounds 0 / 1 / 2 (blue / orange / green)")
         sel = rows.selected.to_numpy() & (rows.kind.to_numpy() != "human")

@@ -15,11 +15,12 @@ challenging_tokens_file: ''         # text file of challenging scene tokens (one
 batch_groups: 32                    # (scene, intent) groups per planner call
 precision: fp32                     # network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)
 threads: 0                          # torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)
-sampler: ddim                       # search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's sampler)
+sampler: search                     # search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's sampler)
 search_round_sizes: [32, 16, 16]    # search: samples per (scene, intent) in each round (sum = scorer budget per group)
-search_noise_scales: [1.0, 0.6, 0.35]  # search: noise scale of each round (shrinking)
-search_start_steps: [2, 3, 3]       # search: DDIM step index each round noises its anchors / parents to (2 of 5: t=40)
+search_noise_scales: [1.2, 1.2, 1.0]  # search: noise scale of each round (non-increasing)
+search_start_steps: [4, 4, 4]       # search: DDIM step index each round noises its anchors / parents to (of 5: 2 t=40, 3 t=20, 4 t=0)
 search_temperature: 0.05            # search: softmax temperature of the PDMS resampling weights
+search_pass_bar: 0.95               # search: later rounds resample only samples above this PDMS and >= the human's; none: the group stops
 anchor_offsets: [-0.5, 0.0, 0.5]    # search: lateral offsets of the route-centerline anchor paths, m (left positive)
 anchor_speed_fractions: [0.2, 0.4, 0.6, 0.8, 1.0]  # search: anchor target speeds, fractions of the speed limit (fallback 15 m/s)
 anchor_human_scales: [0.8, 1.0, 1.2]  # search: anchor speed profiles, scaled copies of the human's

@@ -114,20 +114,34 @@ def test_search_sampler_on_real_scenes(demo_run):
     scenes = [s for p in sorted((run / "ingest").glob("scenes-*.parquet")) for s in read_scenes(p)]
     scenes = [s for s in scenes if s.token in challenging][:3] + [s for s in scenes if s.token not in challenging][:2]
     planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
-    config = ExpandConfig(sampler="search", search_round_sizes=[4, 2, 2], search_noise_scales=[1.0, 0.6, 0.35])
+    config = ExpandConfig(sampler="search", search_round_sizes=[4, 2, 2])
     ctx = RunContext(run_dir=run, stage="expand", show_progress=False)
     table, failures, stats = ExpandStage().expand(planner, scenes, challenging, config, ctx, source="test")
     again, _, _ = ExpandStage().expand(planner, scenes, challenging, config, ctx, source="test")
     assert table.equals(again) and not failures
     frame = table.to_pandas()
-    assert frame.candidate_id.is_unique and stats["scorer_calls"] == 8 * stats["groups"] == len(frame)
-    assert frame.groupby(["token", "intent"])["round"].apply(lambda r: sorted(r.value_counts().to_dict().items())).map(
-        lambda c: c == [(0, 4), (1, 2), (2, 2)]).all()
+    # a group runs every round or stops after round 0 (nothing passed); only sampled rows count as scorer calls
+    rounds = frame.groupby(["token", "intent"])["round"].apply(lambda r: sorted(r.value_counts().to_dict().items()))
+    assert rounds.map(lambda c: c in ([(0, 4), (1, 2), (2, 2)], [(0, 4)])).all()
+    stopped = int((rounds.map(len) == 1).sum())
+    assert frame.candidate_id.is_unique and stats["scorer_calls"] == len(frame) == 8 * stats["groups"] - 4 * stopped
+    assert stats["stopped_groups"] == ({"round1": stopped} if stopped else {})
     ids = set(frame.candidate_id)
     later = frame[frame["round"] > 0]
     assert later.parent.isin(ids).all() and frame[frame["round"] == 0].parent.str.startswith("anchor:").all()
+    assert frame[frame["round"] == 0].parent.str.startswith("anchor:pdm").any()  # PDM-Closed's proposals are anchors
     parent_round = later.parent.map(dict(zip(frame.candidate_id, frame["round"])))
     assert (parent_round < later["round"]).all()
+    # later rounds resample only parents that pass the select bar under the score stage's own scores
+    all_poses = arrow_to_poses(table.column("poses"))
+    scores = {}
+    for scene in scenes:
+        rows = frame[frame.token == scene.token]
+        scored = score_scene(scene, rows.drop(columns="poses"), all_poses[rows.index.to_numpy()], ScoreConfig(),
+                             ScoreConfig().scorer_config())
+        human = float(scored.pdms.iloc[0])
+        scores |= {c: (p, human) for c, p in zip(scored.candidate_id.iloc[1:], scored.pdms.iloc[1:])}
+    assert all(scores[p][0] > 0.95 and scores[p][0] >= scores[p][1] for p in later.parent)
     for scene in scenes:
         routes = intent_routes(scene)
         inter = set(frame[(frame.token == scene.token) & (frame.kind == "inter")].intent)

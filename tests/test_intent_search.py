@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from fte_pipeline.geometry.intent import LATERAL_M, TURN_RAD, agrees, geometric_intent
-from fte_pipeline.planner.anchors import BRAKE_MAX, _leads, build_anchors
+from fte_pipeline.planner.anchors import BRAKE_MAX, _leads, build_anchors, pdm_closed_anchors
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod, ddim_timesteps
 from fte_pipeline.planner.search import _resample, _round0_anchor_index
 from fte_pipeline.scoring.api import score_trajectories
@@ -136,6 +136,24 @@ def test_resampling_prefers_the_fit_and_round0_spreads_over_anchors():
     assert len(set(_resample(fitness, 400, 100.0, 0.5))) == 4  # a high temperature is nearly uniform
     assert _round0_anchor_index(40, 8).tolist() == [0, 5, 10, 15, 20, 25, 30, 35]
     assert _round0_anchor_index(3, 5).tolist() == [0, 1, 2, 0, 1]
+    assert _round0_anchor_index(40, 8, first=3).tolist() == [0, 1, 2, 3, 10, 17, 25, 32]  # the first 3 always, then spread
+    assert _round0_anchor_index(40, 2, first=3).tolist() == [0, 1]
+
+
+def test_pdm_closed_anchors_are_the_scorers_proposals(scenes):
+    """The search's PDM-Closed anchors are the 15 proposals at 0.5 ... 4 s, the EP reference among them."""
+    from fte_pipeline.scoring.api import scene_context
+    from fte_pipeline.scoring.config import ScorerConfig
+    from fte_pipeline.scoring.pdm_closed import pdm_closed_path
+
+    config = ScorerConfig()
+    for scene in scenes[:6]:
+        a, limit = pdm_closed_anchors(scene, config)
+        assert a.poses.shape == (15, 8, 3) and len(set(a.names)) == 15 and a.names[0] == "pdm+0|f0.2"
+        ctx = scene_context(scene, config)
+        assert limit == ctx.speed_limit or (np.isnan(limit) and np.isnan(ctx.speed_limit))
+        reference = pdm_closed_path(ctx, config, "v1")[5::5]
+        assert np.abs(a.poses - reference[None]).reshape(15, -1).max(axis=1).min() < 1e-9
 
 
 def test_inter_intent_export_prompt_carries_the_intent(scenes):

@@ -4,14 +4,16 @@ Paths: the intent's route centerline shifted by each of ``offsets`` (metres, lef
 adjacent same-direction lanes of the route's first lane (lane changes,
 :func:`~fte_pipeline.sources.intent_route.lane_change_centerline`). The ego's own lateral offset from a path
 fades out over ``BLEND_S`` seconds (smoothstep), so every anchor starts at the ego.
-Speed profiles: PDM-Closed-style targets (``speed_fractions`` x the fallback speed limit, 15 m/s; our
-maps carry none) approached from the ego's speed at +1.5 / -3.0 m/s^2 (PDM-Closed's IDM limits), and
+Speed profiles: PDM-Closed-style targets (``speed_fractions`` x the starting lane's speed limit, the
+fallback 15 m/s where the map has none) approached from the ego's speed at +1.5 / -3.0 m/s^2 (PDM-Closed's IDM limits), and
 the human's own arc-length profile scaled by each of ``human_scales``. On each path a profile is then
 followed behind the objects ahead (IDM interaction term with PDM-Closed's constants: objects on the path
 at t0 moving at their along-path t0 speed): ``a = min(a_profile, 1.5 (1 - (s* / gap)^2))``, ``s* = 1 m +
 1.5 s v + v dv / (2 sqrt(1.5 x 3))``, at most ``-BRAKE_MAX``; with nothing ahead the profile is kept exactly.
 Anchors = paths x profiles,
 (A, 8, 3) x, y, heading at 0.5 ... 4.0 s in the ego rear-axle frame at t0, vectorised over anchors.
+:func:`pdm_closed_anchors` adds PDM-Closed's own 15 proposals on the intent's route (the scorer's EP reference
+set, built from the scene context the scorer caches anyway).
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ import numpy as np
 
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
+from fte_pipeline.scoring.api import scene_context
+from fte_pipeline.scoring.config import ScorerConfig
+from fte_pipeline.scoring.pdm_closed import pdm_closed_proposals
 from fte_pipeline.sources.intent_route import lane_change_centerline
 
 DT = 0.1
@@ -47,10 +52,14 @@ class Anchors:
     names: list[str]
 
 
-def speed_profiles(scene: Scene, fractions: list[float], human_scales: list[float]) -> tuple[np.ndarray, list[str]]:
-    """(P, 41) arc length travelled at 0 .. 4 s every 0.1 s, metres, and the profile names."""
+def speed_profiles(
+    scene: Scene, fractions: list[float], human_scales: list[float], speed_limit: float = float("nan")
+) -> tuple[np.ndarray, list[str]]:
+    """(P, 41) arc length travelled at 0 .. 4 s every 0.1 s, metres, and the profile names; ``speed_limit``
+    m/s (NaN: :data:`FALLBACK_SPEED_LIMIT`)."""
     v0 = float(np.hypot(*scene.ego.velocity))
-    targets = np.asarray(fractions, dtype=np.float64) * FALLBACK_SPEED_LIMIT
+    limit = speed_limit if np.isfinite(speed_limit) else FALLBACK_SPEED_LIMIT
+    targets = np.asarray(fractions, dtype=np.float64) * limit
     v = np.full(len(targets), v0)
     s = np.zeros((len(targets), len(_FINE)))
     for i in range(1, len(_FINE)):
@@ -125,9 +134,11 @@ def _follow(scene: Scene, path: np.ndarray, offset: float, s: np.ndarray) -> np.
 
 
 def build_anchors(
-    scene: Scene, route: Route, offsets: list[float], fractions: list[float], human_scales: list[float]
+    scene: Scene, route: Route, offsets: list[float], fractions: list[float], human_scales: list[float],
+    speed_limit: float = float("nan"),
 ) -> Anchors:
-    """Anchors of one intent's ``route`` (see the module docstring); empty (0, 8, 3) when the route has no centerline."""
+    """Anchors of one intent's ``route`` (see the module docstring; ``speed_limit`` m/s, NaN: the fallback);
+    empty (0, 8, 3) when the route has no centerline."""
     centerline = np.asarray(route.centerline, dtype=np.float64).reshape(-1, 3)
     if len(centerline) < 2:
         return Anchors(np.zeros((0, len(EGO_FUTURE_TIMES), 3)), [])
@@ -141,7 +152,16 @@ def build_anchors(
                 line = lane_change_centerline(scene, first, int(nb))
                 if len(line) >= 2:
                     paths.append((f"{side}-lane", line, 0.0))
-    s, profile_names = speed_profiles(scene, fractions, human_scales)
+    s, profile_names = speed_profiles(scene, fractions, human_scales, speed_limit)
     poses = np.concatenate([_follow(scene, p, o, s) for _, p, o in paths])
     names = [f"{pn}|{sn}" for pn, _, _ in paths for sn in profile_names]
     return Anchors(poses, names)
+
+
+def pdm_closed_anchors(scored: Scene, config: ScorerConfig) -> tuple[Anchors, float]:
+    """PDM-Closed's 15 proposals on ``scored``'s route (the scene carrying the intent's route) at 0.5 ... 4.0 s,
+    named "pdm<offset>|f<fraction>", and that route's starting-lane speed limit (m/s, NaN if unknown)."""
+    ctx = scene_context(scored, config)
+    poses = pdm_closed_proposals(ctx, config)[:, 5::5]  # (15, 41, 3) at 0.1 s -> 0.5 ... 4.0 s
+    names = [f"pdm{o:+g}|f{f:g}" for o in config.pdm_lateral_offsets for f in config.pdm_speed_fractions]
+    return Anchors(np.ascontiguousarray(poses), names), float(ctx.speed_limit)

@@ -59,11 +59,12 @@ class ExpandConfig:
     batch_groups: int = field(default=32, metadata={"help": "(scene, intent) groups per planner call"})
     precision: str = field(default="fp32", metadata={"help": "network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)"})
-    sampler: str = field(default="ddim", metadata={"help": "search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's scaled-noise DDIM)"})
+    sampler: str = field(default="search", metadata={"help": "search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's scaled-noise DDIM)"})
     search_round_sizes: list[int] = field(default_factory=lambda: [32, 16, 16], metadata={"help": "search: samples per (scene, intent) in each round (their sum is the scorer budget per group)"})
-    search_noise_scales: list[float] = field(default_factory=lambda: [1.0, 0.6, 0.35], metadata={"help": "search: noise scale of each round (shrinking)"})
-    search_start_steps: list[int] = field(default_factory=lambda: [2, 3, 3], metadata={"help": "search: DDIM step index each round noises its anchors / parents to (2 of 5 steps: t=40)"})
+    search_noise_scales: list[float] = field(default_factory=lambda: [1.2, 1.2, 1.0], metadata={"help": "search: noise scale of each round (non-increasing)"})
+    search_start_steps: list[int] = field(default_factory=lambda: [4, 4, 4], metadata={"help": "search: DDIM step index each round noises its anchors / parents to (of 5 steps: 2 t=40, 3 t=20, 4 t=0: one planner denoising step)"})
     search_temperature: float = field(default=0.05, metadata={"help": "search: softmax temperature of the PDMS resampling weights"})
+    search_pass_bar: float = field(default=0.95, metadata={"help": "search: rounds > 0 resample only samples with PDMS above this and >= the human's (the select bar); a group with none stops"})
     anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
     anchor_speed_fractions: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8, 1.0], metadata={"help": "search: anchor target speeds as fractions of the speed limit (fallback 15 m/s)"})
     anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
@@ -123,7 +124,7 @@ class ExpandStage(Stage):
         if config.sampler not in SAMPLERS:
             raise ValueError(f"expand: sampler {config.sampler!r}; expected one of {SAMPLERS}")
         SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales), tuple(config.search_start_steps),
-                       config.search_temperature)  # validates the search options
+                       config.search_temperature, config.search_pass_bar)  # validates the search options
         if config.precision not in PRECISIONS:
             raise ValueError(f"expand: precision {config.precision!r}; expected one of {PRECISIONS}")
         tasks = super().plan(config, ctx)
@@ -223,7 +224,7 @@ class ExpandStage(Stage):
         if not hasattr(planner, "refine_features"):
             raise TypeError(f"expand: --sampler search needs a planner with features() and refine_features() (got {type(planner).__name__})")
         settings = SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales),
-                                  tuple(config.search_start_steps), config.search_temperature)
+                                  tuple(config.search_start_steps), config.search_temperature, config.search_pass_bar)
         anchors = AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales))
         groups, infeasible, failed = build_groups(scenes, challenging, config.k > 0, config.inter_intents if config.k_inter else [],
                                                   anchors, SCORER_CONFIG)
@@ -259,8 +260,10 @@ class ExpandStage(Stage):
             per_intent.setdefault(f"{g.kind}:{g.intent}", {"groups": 0, "infeasible": 0})["groups"] += 1
         for _, intent, _ in infeasible:
             per_intent.setdefault(f"inter:{intent}", {"groups": 0, "infeasible": 0})["infeasible"] += 1
-        return {"groups": len(groups), "scorer_calls": settings.budget * len(done), "intents": dict(sorted(per_intent.items())),
-                "infeasible": [list(x) for x in infeasible]}
+        stopped = [res.stopped for _, res in done if res.stopped >= 0]
+        return {"groups": len(groups), "scorer_calls": int(sum(len(res.rounds) for _, res in done)),
+                "stopped_groups": {f"round{r}": stopped.count(r) for r in sorted(set(stopped))},
+                "intents": dict(sorted(per_intent.items())), "infeasible": [list(x) for x in infeasible]}
 
     @staticmethod
     def _sample_batch(
