@@ -16,7 +16,7 @@ from fte_pipeline.runner.executor import run_stage
 from scenarionet_fixtures import sample_scenario, truncated
 
 STAGES = ("ingest", "filter", "expand", "score", "select", "cot", "stats", "export")
-PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2}
+PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2, "sampler": "ddim"}
 
 
 def _run(tmp_path, logs: dict[str, bytes]) -> tuple:

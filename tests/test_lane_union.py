@@ -23,7 +23,7 @@ from fte_pipeline.sources.map_ops import CRACK_CLOSING_RADIUS, union_rings
 from fte_pipeline.sources.scenarionet import ScenarioNetAdapter
 from scenarionet_fixtures import sample_scenario, seamed_bend_scenario, waymo_shaped
 
-PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2}
+PLUGIN = {"planner": "planner_fixtures:StraightLinePlanner", "checkpoint": "6.0", "k": 4, "k_inter": 2, "sampler": "ddim"}
 
 
 def _rect(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:

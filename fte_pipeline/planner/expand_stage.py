@@ -222,7 +222,7 @@ class ExpandStage(Stage):
                     challenging: set[str], source: str, failures: list[Failure], columns: dict[str, list], poses: list[np.ndarray]) -> dict[str, Any]:
         """Route-anchored truncated diffusion with the scorer in the loop (planner/search.py); returns the stats."""
         if not hasattr(planner, "refine_features"):
-            raise TypeError(f"expand: --sampler search needs a planner with features() and refine_features() (got {type(planner).__name__})")
+            raise TypeError(f"expand: --sampler search needs a planner with features() and refine_features() (got {type(planner).__name__}; use --sampler ddim)")
         settings = SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales),
                                   tuple(config.search_start_steps), config.search_temperature, config.search_pass_bar)
         anchors = AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales))
@@ -258,8 +258,10 @@ class ExpandStage(Stage):
         per_intent: dict[str, dict[str, int]] = {}
         for g in groups:
             per_intent.setdefault(f"{g.kind}:{g.intent}", {"groups": 0, "infeasible": 0})["groups"] += 1
-        for _, intent, _ in infeasible:
-            per_intent.setdefault(f"inter:{intent}", {"groups": 0, "infeasible": 0})["infeasible"] += 1
+        own = {s.token: s.ego.command_name for s in scenes}
+        for token, intent, _ in infeasible:
+            kind = "intra" if intent == own[token] else "inter"
+            per_intent.setdefault(f"{kind}:{intent}", {"groups": 0, "infeasible": 0})["infeasible"] += 1
         stopped = [res.stopped for _, res in done if res.stopped >= 0]
         return {"groups": len(groups), "scorer_calls": int(sum(len(res.rounds) for _, res in done)),
                 "stopped_groups": {f"round{r}": stopped.count(r) for r in sorted(set(stopped))},

@@ -183,8 +183,8 @@ def build_groups(
     ``inter_intents`` but the own one for challenging scenes, each with its intent's route
     (:func:`~fte_pipeline.sources.intent_route.intent_routes`; "unknown" keeps the scene's route).
 
-    An inter-intent group keeps only the anchors whose 4 s geometry shows its intent
-    (:func:`~fte_pipeline.geometry.intent.agrees`).
+    Every group of left / straight / right (intra and inter) keeps only the anchors whose 4 s geometry shows
+    its intent (:func:`~fte_pipeline.geometry.intent.agrees`), so its samples start where the label holds.
 
     Returns:
         groups, infeasible (token, intent, reason) and failed (token, error) for scenes that cannot be scored.
@@ -219,7 +219,7 @@ def build_groups(
             own_anchors = build_anchors(scene, route, list(anchors.offsets), list(anchors.speed_fractions), list(anchors.human_scales), limit)
             a = Anchors(np.concatenate([pdm.poses, own_anchors.poses]), pdm.names + own_anchors.names)
             first = len(pdm.names)
-            if kind == "inter" and intent in GEOMETRIC_INTENTS:
+            if intent in GEOMETRIC_INTENTS:
                 ok = agrees(np.full(len(a.names), intent, dtype=object), a.poses[:, -1])
                 first = int(ok[:first].sum())
                 keep = np.flatnonzero(ok)
