@@ -120,7 +120,9 @@ def perturbed_candidates(scene: Scene, k: int = K, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def scene_shard_paths(args) -> list[Path]:
+def scene_shard_paths(args, tool: str = "bench_scorer") -> list[Path]:
+    """Scene shards from ``--scenes``, else the completed ingest of ``--run``, else a fresh ingest of the bundled
+    sample into a temporary folder; ``tool`` names the benchmark in error messages."""
     from fte_pipeline.runner.executor import run_stage
     from fte_pipeline.runner.manifest import completed_outputs
 
@@ -129,12 +131,12 @@ def scene_shard_paths(args) -> list[Path]:
     if args.run:
         outputs = completed_outputs(Path(args.runs_root) / args.run / "ingest")
         if outputs is None:
-            sys.exit(f"bench_scorer: {Path(args.runs_root) / args.run / 'ingest'} has no completed ingest stage")
+            sys.exit(f"{tool}: {Path(args.runs_root) / args.run / 'ingest'} has no completed ingest stage")
         return outputs
-    tmp = Path(tempfile.mkdtemp(prefix="bench_scorer_"))
+    tmp = Path(tempfile.mkdtemp(prefix=f"{tool}_"))
     atexit.register(shutil.rmtree, tmp, ignore_errors=True)
     manifest = run_stage("ingest", tmp / "run", show_progress=False)
-    return completed_outputs(tmp / "run" / "ingest") or sys.exit(f"bench_scorer: ingest failed: {manifest['status']}")
+    return completed_outputs(tmp / "run" / "ingest") or sys.exit(f"{tool}: ingest failed: {manifest['status']}")
 
 
 def peak_rss_mb() -> float:

@@ -31,11 +31,9 @@ import http.client
 import json
 import os
 import random
-import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -43,26 +41,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_scorer import perturbed_candidates  # noqa: E402
+from bench_scorer import perturbed_candidates, scene_shard_paths  # noqa: E402
 
 from fte_pipeline.scene.io import read_scenes  # noqa: E402
-
-
-def _scene_shards(args) -> list[Path]:
-    from fte_pipeline.runner.executor import run_stage
-    from fte_pipeline.runner.manifest import completed_outputs
-
-    if args.scenes:
-        return [Path(p) for p in args.scenes]
-    if args.run:
-        outputs = completed_outputs(Path(args.runs_root) / args.run / "ingest")
-        if outputs is None:
-            sys.exit(f"bench_server: {Path(args.runs_root) / args.run / 'ingest'} has no completed ingest stage")
-        return outputs
-    tmp = Path(tempfile.mkdtemp(prefix="bench_server_"))
-    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
-    run_stage("ingest", tmp / "run", show_progress=False)
-    return completed_outputs(tmp / "run" / "ingest") or sys.exit("bench_server: ingest failed")
 
 
 def _fill_cache(folder: Path, shards: list[Path]) -> int:
@@ -156,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.clients <= 64 or not 0 < args.seconds <= 120:
         sys.exit("bench_server: --clients must be 1..64 and --seconds 0..120")
 
-    shards = _scene_shards(args)
+    shards = scene_shard_paths(args, "bench_server")
     bodies: dict[str, bytes] = {}
     single: dict[str, bytes] = {}
     for path in shards:
