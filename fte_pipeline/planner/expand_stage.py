@@ -70,6 +70,12 @@ class ExpandConfig:
     anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
 
 
+def _search_settings(config: ExpandConfig) -> SearchSettings:
+    """The search sampler's settings from the stage options (raises ValueError on inconsistent ones)."""
+    return SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales), tuple(config.search_start_steps),
+                          config.search_temperature, config.search_pass_bar)
+
+
 @functools.lru_cache(maxsize=4)
 def _cached_planner(spec: str, checkpoint: str, stamp: tuple[int, int], device: str, options: tuple[tuple[str, Any], ...]) -> Planner:
     """One planner per process and (spec, checkpoint file version ``stamp``, device, sampler options)."""
@@ -123,8 +129,7 @@ class ExpandStage(Stage):
             raise ValueError("expand: k and k_inter must be >= 0 and noise_scales a non-empty list of values >= 0")
         if config.sampler not in SAMPLERS:
             raise ValueError(f"expand: sampler {config.sampler!r}; expected one of {SAMPLERS}")
-        SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales), tuple(config.search_start_steps),
-                       config.search_temperature, config.search_pass_bar)  # validates the search options
+        _search_settings(config)  # validates the search options
         if config.precision not in PRECISIONS:
             raise ValueError(f"expand: precision {config.precision!r}; expected one of {PRECISIONS}")
         tasks = super().plan(config, ctx)
@@ -223,8 +228,7 @@ class ExpandStage(Stage):
         """Route-anchored truncated diffusion with the scorer in the loop (planner/search.py); returns the stats."""
         if not hasattr(planner, "refine_features"):
             raise TypeError(f"expand: --sampler search needs a planner with features() and refine_features() (got {type(planner).__name__}; use --sampler ddim)")
-        settings = SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales),
-                                  tuple(config.search_start_steps), config.search_temperature, config.search_pass_bar)
+        settings = _search_settings(config)
         anchors = AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales))
         groups, infeasible, failed = build_groups(scenes, challenging, config.k > 0, config.inter_intents if config.k_inter else [],
                                                   anchors, SCORER_CONFIG)
