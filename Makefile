@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[vlm,hf,test]'
+	$(BIN)/python -m pip install -q -e '.[vlm,hf,test,serve]'
 	$(BIN)/python -m fte_pipeline.scoring.warmup
 	rm -f $(VENV)/.installed-*; touch $@
 

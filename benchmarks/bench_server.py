@@ -63,6 +63,16 @@ def _fill_cache(folder: Path, shards: list[Path]) -> int:
     return written
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) used so far by process ``pid`` and its child processes (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK") + sum(_cpu_s(int(c)) for c in children)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -185,9 +195,12 @@ def main(argv: list[str] | None = None) -> int:
         warm.post("/score_group", bodies[t])
     results = {}
     for name, pool in (("hot", hot), ("random", tokens)):
+        cpu0 = _cpu_s(proc.pid)
         rate, lat, errors = _phase(port, bodies, pool, args.clients, args.seconds, args.timeout, args.seed)
+        cpu_ms = 1e3 * (_cpu_s(proc.pid) - cpu0) / max(len(lat), 1)
         p50, p99 = (1e3 * np.percentile(lat, q) if len(lat) else float("nan") for q in (50, 99))
-        print(f"{name}: {rate:.1f} requests/s ({len(lat)} ok), p50 {p50:.1f} ms, p99 {p99:.1f} ms, errors {errors or 'none'}")
+        print(f"{name}: {rate:.1f} requests/s ({len(lat)} ok), p50 {p50:.1f} ms, p99 {p99:.1f} ms, "
+              f"server CPU {cpu_ms:.2f} ms/request, errors {errors or 'none'}")
         results[name] = (rate, p99)
     proc.terminate()
     proc.wait(timeout=10)

@@ -4,6 +4,7 @@ and a constructed one), stale entries rebuilt, the score stage writing it and th
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -115,7 +116,7 @@ def test_stage_writes_cache_server_reads_it(tmp_path, monkeypatch):
     monkeypatch.setattr(store, "get", lambda token: pytest.fail("decoded the scene despite a current cache"))
     service = ScoringService(store, cache_dir=cache_dir)
     body = ('{"token": "%s", "poses": %s}' % (A, straight(6.5, lateral=0.3).tolist())).encode()
-    served = service.score(body, group=False)
+    served = json.loads(service.score(body, group=False))
     _forget(A)
     expected = score_columns(scene, straight(6.5, lateral=0.3)[None], config=CONFIG)
     assert served["ego_progress"] == float(expected["ep"][0])

@@ -1,11 +1,20 @@
-"""The HTTP scoring service: a real server on 127.0.0.1 (ephemeral port) in a thread, real requests."""
+"""The HTTP scoring service: real uvicorn servers on 127.0.0.1 (ephemeral ports), in a thread or as the
+`fte serve-scorer` subprocess with pre-forked workers, and real requests."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import socket
+import subprocess
+import sys
 import threading
+import time
 import urllib.error
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +24,9 @@ from fte_pipeline.scene.trajectory_text import navtrain_stats, trajectory_to_tex
 from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.scoring.reward import http_group_scorer, released_pdms, spanning_driving_reward, text_rewards
-from fte_pipeline.scoring.server import SceneStore, ScoringService, main, make_server, scene_shards
+from fte_pipeline.scoring.server import (
+    SceneStore, ScoringApp, ScoringService, listen_socket, main, scene_shards, uvicorn_server,
+)
 from score_stage_fixtures import road_scene, unscoreable_scene
 from scoring_fixtures import LANE_WIDTH, straight
 
@@ -27,18 +38,32 @@ RELEASED_KEYS = {
 }
 
 
+@contextlib.contextmanager
+def serving(app: ScoringApp):
+    """``app`` served by uvicorn in a thread on an ephemeral loopback port; yields the base URL."""
+    sock = listen_socket("127.0.0.1", 0)
+    server = uvicorn_server(app)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.time() + 30
+    while not server.started:
+        assert thread.is_alive() and time.time() < deadline, "server did not start"
+        time.sleep(0.01)
+    try:
+        yield f"http://127.0.0.1:{sock.getsockname()[1]}"
+    finally:
+        server.should_exit = True
+        thread.join(10)
+        sock.close()
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("runs") / "served"
     write_upstream(run_dir, "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A), unscoreable_scene(C)])})
     store = SceneStore(scene_shards(run_dir), cache_size=1)
-    httpd = make_server(ScoringService(store), "127.0.0.1", 0)
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
-    thread.start()
-    yield f"http://127.0.0.1:{httpd.server_address[1]}", run_dir
-    httpd.shutdown()
-    httpd.server_close()
-    thread.join(5)
+    with serving(ScoringApp(ScoringService(store))) as url:
+        yield url, run_dir
 
 
 def _call(url: str, path: str, payload=None, raw: bytes | None = None):
@@ -136,61 +161,61 @@ def test_concurrent_requests(server):
     assert results == [200] * 8
 
 
-def _raw_exchange(port: int, head: bytes, body: bytes = b"", wait_s: float = 10.0) -> bytes:
-    import socket
+def _port(url: str) -> int:
+    return int(url.rsplit(":", 1)[1])
 
+
+def _raw_exchange(port: int, data: bytes, wait_s: float = 10.0) -> bytes:
+    """Sends ``data`` on a fresh connection and reads until the server closes it."""
     with socket.create_connection(("127.0.0.1", port), timeout=wait_s) as sock:
-        sock.sendall(head + body)
+        sock.sendall(data)
         out = b""
         while chunk := sock.recv(65536):
             out += chunk
         return out
 
 
-def test_oversized_body_is_refused_before_it_is_read(server):
-    from fte_pipeline.scoring import server as srv
-
-    port = int(server[0].rsplit(":", 1)[1])
-    head = f"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: {50 * 1024 * 1024}\r\n\r\n".encode()
-    reply = _raw_exchange(port, head)  # headers only: the server must answer without waiting for 50 MB
-    assert reply.startswith(b"HTTP/1.1 413") and str(srv.MAX_BODY_BYTES).encode() in reply
-
-
-def test_stalled_body_is_dropped_after_the_read_timeout(tmp_path, monkeypatch):
-    import time
-
-    from fte_pipeline.scoring import server as srv
-
-    monkeypatch.setattr(srv._Handler, "timeout", 0.5)
+def test_chunked_bodies_are_read_and_size_checked_as_they_stream(tmp_path):
     write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
-    httpd = make_server(ScoringService(SceneStore(scene_shards(tmp_path / "r"))), "127.0.0.1", 0)
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
-    thread.start()
-    try:
-        head = b"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n"
-        t0 = time.perf_counter()
-        reply = _raw_exchange(httpd.server_address[1], head, b'{"token": ')  # 10 of 1000 bytes, then silence
-        assert time.perf_counter() - t0 < 5.0 and b"200 OK" not in reply
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-        thread.join(5)
+    with serving(ScoringApp(ScoringService(SceneStore(scene_shards(tmp_path / "r"))), max_body=2000)) as url:
+        body = json.dumps({"token": A, "poses": straight(5.0).tolist()}).encode()
+        chunked = b"".join(b"%x\r\n%s\r\n" % (len(body[i:i + 100]), body[i:i + 100]) for i in range(0, len(body), 100))
+        head = b"POST /score HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nConnection: close\r\n\r\n"
+        reply = _raw_exchange(_port(url), head + chunked + b"0\r\n\r\n")
+        assert reply.startswith(b"HTTP/1.1 200") and b'"pdms_scaled":' in reply
+        big = b"".join(b"3e8\r\n" + b" " * 1000 + b"\r\n" for _ in range(3))  # 3000 bytes > max_body 2000
+        reply = _raw_exchange(_port(url), head + big)
+        assert reply.startswith(b"HTTP/1.1 413") and b"0..2000 bytes" in reply
 
 
-def test_prefork_server_from_the_scene_cache_under_concurrency(tmp_path):
-    """``fte serve-scorer --run`` with 2 pre-forked workers on the score stage's scene cache: 8 concurrent
-    clients, each opening a new connection per request, all answered 200 with the API's scores; never a
-    refused or reset connection."""
-    import os
-    import socket
-    import subprocess
-    import sys
-    import time
+def test_stalled_body_times_out_and_the_worker_keeps_serving(tmp_path):
+    """A client that sends half a body and stalls gets 408 after the read timeout and its connection is
+    closed; meanwhile and afterwards the same (single) worker answers other requests."""
+    write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
+    with serving(ScoringApp(ScoringService(SceneStore(scene_shards(tmp_path / "r"))), read_timeout_s=1.0)) as url:
+        payload = {"token": A, "poses": straight(5.0).tolist()}
+        with socket.create_connection(("127.0.0.1", _port(url)), timeout=10) as stalled:
+            t0 = time.perf_counter()
+            stalled.sendall(b"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n" + b'{"token": ')
+            assert _call(url, "/score", payload)[0] == 200  # served while the other body stalls
+            reply = b""
+            while chunk := stalled.recv(65536):
+                reply += chunk
+            waited = time.perf_counter() - t0
+        assert reply.startswith(b"HTTP/1.1 408") and b"no body bytes for 1 s" in reply
+        assert 0.9 < waited < 5.0
+        assert _call(url, "/score", payload)[0] == 200
 
+
+@pytest.fixture(scope="module")
+def prefork(tmp_path_factory):
+    """``fte serve-scorer --run`` with 2 pre-forked workers on the score stage's scene cache (subprocess);
+    yields (url, server pid)."""
     from fte_pipeline.runner.executor import run_stage
     from score_stage_fixtures import candidates_table
 
-    run_dir = tmp_path / "runs" / "served"
+    runs = tmp_path_factory.mktemp("runs")
+    run_dir = runs / "served"
     write_upstream(run_dir, "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
     write_upstream(run_dir, "expand", {"candidates-00000-of-00001.parquet": candidates_table(
         [(A, "straight", "intra", 0.5, 0, straight(6.5, lateral=0.3))])})
@@ -200,7 +225,7 @@ def test_prefork_server_from_the_scene_cache_under_concurrency(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     proc = subprocess.Popen([sys.executable, "-m", "fte_pipeline.cli", "serve-scorer", "--run", "served", "--runs-root",
-                             str(tmp_path / "runs"), "--port", str(port), "--workers", "2", "--log-level", "WARNING"],
+                             str(runs), "--port", str(port), "--workers", "2", "--log-level", "WARNING"],
                             env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     url = f"http://127.0.0.1:{port}"
     try:
@@ -212,25 +237,114 @@ def test_prefork_server_from_the_scene_cache_under_concurrency(tmp_path):
             except OSError:
                 assert proc.poll() is None and time.time() < deadline, "server did not come up"
                 time.sleep(0.1)
-        outcomes: list = []
-
-        def client(i: int) -> None:
-            for j in range(6):
-                poses = [straight(5.0 + 0.1 * i, lateral=0.05 * j).tolist()] * 8
-                try:
-                    outcomes.append(_call(url, "/score_group", {"token": A, "poses": poses}))
-                except OSError as exc:  # refused / reset
-                    outcomes.append((type(exc).__name__, None))
-
-        threads = [threading.Thread(target=client, args=(i,)) for i in range(8)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(60)
-        assert [code for code, _ in outcomes] == [200] * 48
-        expected = score_trajectories(road_scene(A), np.stack([straight(5.0)] * 8))
-        first = next(body for code, body in outcomes if body[0]["ego_progress"] == float(expected["ep"][0]))
-        assert first[0]["pdm_score"] == float(expected["epdms"][0])
+        yield url, proc.pid
     finally:
         proc.terminate()
-        assert proc.wait(timeout=20) == 0 or proc.returncode == -15
+        assert proc.wait(timeout=20) in (0, -15)
+
+
+def test_prefork_server_from_the_scene_cache_under_concurrency(prefork):
+    """8 concurrent clients x 6 requests, each on a new connection, against 2 pre-forked workers: all
+    answered 200 with the API's scores; never a refused or reset connection."""
+    url, _ = prefork
+    outcomes: list = []
+
+    def client(i: int) -> None:
+        for j in range(6):
+            poses = [straight(5.0 + 0.1 * i, lateral=0.05 * j).tolist()] * 8
+            try:
+                outcomes.append(_call(url, "/score_group", {"token": A, "poses": poses}))
+            except OSError as exc:  # refused / reset
+                outcomes.append((type(exc).__name__, None))
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert [code for code, _ in outcomes] == [200] * 48
+    expected = score_trajectories(road_scene(A), np.stack([straight(5.0)] * 8))
+    first = next(body for code, body in outcomes if body[0]["ego_progress"] == float(expected["ep"][0]))
+    assert first[0]["pdm_score"] == float(expected["epdms"][0])
+
+
+def _released_reward(url: str, token: str, poses: list, attempts: list) -> dict[str, float]:
+    """The released EasyR1 reward client for one sample (curious-vla-formats.md §5.1): POST
+    ``{"token", "poses" (8 x 3), "verbose": false}`` to ``/score`` on a new connection, 3 tries, 120 s
+    timeout; ``{"overall": pdms_scaled, "format": 1.0, "accuracy": pdms_scaled, "pdms": pdms}``."""
+    body = json.dumps({"token": token, "poses": poses, "verbose": False}).encode()
+    for _ in range(3):
+        attempts.append(token)
+        try:
+            request = urllib.request.Request(url + "/score", data=body, headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(request, timeout=120) as response:
+                row = json.loads(response.read())
+            return {"overall": row["pdms_scaled"], "format": 1.0, "accuracy": row["pdms_scaled"], "pdms": row["pdms"]}
+        except OSError:
+            continue
+    return {"overall": 0.0, "format": 0.0, "accuracy": 0.0, "pdms": 0.0}
+
+
+def test_released_easyr1_client_against_prefork_server(prefork):
+    """The released reward client's traffic: a 96-thread pool, one /score request per sample on a new
+    connection, 192 samples (plus its /score_group form for a group of 8): every sample scored on its first
+    try, with the scorer's released pdms / SDR."""
+    url, _ = prefork
+    rng = np.random.default_rng(0)
+    samples = [(straight(4.0 + 4.0 * rng.random(), lateral=0.5 * rng.standard_normal())).tolist() for _ in range(192)]
+    attempts: list = []
+    with ThreadPoolExecutor(96) as pool:
+        rewards = list(pool.map(lambda poses: _released_reward(url, A, poses, attempts), samples))
+    assert len(attempts) == len(samples)  # no retry was needed
+    direct = score_trajectories(road_scene(A), np.asarray(samples))  # one batch: equal to 1e-12, not bitwise
+    assert [r["overall"] for r in rewards] == pytest.approx(spanning_driving_reward(direct).tolist(), rel=1e-12, abs=1e-12)
+    assert [r["pdms"] for r in rewards] == pytest.approx(released_pdms(direct).tolist(), rel=1e-12, abs=1e-12)
+    assert all(r["format"] == 1.0 and r["accuracy"] == r["overall"] for r in rewards)
+    status, rows = _call(url, "/score_group", {"token": A, "poses": samples[:8], "verbose": False})
+    assert status == 200 and [r["pdms_scaled"] for r in rows] == pytest.approx([r["overall"] for r in rewards[:8]], rel=1e-12)
+    assert set(rows[0]) == RELEASED_KEYS
+
+
+def _worker_peak_rss_mb(pid: int) -> dict[int, float]:
+    """VmHWM (peak resident set, MB) of each worker process of the server ``pid``."""
+    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    out = {}
+    for child in map(int, children):
+        for line in Path(f"/proc/{child}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                out[child] = int(line.split()[1]) / 1024
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads worker memory from Linux /proc")
+def test_50mb_bodies_are_refused_early_with_bounded_memory(prefork):
+    """50 MB bodies, declared (Content-Length) or chunked, sent in full by the client: refused with 413
+    (from the header, or once 4 MB have streamed in), and no worker's peak RSS grows by 64 MB."""
+    from fte_pipeline.scoring.server import MAX_BODY_BYTES
+
+    url, pid = prefork
+    before = _worker_peak_rss_mb(pid)
+    chunk = b" " * (1024 * 1024)
+    for head, piece in (
+        (b"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n" % (50 * len(chunk)), chunk),
+        (b"POST /score_group HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n", b"100000\r\n" + chunk + b"\r\n"),
+    ):
+        for _ in range(2):  # each worker likely gets one of the two
+            with socket.create_connection(("127.0.0.1", _port(url)), timeout=30) as sock:
+                sock.sendall(head)
+                try:
+                    for _ in range(50):
+                        sock.sendall(piece)
+                except (BrokenPipeError, ConnectionResetError):  # refused: the server closed the connection
+                    pass
+                reply = b""
+                try:
+                    while data := sock.recv(65536):
+                        reply += data
+                except ConnectionResetError:
+                    pass
+            assert reply.startswith(b"HTTP/1.1 413") and str(MAX_BODY_BYTES).encode() in reply
+    after = _worker_peak_rss_mb(pid)
+    assert after.keys() == before.keys() and len(after) == 2
+    assert max(after[w] - before[w] for w in after) < 64
+    assert _call(url, "/ping")[0] == 200

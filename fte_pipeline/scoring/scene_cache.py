@@ -8,8 +8,9 @@ baseline rollouts (both PDM-Closed references and the human GT). Arrays are stor
 bytes after a JSON header of names, dtypes, shapes and offsets; no pickle (object arrays are stored as unicode
 and restored); same entry, same bytes. Every file carries a key (cache format, package version,
 hash of the scorer config); a file whose key differs from the reader's is stale: it is ignored and rebuilt,
-never used. Loading is lazy (one file per token, on first request, one read and zero-copy views) and the loaded structures are the ones
-the scorer would build, so scores are bit-identical.
+never used. Loading is lazy (one file per token, on first request, memory-mapped copy-on-write: zero-copy
+views whose pages are read on first touch and shared by every process reading the file) and the loaded
+structures are the ones the scorer would build, so scores are bit-identical.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
+import mmap
 import typing
 from pathlib import Path
 from typing import Any
@@ -37,9 +40,13 @@ _LEN = "@len"  # suffix of a list's length
 
 def cache_key(config: ScorerConfig) -> str:
     """Cache format, package version and a hash of every scorer option that changes scores (not cache sizes)."""
+    return f"format={CACHE_FORMAT};fte_pipeline={__version__};scorer={_config_digest(config)}"
+
+
+@functools.lru_cache(maxsize=16)  # every load checks the key: hash each config once
+def _config_digest(config: ScorerConfig) -> str:
     options = {k: v for k, v in dataclasses.asdict(config).items() if k != "pdm_cache_size"}
-    digest = hashlib.sha256(json.dumps(options, sort_keys=True, default=list).encode()).hexdigest()[:16]
-    return f"format={CACHE_FORMAT};fte_pipeline={__version__};scorer={digest}"
+    return hashlib.sha256(json.dumps(options, sort_keys=True, default=list).encode()).hexdigest()[:16]
 
 
 def cache_path(folder: str | Path, token: str) -> Path:
@@ -132,8 +139,9 @@ def load(folder: str | Path, token: str, config: ScorerConfig) -> tuple[SceneCon
         found = _header(path)
         if found is None or found[0].get("key") != cache_key(config):
             return None
-        data = bytearray(path.read_bytes())  # one read; arrays are writable views of it
-        arrays = {name: np.frombuffer(data, np.dtype(dtype), int(np.prod(shape)), found[1] + offset).reshape(tuple(shape))
+        with open(path, "rb") as fh:  # copy-on-write map: pages are read on first touch, shared between
+            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_COPY)  # processes, private once written
+        arrays = {name: np.frombuffer(data, np.dtype(dtype), math.prod(shape), found[1] + offset).reshape(shape)
                   for name, dtype, shape, offset in found[0]["arrays"]}
     except (OSError, ValueError, KeyError, TypeError):
         return None

@@ -17,13 +17,18 @@ Score dict keys (released names): ``no_at_fault_collisions`` (NC), ``drivable_ar
 and ``pdms_scaled`` (SDR, the RL reward). ``verbose: true`` adds ``token`` and ``visual: ""``. Values that are not
 computable (NaN) are JSON ``null``.
 
-Errors are JSON ``{"detail": message}``: 400 malformed body / wrong shape / non-finite poses, 404 unknown
-token or path, 405 wrong method, 411 a body without Content-Length, 413 body too large (over
-``MAX_BODY_BYTES``, refused from its Content-Length before reading it), 422 a scene that cannot be scored (no
-drivable area / route) or a trajectory the scorer rejects (absurd values). Standard library only
-(``ThreadingHTTPServer`` with a listen backlog of ``LISTEN_BACKLOG`` and a ``READ_TIMEOUT_S`` socket timeout, so
-a stalled or oversized body costs neither a thread forever nor memory; ``--workers`` processes pre-forked on
-the one listening socket, as the released server runs several gunicorn workers).
+Errors are JSON ``{"detail": message}``: 400 malformed body / wrong shape / non-finite poses (naming the
+field), 404 unknown token or path, 405 wrong method, 408 a body that stalls for ``READ_TIMEOUT_S``, 413 a body
+over ``MAX_BODY_BYTES`` (refused from its Content-Length before a byte is read, or once a chunked body passes
+the limit), 422 a scene that cannot be scored (no drivable area / route) or a trajectory the scorer rejects
+(absurd values).
+
+Served by uvicorn (the ``serve`` extra; the released server runs uvicorn workers under gunicorn) with a
+minimal ASGI app, :class:`ScoringApp`: httptools parsing, keep-alive, a listen backlog of ``LISTEN_BACKLOG``,
+and ``--workers`` processes forked on the one listening socket after the parent has loaded the scorer and
+the cached scenes (:meth:`ScoringService.warm_up`), so the workers share them and answer the first request
+at full speed. Each worker scores one request at a time on its event loop (the kernels hold the GIL) while
+other connections wait in the kernel's socket buffers, never in a thread.
 
 With ``--run``, scenes come from the persistent scene cache the ``score`` stage wrote
 (``runs/<run>/score/cache``, :mod:`fte_pipeline.scoring.scene_cache`): a request for a cached token is scored
@@ -34,6 +39,7 @@ first request; uncached or stale tokens are decoded and built once, then kept in
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import logging
 import math
@@ -43,7 +49,6 @@ import socket
 import threading
 from collections import OrderedDict
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -61,9 +66,11 @@ DEFAULT_PORT = 8901
 MAX_GROUP = 4096
 #: Largest accepted body: MAX_GROUP trajectories of 24 numbers in full float precision plus slack.
 MAX_BODY_BYTES = 4 * 1024 * 1024
-READ_CHUNK = 64 * 1024
 #: Seconds a connection may stall (headers or body) before the server drops it.
 READ_TIMEOUT_S = 30.0
+#: Default memory (MB) for the scenes each worker keeps, and the estimate (MB) of a scene built in memory.
+DEFAULT_CACHE_MB = 2048.0
+BUILT_SCENE_MB = 5.0
 #: Pending connections the kernel queues before refusing (the socketserver default of 5 resets bursts).
 LISTEN_BACKLOG = 1024
 
@@ -93,6 +100,10 @@ class SceneStore:
 
     def __contains__(self, token: object) -> bool:
         return token in self._where
+
+    def tokens(self) -> list[str]:
+        """The served tokens, in shard order."""
+        return list(self._where)
 
     def get(self, token: str) -> Scene:
         """The scene of ``token``; KeyError if no shard holds it."""
@@ -201,10 +212,8 @@ def parse_request(body: bytes, group: bool) -> tuple[str, np.ndarray, bool]:
 class ScoringService:
     """Scores requests against a :class:`SceneStore`, one vectorized call per request.
 
-    Requests are scored concurrently, with no global lock: the scorer's per-scene caches are locked LRUs
-    whose racing misses compute the same values, so a slow scene build (PDM-Closed of a scene not in the
-    persistent cache) never holds up requests for other scenes. The scorer's kernels hold the GIL, so one
-    process uses about one core: :func:`serve` pre-forks ``workers`` processes on one listening socket.
+    The scorer's kernels hold the GIL, so one process scores on about one core: :func:`serve` runs
+    ``workers`` processes on one listening socket, each scoring its requests one at a time on its event loop.
     """
 
     def __init__(self, store: SceneStore, variant: str = "pdms", scorer_config: Any = None,
@@ -218,7 +227,34 @@ class ScoringService:
         c = self.config
         self.weights = [c.weight_ep, c.weight_ttc, c.weight_lk, c.weight_hc, c.weight_ec]
 
-    def score(self, body: bytes, group: bool) -> Any:
+    def warm_up(self) -> int:
+        """Loads the persistent-cache entries of the first served scenes (as many as the scorer's LRU
+        keeps) and scores one standing-still trajectory, so the scorer's modules, compiled kernels and
+        cached scenes are loaded once, before :func:`serve` forks the workers that then share them, and not by
+        the first requests. Returns the number of scenes loaded."""
+        from fte_pipeline.scoring.api import scene_context
+
+        tokens, loaded = self.store.tokens(), 0
+        for token in tokens[: self.config.pdm_cache_size] if self.cache_dir is not None else ():
+            try:
+                scene_context(token, self.config, self.cache_dir)
+                loaded += 1
+            except KeyError:  # not (or not currently) cached: built on its first request
+                continue
+        for token in tokens[:1]:
+            body = json.dumps({"token": token, "poses": np.zeros((NUM_FUTURE, 3)).tolist()}).encode()
+            try:
+                self.score(body, group=False)
+            except RequestError as exc:  # an unscorable first scene still loaded the kernels it reached
+                log.info("warm-up on scene %s: %s", token, exc)
+        return loaded
+
+    def score(self, body: bytes, group: bool) -> bytes:
+        """The JSON response body of a /score (``group=False``) or /score_group request body.
+
+        Raises:
+            RequestError: a 4xx with the reason (malformed body, unknown token, unscorable scene / trajectory).
+        """
         from fte_pipeline.scoring.api import ScoringInputError, score_columns
 
         token, poses, verbose = parse_request(body, group)
@@ -231,130 +267,170 @@ class ScoringService:
                 table = score_columns(self.store.get(token), poses, config=self.config)
         except ScoringInputError as exc:
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"scene {token} cannot be scored: {exc}") from exc
-        table["sdr"] = spanning_driving_reward(table, self.variant)
         invalid = np.flatnonzero(~table["valid"])
         if len(invalid):
             i = int(invalid[0])
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"trajectory {i} rejected by the scorer: {table['error'][i]}")
+        table["sdr"] = spanning_driving_reward(table, self.variant)
         rows = response_rows(table, self.weights, token, verbose)
-        return rows if group else rows[0]
+        return json.dumps(rows if group else rows[0], allow_nan=False, separators=(",", ":")).encode()
 
 
-class _Handler(BaseHTTPRequestHandler):
-    service: ScoringService  # set on the subclass made by make_server
-    protocol_version = "HTTP/1.1"
-    timeout = READ_TIMEOUT_S  # socket timeout: a stalled client costs a thread for at most this long
+def scenes_in_budget(budget_mb: float, cache_dir: Path | None) -> int:
+    """How many scenes fit ``budget_mb`` MB: at the mean size of the entries of the persistent scene cache
+    ``cache_dir`` (an upper bound of what a memory-mapped entry keeps resident; those pages are shared by
+    every worker), else at BUILT_SCENE_MB per scene built in memory."""
+    sizes = [p.stat().st_size for p in cache_dir.glob("*.scene")] if cache_dir is not None else []
+    per_scene_mb = float(np.mean(sizes)) / 2**20 if sizes else BUILT_SCENE_MB
+    return max(1, int(budget_mb / per_scene_mb))
 
-    def setup(self) -> None:
-        super().setup()
-        # headers and body go out as two writes: without TCP_NODELAY, Nagle + the client's delayed ACK add
-        # ~40 ms to every keep-alive response
-        self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
-    def _send(self, status: HTTPStatus, payload: Any) -> None:
-        body = json.dumps(payload, allow_nan=False).encode()
-        self.send_response(status)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
+_ROUTES = "routes: GET /ping, POST /score, POST /score_group"
 
-    def do_GET(self) -> None:  # noqa: N802 (http.server naming)
-        if self.path.split("?")[0] == "/ping":
-            self._send(HTTPStatus.OK, {"status": "ok"})
-        elif self.path.split("?")[0] in ("/score", "/score_group"):
-            self._send(HTTPStatus.METHOD_NOT_ALLOWED, {"detail": f"{self.path} needs POST"})
-        else:
-            self._send(HTTPStatus.NOT_FOUND, {"detail": f"no route {self.path}; routes: GET /ping, POST /score, POST /score_group"})
 
-    def do_POST(self) -> None:  # noqa: N802
-        route = self.path.split("?")[0]
+class ScoringApp:
+    """A minimal ASGI application over a :class:`ScoringService` (run by uvicorn, see :func:`serve`).
+
+    The body is read as it streams in: refused with 413 from its ``Content-Length`` before a byte is read, or
+    as soon as a chunked body passes ``max_body`` bytes; 408 when the client sends nothing for
+    ``read_timeout_s`` mid-body. Both answers close the connection, so neither a stalled nor an oversized body
+    holds more than the server's read buffer (64 KB) or the event loop.
+    """
+
+    def __init__(self, service: ScoringService, max_body: int = MAX_BODY_BYTES, read_timeout_s: float = READ_TIMEOUT_S):
+        self.service, self.max_body, self.read_timeout_s = service, max_body, read_timeout_s
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":  # lifespan: nothing to set up (the service is built before the fork)
+            return
+        path, method = scope["path"], scope["method"]
+        if path not in ("/ping", "/score", "/score_group"):
+            return await _respond(send, HTTPStatus.NOT_FOUND, {"detail": f"no route {method} {path}; {_ROUTES}"})
+        if path == "/ping":
+            if method in ("GET", "HEAD"):
+                return await _respond(send, HTTPStatus.OK, {"status": "ok"})
+            return await _respond(send, HTTPStatus.METHOD_NOT_ALLOWED, {"detail": f"{method} {path}: {_ROUTES}"})
+        if method != "POST":
+            return await _respond(send, HTTPStatus.METHOD_NOT_ALLOWED, {"detail": f"{path} needs POST; {_ROUTES}"})
+        length = _content_length(scope)
+        if length is not None and not 0 <= length <= self.max_body:  # refused before reading a byte of it
+            return await _respond(send, HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+                                  {"detail": f"body must be 0..{self.max_body} bytes, Content-Length is {length}"}, close=True)
         try:
-            length = int(self.headers.get("Content-Length") or 0)
-        except ValueError:
-            length = -1
-        if "Content-Length" not in self.headers and self.headers.get("Transfer-Encoding"):
-            self.close_connection = True
-            self._send(HTTPStatus.LENGTH_REQUIRED, {"detail": "send the body with a Content-Length header"})
-            return
-        if length < 0 or length > MAX_BODY_BYTES:  # refused before reading a byte of it
-            self.close_connection = True
-            self._send(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, {"detail": f"body must be 0..{MAX_BODY_BYTES} bytes"})
-            return
-        body = self._read_body(length)
-        if body is None:
-            return
-        if route not in ("/score", "/score_group"):
-            status = HTTPStatus.METHOD_NOT_ALLOWED if route == "/ping" else HTTPStatus.NOT_FOUND
-            self._send(status, {"detail": f"no POST route {self.path}; routes: GET /ping, POST /score, POST /score_group"})
-            return
-        try:
-            self._send(HTTPStatus.OK, self.service.score(body, group=route == "/score_group"))
+            body = await self._body(receive)
         except RequestError as exc:
-            self._send(exc.status, {"detail": str(exc)})
-        except Exception as exc:  # a scorer bug must not kill the server: report it as a 500
+            return await _respond(send, exc.status, {"detail": str(exc)}, close=True)
+        if body is None:  # the client hung up
+            return
+        try:
+            payload = self.service.score(body, group=path == "/score_group")
+        except RequestError as exc:
+            return await _respond(send, exc.status, {"detail": str(exc)})
+        except Exception as exc:  # a scorer bug must not kill the worker: report it as a 500
             log.exception("scoring failed")
-            self._send(HTTPStatus.INTERNAL_SERVER_ERROR, {"detail": f"{type(exc).__name__}: {exc}"})
+            return await _respond(send, HTTPStatus.INTERNAL_SERVER_ERROR, {"detail": f"{type(exc).__name__}: {exc}"})
+        await _send(send, HTTPStatus.OK, payload)
 
-    def _read_body(self, length: int) -> bytes | None:
-        """The body in READ_CHUNK pieces (None, connection closed, if the client stalls or hangs up)."""
-        parts, left = [], length
-        try:
-            while left > 0:
-                chunk = self.rfile.read(min(left, READ_CHUNK))
-                if not chunk:
-                    break
-                parts.append(chunk)
-                left -= len(chunk)
-        except (TimeoutError, OSError):
-            left = -1
-        if left != 0:
-            self.close_connection = True
-            if left > 0:
-                self._send(HTTPStatus.BAD_REQUEST, {"detail": f"body ended after {length - left} of {length} bytes"})
+    async def _body(self, receive: Any) -> bytes | None:
+        """The request body (None if the client disconnected); RequestError 413 past ``max_body`` bytes, 408
+        when no byte comes for ``read_timeout_s``."""
+        parts, size = [], 0
+        while True:
+            message = await _with_timeout(receive(), self.read_timeout_s)
+            if message is None:
+                raise RequestError(HTTPStatus.REQUEST_TIMEOUT, f"no body bytes for {self.read_timeout_s:g} s after {size}")
+            if message["type"] == "http.disconnect":
+                return None
+            size += len(message.get("body", b""))
+            if size > self.max_body:
+                raise RequestError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"body must be 0..{self.max_body} bytes")
+            parts.append(message.get("body", b""))
+            if not message.get("more_body", False):
+                return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+async def _with_timeout(awaitable: Any, seconds: float) -> Any:
+    """``await awaitable``, or None after ``seconds`` (a timer that cancels this task: no extra task per call,
+    the hot path of every request; ``asyncio.timeout`` needs Python 3.11)."""
+    task, expired = asyncio.current_task(), []
+
+    def expire() -> None:
+        expired.append(True)
+        task.cancel()
+
+    timer = asyncio.get_running_loop().call_later(seconds, expire)
+    try:
+        return await awaitable
+    except asyncio.CancelledError:
+        if expired:
             return None
-        return b"".join(parts)
-
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (base-class signature)
-        log.debug("%s %s", self.address_string(), format % args)
-
-
-class _Server(ThreadingHTTPServer):
-    request_queue_size = LISTEN_BACKLOG
-    daemon_threads = True
+        raise
+    finally:
+        timer.cancel()
 
 
-def make_server(service: ScoringService, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> ThreadingHTTPServer:
-    """A ``ThreadingHTTPServer`` bound to ``host:port`` (port 0 = ephemeral; listen backlog LISTEN_BACKLOG,
-    READ_TIMEOUT_S per connection); call ``serve_forever()``."""
-    return _Server((host, port), type("ScoringHandler", (_Handler,), {"service": service}))
+def _content_length(scope: dict) -> int | None:
+    for name, value in scope["headers"]:
+        if name == b"content-length":
+            try:
+                return int(value)
+            except ValueError:
+                return -1
+    return None
 
 
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
+async def _respond(send: Any, status: HTTPStatus, payload: Any, close: bool = False) -> None:
+    await _send(send, status, json.dumps(payload, allow_nan=False).encode(), close)
 
 
-def serve(server: ThreadingHTTPServer, workers: int = 1) -> None:
-    """Serves until interrupted (SIGINT / SIGTERM): in this process for ``workers`` 1, else in ``workers``
-    forked processes that all accept on the server's one listening socket (the kernel spreads connections;
-    the socket is non-blocking so a worker that loses the race for a connection goes back to waiting)."""
+async def _send(send: Any, status: HTTPStatus, body: bytes, close: bool = False) -> None:
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if close:
+        headers.append((b"connection", b"close"))
+    await send({"type": "http.response.start", "status": int(status), "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+def listen_socket(host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> socket.socket:
+    """A TCP socket bound to ``host:port`` (port 0 = ephemeral) and listening with a backlog of
+    LISTEN_BACKLOG, so bursts of new connections queue instead of being refused or reset."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(LISTEN_BACKLOG)
+    sock.set_inheritable(True)
+    return sock
+
+
+def uvicorn_server(app: ScoringApp, log_level: str = "warning") -> Any:
+    """A ``uvicorn.Server`` for ``app`` (httptools parser, uvloop when installed, TCP_NODELAY, keep-alive
+    READ_TIMEOUT_S, no access log); run it with ``.run(sockets=[listen_socket(...)])``."""
+    try:
+        import uvicorn
+    except ImportError as exc:  # the `serve` extra
+        raise RuntimeError("fte serve-scorer needs uvicorn: pip install 'fte-pipeline[serve]'") from exc
+    config = uvicorn.Config(app, http="httptools", lifespan="off", access_log=False, log_level=log_level,
+                            timeout_keep_alive=int(READ_TIMEOUT_S), backlog=LISTEN_BACKLOG)
+    return uvicorn.Server(config)
+
+
+def serve(app: ScoringApp, sock: socket.socket, workers: int = 1, log_level: str = "warning") -> None:
+    """Serves ``app`` on ``sock`` until SIGINT / SIGTERM: in this process for ``workers`` 1, else in
+    ``workers`` forked processes that all accept on the one socket (they share the parent's imported
+    scorer, compiled kernels and page-cache-backed scene caches)."""
     if workers <= 1:
-        try:
-            server.serve_forever()
-        except KeyboardInterrupt:
-            pass
+        uvicorn_server(app, log_level).run(sockets=[sock])
         return
-    server.socket.setblocking(False)
     children = []
     for _ in range(workers):
         pid = os.fork()
-        if pid == 0:  # worker: serve until the parent terminates it
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
+        if pid == 0:  # worker: uvicorn handles SIGTERM / SIGINT (graceful shutdown)
+            code = 1
             try:
-                server.serve_forever()
+                uvicorn_server(app, log_level).run(sockets=[sock])
+                code = 0
             finally:
-                os._exit(0)
+                os._exit(code)
         children.append(pid)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
@@ -371,6 +447,10 @@ def serve(server: ThreadingHTTPServer, workers: int = 1) -> None:
                 pass
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """``fte serve-scorer``: serve the scenes of a run (or of --scenes shards) until interrupted."""
     parser = argparse.ArgumentParser(prog="fte serve-scorer", description="HTTP PDM scoring service (Curious-VLA server API)")
@@ -381,12 +461,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=int(os.environ.get("REWARD_SERVER_PORT", DEFAULT_PORT)),
                         help="port (default $REWARD_SERVER_PORT or 8901)")
     parser.add_argument("--sdr-variant", choices=sorted(SDR_VARIANTS), default="pdms", help="what pdms_scaled is (default pdms)")
-    parser.add_argument("--cache-size", type=int, default=256,
-                        help="scenes kept in memory (LRU), decoded and with their scorer structures (~2-5 MB each)")
+    parser.add_argument("--cache-mb", type=float, default=DEFAULT_CACHE_MB,
+                        help="memory for the scenes each worker keeps (LRU), in MB: scenes kept = this / the mean "
+                             f"entry of the scene cache (memory-mapped, shared by the workers), else / {BUILT_SCENE_MB:g} "
+                             f"MB per scene built in memory (default {DEFAULT_CACHE_MB:g})")
     parser.add_argument("--scene-cache", default=None,
                         help="persistent scene cache folder (default: the run's score/cache, written by `fte score`)")
     parser.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
-                        help="server processes pre-forked on the one listening socket (default: the usable cores)")
+                        help="server processes forked on the one listening socket (default: the usable cores)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -395,7 +477,6 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, RuntimeError) as exc:
         print(f"fte serve-scorer: {exc}")
         return 2
-    store = SceneStore(shards, cache_size=args.cache_size)
     from fte_pipeline.scoring.config import ScorerConfig
     from fte_pipeline.scoring.stage import CACHE_FOLDER
 
@@ -403,13 +484,15 @@ def main(argv: list[str] | None = None) -> int:
     if not cache_dir.is_dir():
         log.info("no scene cache at %s: scenes are built on their first request (run `fte score` to write it)", cache_dir)
         cache_dir = None
-    service = ScoringService(store, args.sdr_variant, ScorerConfig(pdm_cache_size=args.cache_size), cache_dir)
-    server = make_server(service, args.host, args.port)
-    host, port = server.server_address[:2]
-    log.info("serving %d scenes from %d shards on http://%s:%d with %d workers (POST /score, POST /score_group, "
-             "GET /ping)", len(store), len(shards), host, port, max(1, args.workers))
+    kept = scenes_in_budget(args.cache_mb, cache_dir)
+    service = ScoringService(SceneStore(shards, cache_size=kept), args.sdr_variant, ScorerConfig(pdm_cache_size=kept), cache_dir)
+    log.info("%d scenes loaded from the scene cache %s", service.warm_up(), cache_dir)
+    sock = listen_socket(args.host, args.port)
+    host, port = sock.getsockname()[:2]
+    log.info("serving %d scenes from %d shards on http://%s:%d with %d workers, each keeping up to %d scenes in memory "
+             "(POST /score, POST /score_group, GET /ping)", len(service.store), len(shards), host, port, max(1, args.workers), kept)
     try:
-        serve(server, args.workers)
+        serve(ScoringApp(service), sock, args.workers, args.log_level.lower())
     finally:
-        server.server_close()
+        sock.close()
     return 0
