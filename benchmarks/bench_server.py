@@ -18,7 +18,9 @@ so ``first_request_s`` and the random phase measure a fresh server on a warm cac
 the server (default: its cores).
 
 Every request is bounded (``--timeout`` s); a refused / reset connection or a non-200 answer counts as an
-error (reported, and the connection is reopened). Loopback only, bounded in clients and time.
+error (reported, and the connection is reopened). Each phase also prints the server's CPU time per request
+(user + system of the server and its workers, from /proc), a figure that depends less on other load on the
+machine than the request rate does. Loopback only, bounded in clients and time.
 The LAST line is ``hot_requests_per_s=<float> random_requests_per_s=<float> p99_ms=<float> first_request_s=<float>``
 (p99 over the random phase; the per-phase p50 / p99 are printed above it).
 """

@@ -66,7 +66,7 @@ DEFAULT_PORT = 8901
 MAX_GROUP = 4096
 #: Largest accepted body: MAX_GROUP trajectories of 24 numbers in full float precision plus slack.
 MAX_BODY_BYTES = 4 * 1024 * 1024
-#: Seconds a connection may stall (headers or body) before the server drops it.
+#: Seconds a body may stall (408, connection closed) and a keep-alive connection may idle before it is closed.
 READ_TIMEOUT_S = 30.0
 #: Default memory (MB) for the scenes each worker keeps, and the estimate (MB) of a scene built in memory.
 DEFAULT_CACHE_MB = 2048.0
