@@ -60,3 +60,25 @@ def apply_human_filter(cols: dict[str, np.ndarray], human: dict[str, float]) -> 
         if human.get(name) == 0.0:
             out[name] = np.where(np.isnan(cols[name]), cols[name], 1.0)
     return out
+
+
+def columns_from_raw(
+    raw: dict[str, np.ndarray], r: dict[str, float], r_v1: dict[str, float], config: ScorerConfig,
+    human: dict[str, float] | None,
+) -> dict[str, np.ndarray]:
+    """Score columns of the candidates from their raw metrics (``metrics.evaluate.raw_metrics``), the HEAD / v1.1
+    references' (r, r_v1) and the human's (None: no filter): the readable numpy form of
+    ``fused._columns_kernel``, which the scorer runs (tests check both agree bit for bit)."""
+    mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
+    ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
+    cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
+    cols["dac_v1"], cols["c_v1"] = raw["dac"], raw["c"]
+    cols["ep"] = ego_progress_v2(raw["progress"], mult_v2, r["progress"], ref_mult_v2, config)
+    cols["ep_v1"] = ego_progress_v1(
+        raw["progress"], raw["nc_v1"] * raw["dac"], r_v1["progress"], r_v1["nc_v1"] * r_v1["dac"], config
+    )
+    cols["pdms"] = pdms_v1(cols["nc_v1"], cols["dac_v1"], cols["ep_v1"], cols["ttc_v1"], cols["c_v1"], config)
+    if human is not None:
+        cols = apply_human_filter(cols, human)
+    cols["epdms"] = epdms(cols, config)
+    return cols

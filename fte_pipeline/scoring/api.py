@@ -19,17 +19,16 @@ import numpy as np
 import pandas as pd
 
 from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
-from fte_pipeline.scoring import aggregate, scene_cache
+from fte_pipeline.scoring import fused, scene_cache
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext, ScoringInputError, build_context
-from fte_pipeline.scoring.metrics.evaluate import raw_metrics
-from fte_pipeline.scoring.simulation import interpolate_poses, simulate, simulate_poses
+from fte_pipeline.scoring.metrics.comfort import extended_comfort
+from fte_pipeline.scoring.simulation import interpolate_poses, simulate_poses
 
 __all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_columns", "score_human", "simulate_candidates",
            "scene_context", "scene_entry", "SCORE_COLUMNS"]
 
-SCORE_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
-                 "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1")
+SCORE_COLUMNS = fused.COLUMNS
 #: Largest |x| or |y| (m) accepted in a 4 s trajectory; beyond it a row is invalid.
 MAX_ABS_COORD = 1000.0
 
@@ -113,47 +112,29 @@ def _baselines(scene: Scene | str, ctx: SceneContext, config: ScorerConfig, need
         human = np.asarray(scene.ego.future_poses, dtype=np.float64)[None]
         paths = {"pdm_closed": lambda: refs["head"], "pdm_closed_v1": lambda: refs["v1"],
                  "human": lambda: interpolate_poses(human, ctx.start[:3])[0]}
-        m = raw_metrics(ctx, simulate(np.stack([paths[name]() for name in missing]), ctx.start), config, use_history=False)
+        _, raw = fused.raw_of_references(ctx, np.stack([paths[name]() for name in missing]), config, use_history=False)
+        m = fused.raw_dict(raw)
         for i, name in enumerate(missing):
             cached[name] = {k: float(v[i]) for k, v in m.items()}
     return cached
 
 
 def _given_reference(ctx: SceneContext, config: ScorerConfig, reference: np.ndarray) -> dict[str, float]:
-    states = simulate_poses(reference[None], ctx.start)
-    return {k: float(v[0]) for k, v in raw_metrics(ctx, states, config, use_history=False).items()}
+    _, raw = fused.raw_of_poses(ctx, reference[None], config, use_history=False)
+    return {k: float(v[0]) for k, v in fused.raw_dict(raw).items()}
 
 
 def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
     finite = np.isfinite(candidates).all(axis=(1, 2))
-    xy = np.nan_to_num(candidates[..., :2], nan=0.0, posinf=0.0, neginf=0.0)
-    absurd = np.abs(xy).max(axis=(1, 2)) > MAX_ABS_COORD
+    absurd = (np.abs(candidates[..., :2]) > MAX_ABS_COORD).any(axis=(1, 2))  # decides only for finite rows
+    valid = finite & ~absurd
+    if valid.all():
+        return valid, [""] * len(valid)
     errors = [
         "" if f and not a else ("non-finite pose value (NaN/inf)" if not f else f"pose beyond {MAX_ABS_COORD:g} m")
         for f, a in zip(finite, absurd)
     ]
-    return finite & ~absurd, errors
-
-
-def _columns(
-    raw: dict[str, np.ndarray], r: dict[str, float], r_v1: dict[str, float], config: ScorerConfig,
-    human: dict[str, float] | None,
-) -> dict[str, np.ndarray]:
-    """Score columns of the candidates from their raw metrics, the HEAD / v1.1 references' (r, r_v1) and the
-    human's."""
-    mult_v2 = raw["nc"] * raw["dac"] * raw["ddc"] * raw["tlc"]
-    ref_mult_v2 = r["nc"] * r["dac"] * r["ddc"] * r["tlc"]
-    cols = {k: raw[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "c", "hc", "lk", "ec", "nc_v1", "ddc_v1", "ttc_v1")}
-    cols["dac_v1"], cols["c_v1"] = raw["dac"], raw["c"]
-    cols["ep"] = aggregate.ego_progress_v2(raw["progress"], mult_v2, r["progress"], ref_mult_v2, config)
-    cols["ep_v1"] = aggregate.ego_progress_v1(
-        raw["progress"], raw["nc_v1"] * raw["dac"], r_v1["progress"], r_v1["nc_v1"] * r_v1["dac"], config
-    )
-    cols["pdms"] = aggregate.pdms_v1(cols["nc_v1"], cols["dac_v1"], cols["ep_v1"], cols["ttc_v1"], cols["c_v1"], config)
-    if human is not None:
-        cols = aggregate.apply_human_filter(cols, human)
-    cols["epdms"] = aggregate.epdms(cols, config)
-    return cols
+    return valid, errors
 
 
 def score_trajectories(*args, **kwargs) -> pd.DataFrame:
@@ -204,20 +185,26 @@ def score_columns(
     ctx = scene_context(scene, config, cache_dir)
     valid, errors = _validate_rows(cand)
     k = len(cand)
-    data = {c: np.zeros(k) for c in SCORE_COLUMNS}
-    data["ec"] = np.full(k, np.nan if previous_states is None else 0.0)
     good = np.flatnonzero(valid)
+    cols = np.zeros((len(SCORE_COLUMNS), k))
     if len(good):
         base = _baselines(scene, ctx, config, need_pdm_closed=reference is None)
         ref = base["pdm_closed"] if reference is None else _given_reference(ctx, config, reference)
         ref_v1 = base["pdm_closed_v1"] if reference is None else ref
-        human = base["human"] if config.human_penalty_filter else None
-        states = simulate_poses(cand[good], ctx.start)
-        prev = None if previous_states is None else (np.asarray(previous_states, dtype=np.float64)[good], previous_dt)
-        raw = raw_metrics(ctx, states, config, use_history=True, previous=prev)
-        cols = _columns(raw, ref, ref_v1, config, human)
-        for c in SCORE_COLUMNS:
-            data[c][good] = cols[c]
+        human = fused.raw_vector(base["human"]) if config.human_penalty_filter else None
+        states, raw = fused.raw_of_poses(ctx, cand if len(good) == k else cand[good], config)
+        if previous_states is None:
+            ec = np.full(len(good), np.nan)
+        else:
+            ec = extended_comfort(states, np.asarray(previous_states, dtype=np.float64)[good], previous_dt, config)
+        scored = fused.columns(raw, ec, fused.raw_vector(ref), fused.raw_vector(ref_v1), human, config)
+        if len(good) == k:
+            cols = scored
+        else:
+            cols[:, good] = scored
+    if previous_states is None:
+        cols[SCORE_COLUMNS.index("ec")] = np.nan
+    data = dict(zip(SCORE_COLUMNS, cols))
     data["valid"] = valid
     data["error"] = np.array(errors, dtype=object)
     data["ep_reference"] = np.array(["pdm_closed" if reference is None else "given"] * k, dtype=object)

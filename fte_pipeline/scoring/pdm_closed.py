@@ -25,11 +25,10 @@ import shapely
 import shapely.ops
 
 from fte_pipeline.geometry.se2 import wrap_angle
-from fte_pipeline.scoring import aggregate, ego_geometry
+from fte_pipeline.scoring import aggregate, ego_geometry, fused
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights, SceneContext
-from fte_pipeline.scoring.metrics.evaluate import raw_metrics
-from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, simulate
+from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX
 
 IDM_EXPONENT = 10.0
 LEAD_UPDATE_STEPS = 2  # NAVSIM leading_agent_update_rate
@@ -188,7 +187,7 @@ def proposal_scores(m: dict[str, np.ndarray], config: ScorerConfig, version: str
 def pdm_closed_paths(ctx: SceneContext, config: ScorerConfig) -> dict[str, np.ndarray]:
     """{"v1": (41, 3), "head": (41, 3)}: the EP reference poses of each NAVSIM version (best proposal's path)."""
     proposals = pdm_closed_proposals(ctx, config)
-    m = raw_metrics(_forecast_context(ctx), simulate(proposals, ctx.start), config, use_history=False)
+    m = fused.raw_dict(fused.raw_of_references(_forecast_context(ctx), proposals, config, use_history=False)[1])
     return {ver: proposals[int(np.argmax(proposal_scores(m, config, ver)))].copy() for ver in VERSIONS}
 
 

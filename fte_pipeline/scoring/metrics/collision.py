@@ -97,7 +97,7 @@ def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
 
 
 @numba.njit(cache=True)
-def _nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present, radius, is_agent, speed, alo, ahi,
+def nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present, radius, is_agent, speed, alo, ahi,
                stopped, behind_deg, static_score, reach):
     k, t_n = states.shape[0], states.shape[1]
     n_obj = corners.shape[0]
@@ -145,8 +145,26 @@ def _nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present
 
 
 @numba.njit(cache=True)
-def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes, corners, cent, present, radius, alo,
-                ahi, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
+def ttc_windows(cent, present, radius, last_step, f_max):
+    """(N, last_step + 1, 4) per object and step t: the bounding box (x0, y0, x1, y1) of its boxes' circumcircles
+    over steps t .. t + f_max (TTC's conservative prefilter; per scene, independent of the candidates)."""
+    n_obj, n_steps = cent.shape[0], cent.shape[1]
+    win = np.empty((n_obj, last_step + 1, 4))
+    for n in range(n_obj):
+        for t in range(last_step + 1):
+            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+            for s in range(t, min(t + f_max, n_steps - 1) + 1):
+                if present[n, s]:
+                    x0, y0 = min(x0, cent[n, s, 0] - radius[n]), min(y0, cent[n, s, 1] - radius[n])
+                    x1, y1 = max(x1, cent[n, s, 0] + radius[n]), max(y1, cent[n, s, 1] + radius[n])
+            win[n, t, 0], win[n, t, 1], win[n, t, 2], win[n, t, 3] = x0, y0, x1, y1
+    return win
+
+
+@numba.njit(cache=True)
+def ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes, corners, cent, present, radius, alo,
+               ahi, win, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
+    """(K,) TTC; ``win`` = :func:`ttc_windows` (..., last_step, max(offsets))."""
     k = states.shape[0]
     n_obj, n_steps = corners.shape[0], corners.shape[1]
     out = np.ones(k)
@@ -158,16 +176,6 @@ def _ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes,
     f_max = 0
     for f in offsets:
         f_max = max(f_max, f)
-    # Per object and step t: bounding box of its boxes over steps t .. t + f_max (a conservative prefilter).
-    win = np.empty((n_obj, last_step + 1, 4))
-    for n in range(n_obj):
-        for t in range(last_step + 1):
-            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
-            for s in range(t, min(t + f_max, n_steps - 1) + 1):
-                if present[n, s]:
-                    x0, y0 = min(x0, cent[n, s, 0] - radius[n]), min(y0, cent[n, s, 1] - radius[n])
-                    x1, y1 = max(x1, cent[n, s, 0] + radius[n]), max(y1, cent[n, s, 1] + radius[n])
-            win[n, t, 0], win[n, t, 1], win[n, t, 2], win[n, t, 3] = x0, y0, x1, y1
     cand = np.empty(n_obj, dtype=np.int64)
     for r in range(k):
         ignore[:] = False
@@ -236,7 +244,7 @@ def no_at_fault_collisions(
     k, t = states.shape[:2]
     if len(obs.ids) == 0:
         return np.ones(k)
-    return _nc_kernel(
+    return nc_kernel(
         states, coords, areas.non_drivable, areas.multi_memo, lanes.arrays(), obs.corners, obs.centroids, obs.present,
         obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed,
         config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
@@ -252,10 +260,11 @@ def time_to_collision(
     if len(obs.ids) == 0:
         return np.ones(k)
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
-    return _ttc_kernel(
+    win = ttc_windows(obs.centroids, obs.present, obs.radius, last_step, int(offsets.max()))
+    return ttc_kernel(
         states, coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(),
         obs.corners, obs.centroids, obs.present, obs.radius,
-        obs.bounds_lo, obs.bounds_hi, last_step, offsets, config.dt,
+        obs.bounds_lo, obs.bounds_hi, win, last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )
 

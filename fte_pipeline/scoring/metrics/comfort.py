@@ -1,15 +1,17 @@
 """Comfort sub-metrics on simulated states: v1.1 C, HEAD history comfort HC, two-frame extended comfort EC.
 
-Savitzky-Golay filters (scipy ``savgol_filter``, mode "interp") are linear maps along time, so each
-(length, window, poly, deriv) filter is built once as a matrix from scipy itself and applied by matmul.
+Savitzky-Golay filters (scipy ``savgol_filter`` semantics, mode "interp") are linear maps along time: each
+(length, window, poly, deriv) filter is built once, exactly in rational arithmetic (no scipy import), as
+banded rows (:func:`savgol_bands`) and applied by matmul here or row by row in the fused kernel.
 """
 
 from __future__ import annotations
 
 import functools
+import math
+from fractions import Fraction
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.ego_geometry import REAR_AXLE_TO_CENTER
@@ -26,10 +28,57 @@ DT = 0.1
 
 
 @functools.lru_cache(maxsize=None)
+def _fit_rows(w: int, poly: int, deriv: int) -> list[list[float]]:
+    """Weights on samples 0..w-1 of the ``deriv``-th derivative at z of their least-squares polynomial of
+    degree ``poly`` (unit spacing), g(z)^T (V^T V)^-1 V^T computed exactly, then rounded; one row per
+    z = 0, 1, .., w - 1, then the interior position (w - 1) / 2 (odd w) or w / 2 - 1/2 (even w)."""
+    p = poly + 1
+    # H = (V^T V)^-1 V^T by Gauss-Jordan elimination on [V^T V | V^T]
+    aug = [[Fraction(sum(u ** (a + b) for u in range(w))) for b in range(p)] + [Fraction(u ** a) for u in range(w)]
+           for a in range(p)]
+    for col in range(p):
+        piv = next(r for r in range(col, p) if aug[r][col] != 0)
+        aug[col], aug[piv] = aug[piv], aug[col]
+        aug[col] = [x / aug[col][col] for x in aug[col]]
+        for r in range(p):
+            if r != col and aug[r][col] != 0:
+                f = aug[r][col]
+                aug[r] = [x - f * y for x, y in zip(aug[r], aug[col])]
+    h = [row[p:] for row in aug]
+    half = w // 2
+    rows = []
+    for z in [Fraction(i) for i in range(w)] + [Fraction(2 * half - 1, 2) if w % 2 == 0 else Fraction(half)]:
+        g = [Fraction(math.perm(k, deriv)) * z ** (k - deriv) if k >= deriv else Fraction(0) for k in range(p)]
+        rows.append([float(sum((g[k] * h[k][u] for k in range(p)), Fraction(0))) for u in range(w)])
+    return rows
+
+
+@functools.lru_cache(maxsize=None)
+def savgol_bands(n: int, window: int, poly: int, deriv: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Banded form of ``savgol_filter(x, min(window, n), poly, deriv, delta=0.1, mode="interp")`` on x (n,):
+    (coef (n, w), start (n,) int64) with y_i = sum_j coef[i, j] x[start_i + j]. Rows within half a window of
+    either end evaluate the polynomial fitted to the first / last w samples; interior rows the fit centred
+    on them (half a sample late for even w, as scipy's convolution places it)."""
+    w = min(window, n)
+    half = w // 2
+    centre = Fraction(2 * half - 1, 2) if w % 2 == 0 else Fraction(half)
+    edge = _fit_rows(w, poly, deriv)
+    start = np.array([0 if i < half else (n - w if i >= n - half else i - int(centre)) for i in range(n)], np.int64)
+    coef = np.array([edge[i] if i < half else (edge[i - (n - w)] if i >= n - half else edge[w]) for i in range(n)])
+    coef /= DT ** deriv
+    coef.flags.writeable = False
+    start.flags.writeable = False
+    return coef, start
+
+
+@functools.lru_cache(maxsize=None)
 def savgol_matrix(n: int, window: int, poly: int, deriv: int = 0) -> np.ndarray:
     """(n, n) M with savgol_filter(x, min(window, n), poly, deriv, delta=0.1) == M @ x for x (n,)."""
-    w = min(window, n)
-    return savgol_filter(np.eye(n), w, poly, deriv=deriv, delta=DT, axis=0)
+    coef, start = savgol_bands(n, window, poly, deriv)
+    m = np.zeros((n, n))
+    for i in range(n):
+        m[i, start[i] : start[i] + coef.shape[1]] = coef[i]
+    return m
 
 
 def _sg(x: np.ndarray, window: int, poly: int, deriv: int = 0) -> np.ndarray:
