@@ -68,13 +68,15 @@ def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], chall
     ctx = RunContext(run_dir=run, stage="expand", seed=seed, show_progress=False)
     start = time.perf_counter()
     table, failures, stats = ExpandStage().expand(planner, scenes, challenging, config, ctx, source=str(run / "ingest"))
-    cand = table.select([c for c in table.column_names if c != "poses"]).to_pandas()
     poses = arrow_to_poses(table.column("poses"))
-    by_token = cand.groupby("token", sort=False).indices
-    frames = [score_scene(s, cand.iloc[by_token.get(s.token, [])], poses[by_token.get(s.token, [])], ScoreConfig(),
-                          ScoreConfig().scorer_config()) for s in scenes]
+    by_token: dict[str, list[int]] = {}
+    for i, token in enumerate(table.column("token").to_pylist()):
+        by_token.setdefault(token, []).append(i)
+    rows = {s.token: np.asarray(by_token.get(s.token, []), dtype=np.int64) for s in scenes}
+    tables = [score_scene(s, table.take(rows[s.token]), poses[rows[s.token]], ScoreConfig(), ScoreConfig().scorer_config())
+              for s in scenes]
     seconds = time.perf_counter() - start
-    selected, _ = select_rows(_to_table(frames), SelectConfig())
+    selected, _ = select_rows(_to_table(tables), SelectConfig())
     if failures:
         print(f"# {name}: {len(failures)} failures, e.g. {failures[0].error}")
     return selected.to_pandas(), stats, seconds

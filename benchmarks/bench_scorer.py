@@ -5,11 +5,12 @@ default the bundled sample (``stages/ingest.yaml``: data/sample) is ingested int
 Candidates per scene: the logged GT plus 63 realistic perturbations of it (speed scaling, smooth lateral
 offsets up to about a lane, braking, constant velocity), deterministic per scene token.
 
-Per scene, the end-to-end call ``score_trajectories(scene, candidates)`` is timed cold (it builds the
-scene's map indices and observation, plans the PDM-Closed reference and scores the human GT for the
-penalty filter, then scores all 64). The same call is timed again warm (the scorer caches those per-scene
-structures: scoring only), and the PDM-Closed planner (``pdm_closed_paths``) alone. Peak RSS is printed
-against the number of scenes processed.
+Per scene, the end-to-end call ``score_columns(scene, candidates)`` (the array API the reward server and
+the ``score`` stage call) is timed cold (it builds the scene's map indices and observation, plans the
+PDM-Closed reference and scores the human GT for the penalty filter, then scores all 64). The same call is
+timed again warm (the scorer caches those per-scene structures: scoring only), then once more through the
+DataFrame wrapper ``score_trajectories`` (printed, not in the last line), and the PDM-Closed planner
+(``pdm_closed_paths``) alone. Peak RSS is printed against the number of scenes processed.
 
 Warm calls of K = 8 and K = 1 (the first 8 / 1 candidates, per-scene structures cached: the RL reward
 server's ``/score_group`` and ``/score`` shapes) are timed too, ``--repeats`` times per scene. Then the
@@ -160,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
 
     paths = scene_shard_paths(args)
     core = pin_to_one_core(args.core)
-    from fte_pipeline.scoring.api import ScorerConfig, ScoringInputError, scene_context, score_trajectories
+    from fte_pipeline.scoring.api import ScorerConfig, ScoringInputError, scene_context, score_columns, score_trajectories
     from fte_pipeline.scoring.pdm_closed import pdm_closed_paths
 
     config = ScorerConfig() if args.cache_size is None else ScorerConfig(pdm_cache_size=args.cache_size)
@@ -168,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(len(read_scene_tokens(p)) for p in paths)
     print(f"bench_scorer: {total} scenes in {len(paths)} shards, K={args.k} candidates/scene, pinned to core {core}")
     full_s, ref_s, score_s, human, rss = [], [], [], [], []
-    k8_s, k1_s = [], []
+    k8_s, k1_s, frame_s = [], [], []
     full_cpu = 0.0
     skipped: list[str] = []
     done = 0
@@ -179,18 +180,20 @@ def main(argv: list[str] | None = None) -> int:
             cands = perturbed_candidates(scene, args.k, args.seed)
             try:
                 t0, c0 = time.perf_counter(), time.process_time()
-                table = score_trajectories(scene, cands, config=config)  # cold: context + PDM-Closed + scoring
+                table = score_columns(scene, cands, config=config)  # cold: context + PDM-Closed + scoring
                 t1 = time.perf_counter()
                 full_cpu += time.process_time() - c0
             except ScoringInputError as exc:
                 skipped.append(f"{scene.token}: {exc}")
                 continue
-            score_trajectories(scene, cands, config=config)  # warm: per-scene structures cached
+            score_columns(scene, cands, config=config)  # warm: per-scene structures cached
             t2 = time.perf_counter()
+            score_trajectories(scene, cands, config=config)  # warm, as a DataFrame
+            frame_s.append(time.perf_counter() - t2)
             for part, out in ((cands[:8], k8_s), (cands[:1], k1_s)):  # warm RL-server shapes
                 tk = time.perf_counter()
                 for _ in range(args.repeats):
-                    score_trajectories(scene, part, config=config)
+                    score_columns(scene, part, config=config)
                 out.append((time.perf_counter() - tk) / args.repeats)
             t2b = time.perf_counter()
             pdm_closed_paths(scene_context(scene, config), config)  # the PDM-Closed planner alone
@@ -198,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
             full_s.append(t1 - t0)
             score_s.append(t2 - t1)
             ref_s.append(t3 - t2b)
-            human.append(float(table["pdms"].iloc[0]))
+            human.append(float(table["pdms"][0]))
             done += 1
             if done & (done - 1) == 0 or done == total:
                 rss.append((done, peak_rss_mb()))
@@ -211,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"end-to-end per scene ({args.k} candidates, cold: indices + PDM-Closed + scoring): {ms(full_s)}")
     print(f"PDM-Closed planner per scene: {ms(ref_s)}")
     print(f"scoring only per scene (per-scene structures and reference cached): {ms(score_s)} -> {args.k * done / sum(score_s):.0f} traj/s")
+    print(f"the same through the DataFrame wrapper score_trajectories: {ms(frame_s)} -> {args.k * done / sum(frame_s):.0f} traj/s")
     for n, mb in rss:
         print(f"peak RSS after {n:4d} scenes: {mb:.1f} MB")
     for s in skipped:

@@ -137,8 +137,8 @@ def test_search_sampler_on_real_scenes(demo_run):
     scores = {}
     for scene in scenes:
         rows = frame[frame.token == scene.token]
-        scored = score_scene(scene, rows.drop(columns="poses"), all_poses[rows.index.to_numpy()], ScoreConfig(),
-                             ScoreConfig().scorer_config())
+        scored = score_scene(scene, table.take(rows.index.to_numpy()), all_poses[rows.index.to_numpy()], ScoreConfig(),
+                             ScoreConfig().scorer_config()).to_pandas()
         human = float(scored.pdms.iloc[0])
         scores |= {c: (p, human) for c, p in zip(scored.candidate_id.iloc[1:], scored.pdms.iloc[1:])}
     assert all(scores[p][0] > 0.95 and scores[p][0] >= scores[p][1] for p in later.parent)
@@ -158,5 +158,6 @@ def test_search_sampler_on_real_scenes(demo_run):
     scene = scenes[0]
     rows = frame[frame.token == scene.token]
     poses = arrow_to_poses(table.column("poses"))[rows.index.to_numpy()]
-    scored = score_scene(scene, rows.drop(columns="poses"), poses, ScoreConfig(), ScoreConfig().scorer_config())
+    scored = score_scene(scene, table.take(rows.index.to_numpy()), poses, ScoreConfig(),
+                         ScoreConfig().scorer_config()).to_pandas()
     assert np.isfinite(scored.pdms).all() and (scored["route"].iloc[1:][rows.kind.to_numpy() == "intra"] == "scene").all()

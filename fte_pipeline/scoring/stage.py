@@ -2,7 +2,8 @@
 
 Inputs: shard ``i`` of ``ingest`` (scenes) and of ``expand`` (candidates, docs/architecture.md). For each
 scene the logged GT future (row 0) and all of the scene's candidates are scored in ONE vectorized call of
-:func:`fte_pipeline.scoring.reward.score_with_sdr` (the scorer API plus SDR). Output
+:func:`fte_pipeline.scoring.api.score_columns` plus SDR (:func:`~fte_pipeline.scoring.reward.spanning_driving_reward`),
+assembled as Arrow columns (no DataFrame per scene). Output
 ``scores-0000i-of-0000N.parquet``, rows in scene-shard order, per scene the human row first, then its
 candidates in expand order:
 
@@ -50,13 +51,16 @@ from fte_pipeline.scene.provenance import drivable_provenance
 from fte_pipeline.scene.candidates import CANDIDATE_COLUMNS, CANDIDATE_SCHEMA, with_defaults
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS
 from fte_pipeline.scoring import scene_cache
-from fte_pipeline.scoring.api import scene_entry
-from fte_pipeline.scoring.reward import SDR_VARIANTS, score_with_sdr
+from fte_pipeline.scoring.api import scene_entry, score_columns
+from fte_pipeline.scoring.reward import SDR_VARIANTS, spanning_driving_reward
 from fte_pipeline.sources.intent_route import SCENE_ROUTE, intent_routes, route_label, scene_with_route, scoring_route
 
 METRIC_COLUMNS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "hc", "lk", "ec", "pdms", "epdms",
                   "nc_v1", "dac_v1", "ddc_v1", "ep_v1", "ttc_v1", "c_v1", "sdr")
 HUMAN_KIND = "human"
+#: The candidate columns carried into the scores (all but ``poses``) and their schema.
+ID_COLUMNS = CANDIDATE_COLUMNS[:-1]
+ID_SCHEMA = pa.schema([CANDIDATE_SCHEMA.field(name) for name in ID_COLUMNS])
 #: Sub-folder of the stage folder holding the persistent per-scene scorer cache (``scene_cache.cache_path``).
 CACHE_FOLDER = "cache"
 
@@ -109,9 +113,10 @@ def _human_columns(scene: Scene) -> dict[str, Any]:
 
 
 def score_scene(
-    scene: Scene, candidates: pd.DataFrame, candidate_poses: np.ndarray, config: ScoreConfig, scorer_config: Any
-) -> pd.DataFrame:
-    """Scores one scene's human GT plus its (K, 8, 3) candidates; returns the K + 1 output rows.
+    scene: Scene, candidates: pa.Table, candidate_poses: np.ndarray, config: ScoreConfig, scorer_config: Any
+) -> pa.Table:
+    """Scores one scene's human GT plus its (K, 8, 3) candidates (``candidates``: their K rows, with the
+    ``ID_COLUMNS``); returns the K + 1 output rows (``SCORES_SCHEMA``).
 
     Inter-intent candidates of left / straight / right (other than the scene's command) are scored under
     their intent's route (:func:`~fte_pipeline.sources.intent_route.intent_routes`: its PDM-Closed is the EP
@@ -119,42 +124,38 @@ def score_scene(
     one call under the scene's route. ``route`` records which ("scene" or the intent route's lane ids).
     """
     poses = np.concatenate([scene.ego.future_poses[None].astype(np.float64), candidate_poses], axis=0)
-    intents = np.concatenate([[scene.ego.command_name], candidates["intent"].astype(str).to_numpy()])
-    kinds = np.concatenate([[HUMAN_KIND], candidates["kind"].astype(str).to_numpy()])
+    intents = np.array([scene.ego.command_name] + candidates.column("intent").to_pylist(), dtype=object)
+    kinds = np.array([HUMAN_KIND] + candidates.column("kind").to_pylist(), dtype=object)
     routes = intent_routes(scene) if ((kinds == "inter") & np.isin(intents, GEOMETRIC_INTENTS)).any() else {}
     key = np.array([SCENE_ROUTE if scoring_route(scene, k, i, routes) is None else i for k, i in zip(kinds, intents)], dtype=object)
-    parts = []
+    n = len(poses)
+    metrics = {name: np.empty(n) for name in METRIC_COLUMNS}
+    text = {name: np.empty(n, dtype=object) for name in ("ep_reference", "route", "error")}
+    valid = np.empty(n, dtype=bool)
     for k in [SCENE_ROUTE] + sorted(set(key) - {SCENE_ROUTE}):
         rows = np.flatnonzero(key == k)
         target = scene if k == SCENE_ROUTE else scene_with_route(scene, routes[k])
-        part = score_with_sdr(target, poses[rows], config=scorer_config, variant=config.sdr_variant)
-        part.index = rows
-        part["route"] = SCENE_ROUTE if k == SCENE_ROUTE else route_label(routes[k])
-        parts.append(part)
-    scored = pd.concat(parts).sort_index()
-    ids = pd.concat([pd.DataFrame([_human_columns(scene)]), candidates.reset_index(drop=True)], ignore_index=True)
-    out = ids[list(CANDIDATE_COLUMNS[:-1])].copy()
-    for name in METRIC_COLUMNS:
-        out[name] = scored[name].to_numpy(np.float64)
-    out["ep_reference"] = scored["ep_reference"].astype(str).to_numpy()
-    out["route"] = scored["route"].astype(str).to_numpy()
-    out["valid"] = scored["valid"].to_numpy(bool)
-    out["error"] = scored["error"].fillna("").astype(str).to_numpy()
-    out["poses"] = list(poses.reshape(len(poses), -1))
-    return out
+        part = score_columns(target, poses[rows], config=scorer_config)
+        part["sdr"] = spanning_driving_reward(part, config.sdr_variant)
+        for name in METRIC_COLUMNS:
+            metrics[name][rows] = part[name]
+        text["ep_reference"][rows] = part["ep_reference"]
+        text["error"][rows] = part["error"]
+        text["route"][rows] = SCENE_ROUTE if k == SCENE_ROUTE else route_label(routes[k])
+        valid[rows] = part["valid"]
+    ids = pa.concat_tables([pa.Table.from_pylist([_human_columns(scene)], schema=ID_SCHEMA),
+                            candidates.select(list(ID_COLUMNS)).cast(ID_SCHEMA)])
+    columns = {name: ids.column(name).combine_chunks() for name in ID_COLUMNS}
+    columns["poses"] = poses_to_arrow(poses)
+    columns |= {name: pa.array(metrics[name], type=pa.float64()) for name in METRIC_COLUMNS}
+    columns |= {name: pa.array(text[name], type=pa.string()) for name in text}
+    columns["valid"] = pa.array(valid, type=pa.bool_())
+    return pa.Table.from_arrays([columns[f.name] for f in SCORES_SCHEMA], schema=SCORES_SCHEMA)
 
 
-def _to_table(frames: list[pd.DataFrame]) -> pa.Table:
-    if not frames:
-        return SCORES_SCHEMA.empty_table()
-    frame = pd.concat(frames, ignore_index=True)
-    columns = []
-    for f in SCORES_SCHEMA:
-        if f.name == "poses":
-            columns.append(poses_to_arrow(np.stack(frame["poses"].to_list()).reshape(-1, 8, 3)))
-        else:
-            columns.append(pa.array(frame[f.name].to_numpy(), type=f.type))
-    return pa.Table.from_arrays(columns, schema=SCORES_SCHEMA)
+def _to_table(tables: list[pa.Table]) -> pa.Table:
+    """One shard table from the per-scene tables of :func:`score_scene` (one chunk per column)."""
+    return pa.concat_tables(tables).combine_chunks() if tables else SCORES_SCHEMA.empty_table()
 
 
 class ScoreStage(Stage):
@@ -171,13 +172,15 @@ class ScoreStage(Stage):
         if missing:
             raise KeyError(f"{cand_path}: candidates shard lacks columns {missing}")
         cand_poses = arrow_to_poses(candidates.column("poses"))
-        cand_frame = candidates.select(list(CANDIDATE_COLUMNS[:-1])).to_pandas()
-        by_token = cand_frame.groupby("token", sort=False).indices
+        cand_ids = candidates.select(list(ID_COLUMNS))
+        by_token: dict[str, list[int]] = {}
+        for i, token in enumerate(candidates.column("token").to_pylist()):
+            by_token.setdefault(token, []).append(i)
         scorer_config = config.scorer_config()
         tokens = read_scene_tokens(scene_path)
         cache_dir = ctx.stage_dir / CACHE_FOLDER
         failures: list[Failure] = []
-        frames: list[pd.DataFrame] = []
+        tables: list[pa.Table] = []
         for token in sorted(set(by_token) - set(tokens)):
             failures.append(
                 Failure(str(cand_path), f"{len(by_token[token])} candidates for a scene not in {scene_path}", scene=token, field="token")
@@ -185,25 +188,28 @@ class ScoreStage(Stage):
         counts = {"scenes": len(tokens), "scored_scenes": 0, "candidates": 0, "invalid_rows": 0}
         human_dac: dict[str, list[int]] = {}  # "source/drivable provenance" -> [scored scenes, human DAC passes]
         for scene in ctx.progress(read_scenes(scene_path), desc=f"score {task.index}", total=len(tokens), unit="scene"):
-            rows = by_token.get(scene.token, np.zeros(0, dtype=np.int64))
+            rows = np.asarray(by_token.get(scene.token, []), dtype=np.int64)
             try:
-                out = score_scene(scene, cand_frame.iloc[rows], cand_poses[rows], config, scorer_config)
+                out = score_scene(scene, cand_ids.take(rows), cand_poses[rows], config, scorer_config)
             except Exception as exc:  # ScoringInputError or a scorer bug: report the scene, score the rest
                 failures.append(Failure(str(scene_path), f"{type(exc).__name__}: {exc}", scene=scene.token, field="scene"))
                 continue
-            for cid, error in zip(out["candidate_id"][~out["valid"]], out["error"][~out["valid"]]):
-                failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
+            valid = out.column("valid").to_numpy(zero_copy_only=False)
+            if not valid.all():
+                bad = out.filter(pa.array(~valid))
+                for cid, error in zip(bad.column("candidate_id").to_pylist(), bad.column("error").to_pylist()):
+                    failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
             if config.scene_cache and not scene_cache.is_current(cache_dir, scene.token, scorer_config):
                 scene_cache.save(cache_dir, *scene_entry(scene, scorer_config), scorer_config)
             counts["scored_scenes"] += 1
             dac_key = f"{scene.source}/{drivable_provenance(scene.map)}"
             scenes_dac = human_dac.setdefault(dac_key, [0, 0])
             scenes_dac[0] += 1
-            scenes_dac[1] += int(out["dac_v1"].iloc[0] == 1.0)  # row 0: the human GT, unfiltered DAC
+            scenes_dac[1] += int(out.column("dac_v1")[0].as_py() == 1.0)  # row 0: the human GT, unfiltered DAC
             counts["candidates"] += len(rows)
-            counts["invalid_rows"] += int((~out["valid"]).sum())
-            frames.append(out)
-        table = _to_table(frames)
+            counts["invalid_rows"] += int((~valid).sum())
+            tables.append(out)
+        table = _to_table(tables)
         stats = {"rows": table.num_rows, **counts, "human_dac": dict(sorted(human_dac.items()))}
         return ShardResult(table=table, failures=failures, stats=stats)
 
