@@ -82,3 +82,29 @@ def test_proposal_only_comfort_rules_out(monkeypatch):
     refs = pdm_closed.pdm_closed_paths(ctx, CONFIG)
     np.testing.assert_array_equal(refs["v1"], proposals[1])  # v1.1: 2 C / 12 outweighs the lost progress
     np.testing.assert_array_equal(refs["head"], proposals[0])  # HEAD has no C: the surge wins
+
+
+def test_compiled_lead_search_geometry_equals_geos_and_numpy():
+    """The lead search's compiled polygon distance equals shapely (GEOS) bit for bit on ego boxes against boxes
+    and irregular lane-like rings (touching, overlapping, nested, apart), and its path interpolation numpy's."""
+    rng = np.random.default_rng(5)
+    zeros = 0
+    for it in range(600):
+        a = ego_coords(rng.uniform([-20, -20, -3.2], [20, 20, 3.2]))[:4]
+        if it % 3 == 0:
+            n = int(rng.integers(4, 12))
+            ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+            b = rng.uniform(-15, 15, 2) + rng.uniform(1, 8, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+        elif it % 3 == 1:
+            b = ego_coords(rng.uniform([-20, -20, -3.2], [20, 20, 3.2]))[:4] * rng.uniform(0.3, 1.5)
+        else:  # sharing an edge, or nested
+            b = a.copy() + (a[1] - a[0]) if it % 2 else a * 0.5 + a.mean(axis=0) * 0.5
+        want = shapely.distance(shapely.polygons(a), shapely.polygons(b))
+        got = pdm_closed.polygon_distance(a, 0, 4, np.concatenate([a, b]), 4, 4 + len(b))
+        assert got == want, (it, got, want)
+        zeros += want == 0.0
+    assert 50 < zeros < 550
+    xp = np.r_[0.0, np.cumsum(rng.uniform(0.1, 3.0, 100))]
+    fp = rng.normal(size=len(xp))
+    x = np.r_[rng.uniform(1e-5, xp[-1], 2000), xp[1:20], xp[-1]]
+    np.testing.assert_array_equal([pdm_closed._interp(v, xp, fp) for v in x], np.interp(x, xp, fp))

@@ -9,7 +9,10 @@ unrolled in 0.1 s Euler steps behind the lead object, which is searched every se
 brakes the first step) among the objects of the constant-velocity forecast (``observation.build_forecast``)
 and the red route lanes at t0 that intersect the path corridor (path from the start progress to
 + max target speed x 5 s, buffered by half the ego width with square caps) and lie ahead: gap = polygon
-distance from the ego box, lead speed = |v| projected on the ego heading. Proposals are LQR-simulated
+distance from the ego box, lead speed = |v| projected on the ego heading. The corridor test and the
+projections onto the path run in shapely once per path; the per-step search (path pose, ego box, GEOS
+polygon distance, nearest object) is compiled (:func:`_lead_search`, operation by operation as GEOS and
+numpy compute it, so the reference is bit-identical to the shapely loop it replaced). Proposals are LQR-simulated
 and scored on the forecast with the version's own rules: v1.1 NC*DAC*(5 EP + 5 TTC + 2 C)/12 (DDC weight
 0), HEAD NC*DAC*DDC*TLC*(5 EP + 5 TTC + 2 LK + 2 HC)/14 (no history: HC 1), EP normalised over the 15
 proposals. The reference is the best proposal's (unsimulated) path poses, first pose = the projected
@@ -19,7 +22,9 @@ start, as NAVSIM's metric cache stores it; the scorer simulates it like a candid
 from __future__ import annotations
 
 import dataclasses
+import math
 
+import numba
 import numpy as np
 import shapely
 import shapely.ops
@@ -28,7 +33,7 @@ from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scoring import aggregate, ego_geometry, fused
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights, SceneContext
-from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX
+from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, _wrap
 
 IDM_EXPONENT = 10.0
 LEAD_UPDATE_STEPS = 2  # NAVSIM leading_agent_update_rate
@@ -89,10 +94,12 @@ def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
 UPDATE_STEPS = np.arange(LEAD_UPDATE_STEPS, NUM_STEPS + 1, LEAD_UPDATE_STEPS)
 
 
-def _objects(ctx: SceneContext) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _objects(ctx: SceneContext) -> tuple:
     """Lead candidates at the UPDATE_STEPS: (U, N + J) shapely polygons (forecast objects, then red lights),
-    their centroids (U, N + J, 2), t0 headings (N + J,) and speeds (N + J,) (0 for static objects and red
-    lights). Red lanes the t0 ego box lies within are dropped (NAVSIM's collided red lights)."""
+    their centroids (U, N + J, 2), t0 headings (N + J,), speeds (N + J,) (0 for static objects and red
+    lights), and their rings as arrays for :func:`_lead_search`: vertices (U, V, 2) (each ring unclosed, back
+    to back) and ring offsets (N + J + 1,). Red lanes the t0 ego box lies within are dropped (NAVSIM's
+    collided red lights)."""
     obs, heading = ctx.forecast, ctx.forecast_heading
     n_u = len(UPDATE_STEPS)
     polys = shapely.polygons(obs.corners[:, UPDATE_STEPS]).T if len(obs.ids) else np.empty((n_u, 0), dtype=object)
@@ -106,12 +113,160 @@ def _objects(ctx: SceneContext) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         [obs.centroids[:, UPDATE_STEPS].transpose(1, 0, 2), np.broadcast_to(light_c, (n_u,) + light_c.shape)], 1
     )
     speeds = np.r_[np.where(obs.is_agent, obs.speed, 0.0), np.zeros(len(lights))]
-    return all_polys, centroids, np.r_[heading, np.zeros(len(lights))], speeds
+    light_rings = [shapely.get_coordinates(p.exterior)[:-1] for p in lights]  # as GEOS holds them, unclosed
+    vertices = np.concatenate([obs.corners[:, UPDATE_STEPS].transpose(1, 0, 2, 3).reshape(n_u, -1, 2)]
+                              + [np.broadcast_to(r, (n_u,) + r.shape) for r in light_rings], axis=1)
+    offsets = np.r_[0, np.cumsum([4] * len(obs.ids) + [len(r) for r in light_rings])].astype(np.int64)
+    return (all_polys, centroids, np.r_[heading, np.zeros(len(lights))], speeds, np.ascontiguousarray(vertices),
+            offsets)
+
+
+@numba.njit(cache=True, inline="always")
+def _point_to_segment(px, py, ax, ay, bx, by) -> float:
+    """GEOS ``Distance::pointToSegment``, operation by operation."""
+    if ax == bx and ay == by:
+        return math.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    len2 = (bx - ax) * (bx - ax) + (by - ay) * (by - ay)
+    r = ((px - ax) * (bx - ax) + (py - ay) * (by - ay)) / len2
+    if r <= 0.0:
+        return math.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    if r >= 1.0:
+        return math.sqrt((px - bx) * (px - bx) + (py - by) * (py - by))
+    s = ((ay - py) * (bx - ax) - (ax - px) * (by - ay)) / len2
+    return abs(s) * math.sqrt(len2)
+
+
+@numba.njit(cache=True, inline="always")
+def _segment_to_segment(ax, ay, bx, by, cx, cy, dx, dy) -> float:
+    """GEOS ``Distance::segmentToSegment`` (0 when the segments intersect)."""
+    if ax == bx and ay == by:
+        return _point_to_segment(ax, ay, cx, cy, dx, dy)
+    if cx == dx and cy == dy:
+        return _point_to_segment(dx, dy, ax, ay, bx, by)
+    apart = (min(ax, bx) > max(cx, dx) or max(ax, bx) < min(cx, dx)
+             or min(ay, by) > max(cy, dy) or max(ay, by) < min(cy, dy))
+    if not apart:
+        denom = (bx - ax) * (dy - cy) - (by - ay) * (dx - cx)
+        if denom == 0:
+            apart = True
+        else:
+            r_num = (ay - cy) * (dx - cx) - (ax - cx) * (dy - cy)
+            s_num = (ay - cy) * (bx - ax) - (ax - cx) * (by - ay)
+            s = s_num / denom
+            r = r_num / denom
+            apart = r < 0 or r > 1 or s < 0 or s > 1
+    if apart:
+        return min(_point_to_segment(ax, ay, cx, cy, dx, dy), min(_point_to_segment(bx, by, cx, cy, dx, dy),
+                   min(_point_to_segment(cx, cy, ax, ay, bx, by), _point_to_segment(dx, dy, ax, ay, bx, by))))
+    return 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _in_or_on_ring(px, py, ring, lo, hi) -> bool:
+    """GEOS ``RayCrossingCounter``: the point is inside the closed ring ring[lo:hi] or on its boundary."""
+    crossings = 0
+    for i in range(lo, hi):
+        j = i + 1 if i + 1 < hi else lo
+        x1, y1, x2, y2 = ring[i, 0], ring[i, 1], ring[j, 0], ring[j, 1]
+        if x1 < px and x2 < px:
+            continue
+        if px == x2 and py == y2:
+            return True
+        if y1 == py and y2 == py:
+            if min(x1, x2) <= px <= max(x1, x2):
+                return True
+            continue
+        if (y1 > py and y2 <= py) or (y2 > py and y1 <= py):
+            cross = (x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)
+            if cross == 0.0:
+                return True
+            orient = 1 if cross > 0 else -1
+            if y2 < y1:
+                orient = -orient
+            if orient == 1:
+                crossings += 1
+    return crossings % 2 == 1
+
+
+@numba.njit(cache=True)
+def polygon_distance(a, a_lo, a_hi, b, b_lo, b_hi) -> float:
+    """GEOS ``DistanceOp`` distance of the polygons with unclosed rings a[a_lo:a_hi], b[b_lo:b_hi]: 0 if the
+    first vertex of either lies in or on the other, else the least segment-to-segment distance."""
+    if _in_or_on_ring(a[a_lo, 0], a[a_lo, 1], b, b_lo, b_hi) or _in_or_on_ring(b[b_lo, 0], b[b_lo, 1], a, a_lo, a_hi):
+        return 0.0
+    best = np.inf
+    for i in range(a_lo, a_hi):
+        i2 = i + 1 if i + 1 < a_hi else a_lo
+        for j in range(b_lo, b_hi):
+            j2 = j + 1 if j + 1 < b_hi else b_lo
+            d = _segment_to_segment(a[i, 0], a[i, 1], a[i2, 0], a[i2, 1], b[j, 0], b[j, 1], b[j2, 0], b[j2, 1])
+            if d < best:
+                best = d
+    return best
+
+
+@numba.njit(cache=True, inline="always")
+def _interp(x, xp, fp) -> float:
+    """``numpy.interp`` of one x (xp strictly increasing, x within [xp[0], xp[-1]]), operation by operation."""
+    n = xp.shape[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo, hi = 0, n - 1  # invariant: xp[lo] <= x < xp[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    if xp[lo] == x:
+        return fp[lo]
+    slope = (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo])
+    out = slope * (x - xp[lo]) + fp[lo]
+    if np.isnan(out):
+        out = slope * (x - xp[lo + 1]) + fp[lo + 1]
+        if np.isnan(out) and fp[lo] == fp[lo + 1]:
+            out = fp[lo]
+    return out
+
+
+@numba.njit(cache=True)
+def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading, progress, lead):
+    """One lead update of ``_unroll`` for every policy p in place into ``lead`` (P, 3): among the objects in
+    the corridor (``hits`` (M,)) ahead of s_prev[p] (``obj_s`` (M,)), the one nearest (GEOS polygon distance)
+    to the ego box at its path pose; free driving (the path end, standing) when there is none."""
+    length = progress[progress.shape[0] - 1]
+    pose = np.empty((1, 3))
+    for p in range(s_prev.shape[0]):
+        lead[p, 0], lead[p, 1], lead[p, 2] = length, 0.0, EGO_LENGTH / 2
+        prev = s_prev[p]
+        ahead = False
+        for m in range(hits.shape[0]):
+            if hits[m] and obj_s[m] > prev:
+                ahead = True
+                break
+        if not ahead:
+            continue
+        at = min(max(prev, 1e-5), length)
+        pose[0, 0] = _interp(at, progress, points[:, 0])
+        pose[0, 1] = _interp(at, progress, points[:, 1])
+        pose[0, 2] = _wrap(_interp(at, progress, heading))
+        box = ego_geometry._ego_coords(pose)[0]
+        best, best_m = np.inf, -1
+        for m in range(hits.shape[0]):
+            if not hits[m]:
+                continue
+            gap = polygon_distance(box, 0, 4, vertices, offsets[m], offsets[m + 1]) if obj_s[m] > prev else np.inf
+            if best_m < 0 or gap < best:
+                best, best_m = gap, m
+        rel = _wrap(obj_heading[best_m] - pose[0, 2])
+        lead[p, 0] = prev + best
+        lead[p, 1] = obj_speed[best_m] * np.cos(rel)
+        lead[p, 2] = 0.0
 
 
 def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects: tuple, config: ScorerConfig) -> np.ndarray:
     """(P, 41, 3) path poses of P IDM policies (target speeds (P,)) on one path (NAVSIM ``PDMGenerator``)."""
-    polys, centroids, obj_heading, obj_speed = objects
+    polys, centroids, obj_heading, obj_speed, vertices, offsets = objects
     n_p = len(targets)
     s = np.empty((n_p, NUM_STEPS + 1))
     v = np.empty((n_p, NUM_STEPS + 1))
@@ -131,20 +286,8 @@ def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects: tuple,
     for t in range(1, NUM_STEPS + 1):
         if t % LEAD_UPDATE_STEPS == 0:
             u = t // LEAD_UPDATE_STEPS - 1
-            hit = np.flatnonzero(hits[u])
-            ahead = obj_s[u, hit][None, :] > s[:, t - 1][:, None]  # (P, M)
-            lead[:] = (path.length, 0.0, EGO_LENGTH / 2)  # free driving: the path end is a standing obstacle
-            rows = np.flatnonzero(ahead.any(axis=1))
-            if len(rows):
-                pose = path.interpolate(s[rows, t - 1])  # the ego's path pose at the previous step
-                ego = shapely.polygons(ego_geometry.ego_coords(pose)[:, :4])
-                gaps = np.where(ahead[rows], shapely.distance(ego[:, None], polys[u, hit][None, :]), np.inf)
-                j = np.argmin(gaps, axis=1)
-                nearest = hit[j]
-                rel = wrap_angle(obj_heading[nearest] - pose[:, 2])
-                lead[rows, 0] = s[rows, t - 1] + gaps[np.arange(len(rows)), j]
-                lead[rows, 1] = obj_speed[nearest] * np.cos(rel)
-                lead[rows, 2] = 0.0
+            _lead_search(s[:, t - 1], hits[u], obj_s[u], vertices[u], offsets, obj_heading, obj_speed, path.points,
+                         path.heading, path.progress, lead)
         s_star = config.pdm_min_gap + v[:, t - 1] * config.pdm_headway + v[:, t - 1] * (v[:, t - 1] - lead[:, 1]) / root
         s_alpha = np.maximum(lead[:, 0] - s[:, t - 1] - lead[:, 2], config.pdm_min_gap)
         accel = config.pdm_accel_max * (1.0 - (v[:, t - 1] / targets) ** IDM_EXPONENT - (s_star / s_alpha) ** 2)

@@ -2,8 +2,9 @@
 
 The kernels are ``cache=True``: compiled once, then loaded from ``__pycache__`` (about 0.5 s). ``make install``
 runs this module so that the first score after a fresh install does not pay the compile (~20-45 s on
-2 cores). It scores a synthetic straight road with one car ahead, a cone and a red route lane, which
-reaches every kernel (simulation, map index, observation, NC / TTC, PDM-Closed).
+2 cores). It scores a synthetic straight road with one car ahead, a cone and a red route lane, with and
+without a previous frame, which reaches every kernel of the scoring path (the fused per-call kernels of
+``scoring/fused.py``, map index, observation, PDM-Closed's compiled lead search and its proposal scoring).
 """
 
 from __future__ import annotations
