@@ -146,6 +146,15 @@ def test_main_without_scenes(tmp_path, capsys):
     assert "run `fte ingest` first" in capsys.readouterr().out
 
 
+def test_main_without_uvicorn(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "uvicorn" else real(name, *a))
+    assert main(["--run", "missing", "--runs-root", str(tmp_path)]) == 2
+    assert "needs uvicorn (the serve extra)" in capsys.readouterr().out
+
+
 def test_concurrent_requests(server):
     url, _ = server
     results = []
@@ -348,3 +357,31 @@ def test_50mb_bodies_are_refused_early_with_bounded_memory(prefork):
     assert after.keys() == before.keys() and len(after) == 2
     assert max(after[w] - before[w] for w in after) < 64
     assert _call(url, "/ping")[0] == 200
+
+
+
+def test_warm_up_loads_the_cached_scenes_that_fit_the_memory_budget(tmp_path, monkeypatch):
+    """``scenes_in_budget`` counts scenes at the mean cache-entry size (BUILT_SCENE_MB without a cache);
+    ``warm_up`` loads the cached ones into memory (here A; B has no entry), so requests for them read neither
+    the cache nor a scene shard."""
+    from fte_pipeline.scoring import api, scene_cache
+    from fte_pipeline.scoring.server import BUILT_SCENE_MB, scenes_in_budget
+
+    B = "b" * 16
+    config = api.ScorerConfig()
+    path = scene_cache.save(tmp_path / "cache", *api.scene_entry(road_scene(A), config), config)
+    entry_mb = path.stat().st_size / 2**20
+    assert scenes_in_budget(2.5 * entry_mb, tmp_path / "cache") == 2
+    assert scenes_in_budget(0.1 * entry_mb, tmp_path / "cache") == 1
+    assert scenes_in_budget(10 * BUILT_SCENE_MB, None) == 10
+    for lru in (api._CONTEXTS, api._BASELINES):  # as in a fresh process
+        for key in [k for k in lru if k[0] == A]:
+            del lru[key]
+    write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A), road_scene(B)])})
+    store = SceneStore(scene_shards(tmp_path / "r"))
+    service = ScoringService(store, scorer_config=config, cache_dir=tmp_path / "cache")
+    assert service.warm_up() == 1
+    path.unlink()  # A is now served from the warmed-up memory alone
+    monkeypatch.setattr(store, "get", lambda token: pytest.fail(f"decoded scene {token} despite the warm-up"))
+    row = json.loads(service.score(json.dumps({"token": A, "poses": straight(6.0).tolist()}).encode(), group=False))
+    assert row["ego_progress"] == float(score_trajectories(road_scene(A), straight(6.0)[None], config=config)["ep"][0])

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import json
 import logging
 import math
@@ -405,10 +406,8 @@ def listen_socket(host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> socket.s
 def uvicorn_server(app: ScoringApp, log_level: str = "warning") -> Any:
     """A ``uvicorn.Server`` for ``app`` (httptools parser, uvloop when installed, TCP_NODELAY, keep-alive
     READ_TIMEOUT_S, no access log); run it with ``.run(sockets=[listen_socket(...)])``."""
-    try:
-        import uvicorn
-    except ImportError as exc:  # the `serve` extra
-        raise RuntimeError("fte serve-scorer needs uvicorn: pip install 'fte-pipeline[serve]'") from exc
+    import uvicorn
+
     config = uvicorn.Config(app, http="httptools", lifespan="off", access_log=False, log_level=log_level,
                             timeout_keep_alive=int(READ_TIMEOUT_S), backlog=LISTEN_BACKLOG)
     return uvicorn.Server(config)
@@ -472,6 +471,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    missing = [m for m in ("uvicorn", "httptools") if importlib.util.find_spec(m) is None]
+    if missing:
+        print(f"fte serve-scorer: needs {' and '.join(missing)} (the serve extra): pip install 'fte_pipeline[serve]'")
+        return 2
     try:
         shards = scene_shards(Path(args.runs_root) / args.run, args.scenes)
     except (FileNotFoundError, RuntimeError) as exc:
