@@ -1,8 +1,13 @@
 """Expansion benchmark: the paper's DDIM sampler against the search sampler, side by side, on held-out scenes.
 
-Uses a run that went through ``ingest``, ``filter`` and ``train-planner`` (default ``runs/demo``). The scenes
-are those of the planner's validation logs (``train-planner/training.json`` ``val_logs``: the checkpoint never
-trained on them); challenging flags come from the run's ``filter`` shards. Both samplers run through the
+Uses a run that went through ``ingest``, ``filter`` and ``train-planner`` (default ``runs/demo``) for the
+planner checkpoint. The held-out scenes (``--heldout``): ``auto`` (default) ingests and filters the full real
+logs of ``../shared/data`` (Argoverse 2 sensor + motion forecasting, nuScenes ScenarioNet) once into
+``<runs-root>/heldout`` with the stages' own defaults and takes every scene whose log is not among the
+checkpoint's ``train_logs`` (log split: the planner never saw them); without ``../shared`` it falls back to
+the planner run's own validation logs (``val_logs``), as does ``--heldout val``; ``--heldout RUN`` takes
+another run under ``--runs-root`` with ``ingest`` and ``filter`` done. Challenging flags come from that run's
+``filter`` shards. Both samplers run through the
 expand stage's own code (``ExpandStage.expand``) with the same checkpoint and the same scorer budget per
 (scene, intent) group (ddim: k = 32 x noise scales 1.0, 1.5; search: rounds of 32 + 16 + 16), then the
 score stage's ``score_scene`` and the select stage's ``select_rows`` with their defaults.
@@ -15,7 +20,8 @@ s_per_scene=<expand + score wall seconds>``. Before them: the per-intent table (
 intent-geometry confusion table of the kept samples and their jerk / lateral acceleration against the human's.
 ``--pictures DIR`` also draws anchors, rounds and kept samples of three scenes (BEV PNGs).
 
-    .venv/bin/python benchmarks/bench_expansion.py [--run demo] [--threads 1] [--pictures docs/images]
+    .venv/bin/python benchmarks/bench_expansion.py [--run demo] [--runs-root runs] [--heldout auto|val|RUN] [--threads 1]
+        [--pictures docs/images]
 """
 
 from __future__ import annotations
@@ -50,21 +56,49 @@ SAMPLERS = {
 }
 
 
-def held_out(run: Path) -> tuple[list[Scene], set[str], list[str]]:
-    """The scenes of the planner's validation logs, the challenging tokens, the held-out log ids."""
-    val_logs = json.loads((run / "train-planner" / "training.json").read_text())["val_logs"]
-    if not val_logs:
-        raise SystemExit(f"{run}/train-planner/training.json has no val_logs: train with a validation split")
-    scenes = [s for p in sorted((run / "ingest").glob("scenes-*.parquet")) for s in read_scenes(p) if s.log_id in val_logs]
+SHARED_SOURCES = ("av2:data/av2/sensor", "av2_motion:data/av2/motion_forecasting", "scenarionet:data/nuscenes_mini_scenarionet")
+
+
+def _ingest_shared(runs_root: Path, name: str, shared: Path) -> None:
+    """``fte ingest`` (the shared data's sources) and ``fte filter`` into ``runs_root/name``, with the stage defaults."""
+    import subprocess
+
+    sources = [f"{s.split(':')[0]}:{shared / s.split(':')[1]}" for s in SHARED_SOURCES]
+    for argv in (["ingest", "--sources", *sources], ["filter"]):
+        subprocess.run([sys.executable, "-m", "fte_pipeline.cli", argv[0], "--run", name, "--runs-root", str(runs_root),
+                        "--no-progress", *argv[1:]], check=True, cwd=REPO)
+
+
+def held_out(planner_run: Path, runs_root: Path, heldout: str) -> tuple[list[Scene], set[str], list[str]]:
+    """The held-out scenes (see the module docstring), the challenging tokens among them, their log ids."""
+    training = json.loads((planner_run / "train-planner" / "training.json").read_text())
+    shared = REPO.parent / "shared" / "data"
+    if heldout == "auto":
+        heldout = "heldout" if shared.is_dir() else "val"
+    if heldout == "val":
+        run, keep = planner_run, set(training["val_logs"])
+        if not keep:
+            raise SystemExit(f"{planner_run}/train-planner/training.json has no val_logs: train with a validation split")
+    else:
+        run, keep = runs_root / heldout, None
+        if not (run / "filter" / "_manifest.json").is_file():
+            if heldout != "heldout" or not shared.is_dir():
+                raise SystemExit(f"{run} has no ingest + filter output (run `fte ingest` and `fte filter` on it first)")
+            _ingest_shared(runs_root, heldout, shared)
+    trained = set(training["train_logs"])
+    scenes = [s for p in sorted((run / "ingest").glob("scenes-*.parquet")) for s in read_scenes(p)
+              if s.log_id not in trained and (keep is None or s.log_id in keep)]
     challenging: set[str] = set()
     for p in sorted((run / "filter").glob("filter-*.parquet")):
         challenging |= _challenging_from_filter(p)
-    return scenes, challenging & {s.token for s in scenes}, val_logs
+    return scenes, challenging & {s.token for s in scenes}, sorted({s.log_id for s in scenes})
 
 
-def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], challenging: set[str], run: Path, seed: int):
-    """Expand + score + select of one sampler: (selected frame, expand stats, wall seconds)."""
-    config = ExpandConfig(**SAMPLERS[name])
+def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], challenging: set[str], run: Path, seed: int,
+                overrides: dict | None = None):
+    """Expand + score + select of one sampler (``overrides``: ExpandConfig fields of the search sampler):
+    (selected frame, expand stats, wall seconds)."""
+    config = ExpandConfig(**{**SAMPLERS[name], **((overrides or {}) if name == "search" else {})})
     ctx = RunContext(run_dir=run, stage="expand", seed=seed, show_progress=False)
     start = time.perf_counter()
     table, failures, stats = ExpandStage().expand(planner, scenes, challenging, config, ctx, source=str(run / "ingest"))
@@ -166,28 +200,43 @@ def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: P
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", default="demo", help="run under runs/ with ingest, filter and train-planner done")
+    parser.add_argument("--run", default="demo", help="run under --runs-root with train-planner done (its checkpoint is benchmarked)")
+    parser.add_argument("--runs-root", default=str(REPO / "runs"), help="folder of the runs")
+    parser.add_argument("--heldout", default="auto", help="auto (../shared's logs, else val), val (the planner run's val_logs) "
+                        "or a run under --runs-root with ingest + filter done; training logs are always left out")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--every", type=int, default=1, help="take every n-th held-out scene (1: all; a quicker look while tuning)")
+    parser.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS), help="samplers to run (default both)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=JSON",
+                        help="search sampler options other than the stage defaults, e.g. search_perturb_speed=0.1 search_project=false")
     parser.add_argument("--pictures", default="", help="folder for the BEV pictures of the search sampler (empty: none)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    run = REPO / "runs" / args.run
-    scenes, challenging, logs = held_out(run)
+    run = Path(args.runs_root) / args.run
+    scenes, challenging, logs = held_out(run, Path(args.runs_root), args.heldout)
+    scenes = scenes[:: max(args.every, 1)]
+    challenging &= {s.token for s in scenes}
     planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
-    print(f"# {len(scenes)} held-out scenes from {len(logs)} validation logs {logs}, {len(challenging)} challenging")
+    print(f"# {len(scenes)} held-out scenes from {len(logs)} logs never trained on {logs}, {len(challenging)} challenging")
     lines = {}
-    for name in ("ddim", "search"):
-        frame, stats, seconds = run_sampler(name, planner, scenes, challenging, run, args.seed)
+    for name in args.samplers:
+        overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+        frame, stats, seconds = run_sampler(name, planner, scenes, challenging, run, args.seed, overrides)
         tables(name, frame)
         if name == "search":
             print(f"# search: infeasible intents: {len(stats.get('infeasible', []))}; groups per intent: {stats.get('intents')}")
+            cand = frame[frame.kind != "human"]
+            ok = (cand.pdms > 0.95) & (cand.pdms >= cand.token.map(frame[frame.kind == "human"].set_index("token").pdms))
+            print(f"# search: {stats.get('groups')} groups, widened {stats.get('widened_groups')}, stopped {stats.get('stopped_groups')}; "
+                  f"samples / pass share by round: {dict(zip(*np.unique(cand['round'], return_counts=True)))} / "
+                  f"{ok.groupby(cand['round']).mean().round(2).to_dict()}")
             if args.pictures:
                 pictures(Path(args.pictures), frame, scenes, run)
         lines[name] = f"sampler={name} " + figures(name, frame, scenes, challenging, stats) + f" s_per_scene={seconds / len(scenes):.2f}"
-    print(lines["ddim"])
-    print(lines["search"].removeprefix("sampler=search "))
+    for name in args.samplers:
+        print(lines[name].removeprefix("sampler=search ") if name == "search" else lines[name])
 
 
 if __name__ == "__main__":

@@ -16,11 +16,15 @@ batch_groups: 32                    # (scene, intent) groups per planner call
 precision: fp32                     # network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)
 threads: 0                          # torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)
 sampler: search                     # search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's sampler)
-search_round_sizes: [32, 16, 16]    # search: samples per (scene, intent) in each round (sum = scorer budget per group)
-search_noise_scales: [1.2, 1.2, 1.0]  # search: noise scale of each round (non-increasing)
-search_start_steps: [4, 4, 4]       # search: DDIM step index each round noises its anchors / parents to (of 5: 2 t=40, 3 t=20, 4 t=0)
-search_temperature: 0.05            # search: softmax temperature of the PDMS resampling weights
-search_pass_bar: 0.95               # search: later rounds resample only samples above this PDMS and >= the human's; none: the group stops
+search_round_sizes: [32, 32, 48, 48, 48, 48]  # search: samples per (scene, intent) in each round, truncated to the group's share of search_scene_budget
+search_noise_scales: [1.2, 1.2, 1.0, 1.0, 1.0, 1.0]  # search: noise scale of each round (non-increasing)
+search_start_steps: [4, 4, 4, 4, 4, 4]  # search: DDIM step index each round noises its anchors / parents to (of 5: 2 t=40, 3 t=20, 4 t=0)
+search_scene_budget: 256            # search: most scorer calls per scene, split evenly over its (scene, intent) groups
+search_smooth_basis: 3              # search: re-noising noise as polynomials of degree 1..3 in time (0 at t0); 0: white per waypoint
+search_speed_range: [1.0, 1.3]      # search: rounds > 0 retime each parent along its path by a speed scale in [lo, hi]
+search_perturb_lateral: 2.0         # search: rounds > 0 shift each parent sideways by up to +- this at 4 s, m
+search_project: true                # search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it
+search_pass_bar: 0.95               # search: parents pass PDMS > this and >= the human's; none after a widening round: the group stops
 anchor_offsets: [-0.5, 0.0, 0.5]    # search: lateral offsets of the route-centerline anchor paths, m (left positive)
 anchor_speed_fractions: [0.2, 0.4, 0.6, 0.8, 1.0]  # search: anchor target speeds, fractions of the speed limit (fallback 15 m/s)
 anchor_human_scales: [0.8, 1.0, 1.2]  # search: anchor speed profiles, scaled copies of the human's

@@ -165,3 +165,39 @@ def pdm_closed_anchors(scored: Scene, config: ScorerConfig) -> tuple[Anchors, fl
     poses = pdm_closed_proposals(ctx, config)[:, 5::5]  # (15, 41, 3) at 0.1 s -> 0.5 ... 4.0 s
     names = [f"pdm{o:+g}|f{f:g}" for o in config.pdm_lateral_offsets for f in config.pdm_speed_fractions]
     return Anchors(np.ascontiguousarray(poses), names), float(ctx.speed_limit)
+
+
+#: a perturbation's lateral shift reaches its full size once the trajectory has travelled this far, m.
+LATERAL_FULL_AT_M = 20.0
+
+
+def perturb(poses: np.ndarray, speed_scale: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) trajectories (ego frame, 0.5 ... 4.0 s) moved to a nearby mode along their own path.
+
+    Each is retimed along its path (the arc length reached at every time x ``speed_scale`` (N,), linearly
+    extended past the end) and shifted ``lateral`` (N,) m to the left of its path, ramped in with a smoothstep
+    over the 4 s (0 at t0) and scaled down for short paths (full beyond :data:`LATERAL_FULL_AT_M` of travel,
+    so a standing ego is not pushed sideways); the heading is re-derived from the motion (the path's heading
+    where it moves less than 0.2 m/s). Vectorised over N.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    n = len(poses)
+    xy = np.concatenate([np.zeros((n, 1, 2)), poses[:, :, :2]], axis=1)  # (N, 9, 2) at 0 ... 4 s
+    heading = np.unwrap(np.concatenate([np.zeros((n, 1)), poses[:, :, 2]], axis=1), axis=1)
+    seg = np.linalg.norm(np.diff(xy, axis=1), axis=2)  # (N, 8)
+    arc = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)  # (N, 9)
+    target = arc * np.asarray(speed_scale, dtype=np.float64)[:, None]
+    j = np.clip((arc[:, None, :] <= target[:, :, None]).sum(axis=2) - 1, 0, seg.shape[1] - 1)  # (N, 9) segment index
+    rows = np.arange(n)[:, None]
+    length = seg[rows, j]
+    frac = np.where(length > 1e-6, (target - arc[rows, j]) / np.maximum(length, 1e-6), 0.0)  # > 1 extends the last one
+    p = xy[rows, j] + frac[..., None] * (xy[rows, j + 1] - xy[rows, j])
+    h = heading[rows, j] + np.clip(frac, 0.0, 1.0) * (heading[rows, j + 1] - heading[rows, j])
+    tau = np.linspace(0.0, 1.0, xy.shape[1])
+    ramp = tau * tau * (3.0 - 2.0 * tau)
+    shift = np.asarray(lateral, dtype=np.float64)[:, None] * np.clip(arc[:, -1:] / LATERAL_FULL_AT_M, 0.0, 1.0) * ramp[None]
+    p = p + shift[..., None] * np.stack([-np.sin(h), np.cos(h)], axis=-1)
+    v = np.gradient(p, 0.5, axis=1)
+    yaw = np.where(np.linalg.norm(v, axis=2) > 0.2, np.arctan2(v[..., 1], v[..., 0]), h)
+    return np.concatenate([p[:, 1:], wrap_angle(yaw[:, 1:])[..., None]], axis=2)
+

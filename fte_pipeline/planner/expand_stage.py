@@ -60,11 +60,15 @@ class ExpandConfig:
     precision: str = field(default="fp32", metadata={"help": "network precision of our planner: fp32, or bf16 (autocast; ~1.7x faster on CPUs with AVX512-BF16, poses differ by decimetres)"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is faster on a machine busy with other work)"})
     sampler: str = field(default="search", metadata={"help": "search (route-anchored truncated diffusion, scorer in the loop) or ddim (the paper's scaled-noise DDIM)"})
-    search_round_sizes: list[int] = field(default_factory=lambda: [32, 16, 16], metadata={"help": "search: samples per (scene, intent) in each round (their sum is the scorer budget per group)"})
-    search_noise_scales: list[float] = field(default_factory=lambda: [1.2, 1.2, 1.0], metadata={"help": "search: noise scale of each round (non-increasing)"})
-    search_start_steps: list[int] = field(default_factory=lambda: [4, 4, 4], metadata={"help": "search: DDIM step index each round noises its anchors / parents to (of 5 steps: 2 t=40, 3 t=20, 4 t=0: one planner denoising step)"})
-    search_temperature: float = field(default=0.05, metadata={"help": "search: softmax temperature of the PDMS resampling weights"})
-    search_pass_bar: float = field(default=0.95, metadata={"help": "search: rounds > 0 resample only samples with PDMS above this and >= the human's (the select bar); a group with none stops"})
+    search_round_sizes: list[int] = field(default_factory=lambda: [32, 32, 48, 48, 48, 48], metadata={"help": "search: samples per (scene, intent) in each round, truncated to the group's share of search_scene_budget"})
+    search_noise_scales: list[float] = field(default_factory=lambda: [1.2, 1.2, 1.0, 1.0, 1.0, 1.0], metadata={"help": "search: noise scale of each round (non-increasing)"})
+    search_start_steps: list[int] = field(default_factory=lambda: [4, 4, 4, 4, 4, 4], metadata={"help": "search: DDIM step index each round noises its anchors / parents to (of 5 steps: 2 t=40, 3 t=20, 4 t=0: one planner denoising step)"})
+    search_scene_budget: int = field(default=256, metadata={"help": "search: most scorer calls per scene, split evenly over its (scene, intent) groups"})
+    search_smooth_basis: int = field(default=3, metadata={"help": "search: re-noising noise as polynomials of degree 1..this in time (smooth, 0 at t0); 0: white per waypoint"})
+    search_speed_range: list[float] = field(default_factory=lambda: [1.0, 1.3], metadata={"help": "search: rounds > 0 retime each parent along its path by a speed scale uniform in [lo, hi]"})
+    search_perturb_lateral: float = field(default=2.0, metadata={"help": "search: rounds > 0 shift each parent sideways by up to +- this at 4 s, m"})
+    search_project: bool = field(default=True, metadata={"help": "search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it (kinematic projection)"})
+    search_pass_bar: float = field(default=0.95, metadata={"help": "search: parents are samples with PDMS above this and >= the human's (the select bar); a group with none after a widening round stops"})
     anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
     anchor_speed_fractions: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8, 1.0], metadata={"help": "search: anchor target speeds as fractions of the speed limit (fallback 15 m/s)"})
     anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
@@ -73,7 +77,8 @@ class ExpandConfig:
 def _search_settings(config: ExpandConfig) -> SearchSettings:
     """The search sampler's settings from the stage options (raises ValueError on inconsistent ones)."""
     return SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales), tuple(config.search_start_steps),
-                          config.search_temperature, config.search_pass_bar)
+                          config.search_scene_budget, config.search_smooth_basis, tuple(config.search_speed_range),
+                          config.search_perturb_lateral, config.search_project, config.search_pass_bar)
 
 
 @functools.lru_cache(maxsize=4)
@@ -231,7 +236,7 @@ class ExpandStage(Stage):
         settings = _search_settings(config)
         anchors = AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales))
         groups, infeasible, failed = build_groups(scenes, challenging, config.k > 0, config.inter_intents if config.k_inter else [],
-                                                  anchors, SCORER_CONFIG)
+                                                  anchors, SCORER_CONFIG, settings)
         failures += [Failure(source=source, error=error, scene=token, field="scene") for token, error in failed]
         bar = ctx.progress(range(len(groups)), desc=desc, total=len(groups), unit="group")
         done: list[tuple[Group, GroupResult]] = []
@@ -269,6 +274,7 @@ class ExpandStage(Stage):
         stopped = [res.stopped for _, res in done if res.stopped >= 0]
         return {"groups": len(groups), "scorer_calls": int(sum(len(res.rounds) for _, res in done)),
                 "stopped_groups": {f"round{r}": stopped.count(r) for r in sorted(set(stopped))},
+                "widened_groups": sum(res.widened for _, res in done),
                 "intents": dict(sorted(per_intent.items())), "infeasible": [list(x) for x in infeasible]}
 
     @staticmethod

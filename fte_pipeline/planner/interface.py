@@ -59,14 +59,39 @@ def sample_seeds(run_seed: int, token: str, intent: str, noise_scale: float, k: 
     return np.array([sample_seed(run_seed, token, intent, noise_scale, i) for i in range(k)], dtype=np.int64)
 
 
-def draw_noise(seeds: np.ndarray, num_draws: int, device: str | torch.device = "cpu") -> torch.Tensor:
-    """(B, k) seeds -> (B, k, num_draws, 8, 3) float32 standard normals, one CPU generator per sample."""
+def polynomial_projection(degree: int) -> np.ndarray:
+    """(8, 8) least-squares projection of values at the 8 waypoints (0.5 ... 4.0 s) onto the polynomials
+    tau, tau^2 ... tau^degree of tau = t / 4 s (zero at t0): ``Q Q^T`` with Q their orthonormalised columns."""
+    if not 1 <= degree <= NUM_FUTURE:
+        raise ValueError(f"degree must be in 1..{NUM_FUTURE}, got {degree}")
+    tau = np.arange(1, NUM_FUTURE + 1) / NUM_FUTURE
+    q, _ = np.linalg.qr(tau[:, None] ** np.arange(1, degree + 1)[None])
+    return q @ q.T
+
+
+def smooth_projection(num_basis: int) -> torch.Tensor:
+    """(8, 8) float32 map of white per-waypoint noise onto smooth noise: ``sqrt(8 / m)`` x
+    :func:`polynomial_projection` (m = ``num_basis``).
+
+    Applied along the time axis of standard normals it gives noise that is a polynomial of degree m in time,
+    zero at t0 (the trajectory starts at the ego), with a mean per-waypoint variance of 1 (like the white
+    draws it replaces), so its jerk is bounded by the m-th derivative of the basis instead of growing with
+    every waypoint's independent jump.
+    """
+    return torch.from_numpy(np.sqrt(NUM_FUTURE / num_basis) * polynomial_projection(num_basis)).float()
+
+
+def draw_noise(seeds: np.ndarray, num_draws: int, device: str | torch.device = "cpu", smooth_basis: int = 0) -> torch.Tensor:
+    """(B, k) seeds -> (B, k, num_draws, 8, 3) float32 standard normals, one CPU generator per sample;
+    ``smooth_basis`` m > 0 maps each draw's time axis through :func:`smooth_projection` (m) (same generator draws)."""
     seeds = np.asarray(seeds, dtype=np.int64)
     gen = torch.Generator()
     out = torch.empty(seeds.size, num_draws, NUM_FUTURE, 3)
     for i, s in enumerate(seeds.reshape(-1).tolist()):
         gen.manual_seed(int(s))
         torch.randn((num_draws, NUM_FUTURE, 3), generator=gen, out=out[i])
+    if smooth_basis:
+        out = torch.einsum("ij,ndjc->ndic", smooth_projection(smooth_basis), out)
     return out.view(*seeds.shape, num_draws, NUM_FUTURE, 3).to(device)
 
 
@@ -121,7 +146,8 @@ class DiffusionPlanner:
 
     @torch.inference_mode()
     def refine_features(
-        self, feats: dict[str, torch.Tensor], anchors: np.ndarray, start: int, noise_scale: float, seeds: np.ndarray
+        self, feats: dict[str, torch.Tensor], anchors: np.ndarray, start: int, noise_scale: float, seeds: np.ndarray,
+        smooth_basis: int = 0,
     ) -> np.ndarray:
         """Truncated diffusion from anchors (:meth:`DDIMSampler.sample_from`).
 
@@ -131,6 +157,8 @@ class DiffusionPlanner:
             start: DDIM step index the anchors are noised to (2 of 5: from t = 40).
             noise_scale: multiplier of the anchor noise and the injected noise std.
             seeds: (B, k) one generator seed per sample.
+            smooth_basis: 0: white noise per waypoint; m > 0: smooth noise, degree-m polynomials in time
+                (:func:`smooth_projection`).
         Returns:
             (B, k, 8, 3) float64 trajectories.
         """
@@ -138,7 +166,7 @@ class DiffusionPlanner:
         anchors = np.asarray(anchors, dtype=np.float64)
         if anchors.shape[:2] != seeds.shape or anchors.shape[2:] != (NUM_FUTURE, 3):
             raise ValueError(f"anchors {anchors.shape} and seeds {seeds.shape} must be (B, k, 8, 3) and (B, k)")
-        noise = draw_noise(seeds, self.sampler.num_steps - start + 1, self.device)
+        noise = draw_noise(seeds, self.sampler.num_steps - start + 1, self.device, smooth_basis)
         x0 = self.normalizer.normalize(torch.as_tensor(anchors, dtype=torch.float32, device=self.device))
         out = self._run_chain(feats, lambda denoise: self.sampler.sample_from(denoise, x0, start, noise, noise_scale, self.alphas_cumprod))
         return out.double().cpu().numpy()

@@ -5,21 +5,39 @@ Per (scene, intent) group:
 * anchors: PDM-Closed's own 15 proposals on the intent's route
   (:func:`~fte_pipeline.planner.anchors.pdm_closed_anchors`) first, then the map anchors of
   :func:`~fte_pipeline.planner.anchors.build_anchors` (speed targets from the route's speed limit);
-* round 0: ``round_sizes[0]`` samples: every PDM-Closed anchor once, the remaining slots spread evenly over
-  the map anchors (:func:`_round0_anchor_index`), each noised to DDIM step index ``start_steps[0]`` with
-  ``noise_scales[0]`` and denoised by the planner over the remaining steps (DiffusionDrive's truncated
-  diffusion);
+* budget: at most ``scene_budget`` scored samples per scene, split evenly over its groups
+  (:func:`group_budget`); a group's rounds are ``round_sizes`` truncated to its share (:func:`round_plan`);
+* round 0: every PDM-Closed anchor once, the remaining slots spread evenly over the map anchors
+  (:func:`_round0_anchor_index`), each noised to DDIM step index ``start_steps[0]`` with ``noise_scales[0]``
+  and denoised by the planner over the remaining steps (DiffusionDrive's truncated diffusion); the noise is
+  smooth in time (``smooth_basis`` polynomials, :func:`~fte_pipeline.planner.interface.smooth_projection`;
+  0: white per waypoint);
+* kinematic projection (``project``): every denoised sample is replaced by the scorer's own LQR tracker +
+  kinematic bicycle rollout of it from the ego's start state
+  (:func:`~fte_pipeline.scoring.api.simulate_candidates`, NAVSIM's ``PDMSimulator``), taken at 0.5 ... 4.0 s,
+  so a sample is a trajectory the vehicle model can drive, without the planner step's per-waypoint jitter;
 * every sample is scored in process (PDMS v1.1 under the intent's route, whose PDM-Closed is the EP
-  reference); a sample *passes* at the select stage's bar: PDMS > ``pass_bar`` and >= the human's PDMS;
-* round r > 0 (Diffusion-ES, feasibility-preserving): ``round_sizes[r]`` parents are drawn only from the
-  passing samples so far, by systematic resampling with weights ``exp((PDMS - max) / temperature)``,
-  re-noised to the later ``start_steps[r]`` with the shrinking ``noise_scales[r]`` and denoised again. A
-  group with no passing sample stops (its later rounds are not sampled nor scored: ``GroupResult.stopped``).
+  reference); a sample *passes* at the select stage's bar: PDMS > ``pass_bar`` and >= the human's PDMS, and
+  for a left / straight / right group its 4 s end pose shows the intent (:func:`~fte_pipeline.geometry.intent.agrees`);
+* round r > 0 of a group with passing samples (Diffusion-ES, feasibility- and diversity-preserving): its
+  parents are the passing samples so far in farthest-point order (:func:`farthest_point_order`: the best
+  PDMS first, then always the one farthest, by ADE, from those already taken; cycled when fewer pass than
+  the round needs), each moved to a nearby mode by :func:`~fte_pipeline.planner.anchors.perturb` (speed
+  scale uniform in ``speed_range``, lateral shift uniform in +- ``perturb_lateral`` m at 4 s; a shift that
+  would take the parent's end pose out of the group's intent, or within :data:`GEOMETRY_MARGIN_M` of leaving
+  it, is dropped, keeping the speed change),
+  re-noised to ``start_steps[r]`` with ``noise_scales[r]`` and denoised again. The default speed range
+  [1.0, 1.3] only speeds up: the planner step slows samples by about 3 % (median) and most failing children
+  fail on ego progress, so symmetric scales lose half of them (docs/benchmarks.md);
+* a group with no passing sample after round 0 gets one *widening* round instead: the anchors round 0 did
+  not sample first, then all, each perturbed with wider ranges (:func:`_perturbations`); if still nothing
+  passes it stops (its
+  later rounds are neither sampled nor scored: ``GroupResult.stopped``).
   Parents are never copied into the result: every row is a fresh denoised sample.
 
-Every round's samples are returned with their round and parent (the anchor name for round 0, the
-parent's candidate id after). Sample i of round r uses generator seed :func:`search_seed` of (run seed,
-token, intent, r, i), the resampling uniform index -1, so results are deterministic.
+Every round's samples are returned with their round and parent (the anchor name for rounds from anchors,
+the parent's candidate id after). Sample i of round r uses generator seed :func:`search_seed` of (run seed,
+token, intent, r, i), the perturbations of round r index -2, so results are deterministic.
 """
 
 from __future__ import annotations
@@ -29,43 +47,61 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fte_pipeline.geometry.distance import pairwise_distance
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS, agrees
-from fte_pipeline.planner.anchors import Anchors, build_anchors, pdm_closed_anchors
+from fte_pipeline.planner.anchors import Anchors, build_anchors, pdm_closed_anchors, perturb
 from fte_pipeline.scene.datatypes import Scene
-from fte_pipeline.scoring.api import score_trajectories
+from fte_pipeline.scoring.api import score_trajectories, simulate_candidates
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.sources.intent_route import intent_routes, scene_with_route
 
 
 @dataclass(frozen=True)
 class SearchSettings:
-    """Per-round sample counts, noise scales and DDIM start indices (equal lengths), the resampling temperature
-    and the PDMS bar a sample must pass (above it and >= the human's) to be resampled."""
+    """Per-round sample counts, noise scales and DDIM start indices (equal lengths), the scorer budget per
+    scene, the smooth-noise basis size, the perturbation ranges, whether samples are projected through the
+    scorer's tracker and the PDMS bar a sample must pass (above it
+    and >= the human's) to become a parent."""
 
-    round_sizes: tuple[int, ...] = (32, 16, 16)
-    noise_scales: tuple[float, ...] = (1.2, 1.2, 1.0)
-    start_steps: tuple[int, ...] = (4, 4, 4)
-    temperature: float = 0.05
+    round_sizes: tuple[int, ...] = (32, 32, 48, 48, 48, 48)
+    noise_scales: tuple[float, ...] = (1.2, 1.2, 1.0, 1.0, 1.0, 1.0)
+    start_steps: tuple[int, ...] = (4, 4, 4, 4, 4, 4)
+    scene_budget: int = 256
+    smooth_basis: int = 3
+    speed_range: tuple[float, float] = (1.0, 1.3)
+    perturb_lateral: float = 2.0
+    project: bool = True
     pass_bar: float = 0.95
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
         if n < 1 or len(self.noise_scales) != n or len(self.start_steps) != n:
             raise ValueError("search: round sizes, noise scales and start steps need one value per round (>= 1 round)")
-        if any(k < 1 for k in self.round_sizes) or any(s < 0 for s in self.noise_scales) or self.temperature <= 0:
-            raise ValueError("search: round sizes must be >= 1, noise scales >= 0 and the temperature > 0")
+        if any(k < 1 for k in self.round_sizes) or any(s < 0 for s in self.noise_scales):
+            raise ValueError("search: round sizes must be >= 1 and noise scales >= 0")
+        lo, hi = self.speed_range
+        if self.scene_budget < 1 or not 0 <= self.smooth_basis <= 8 or not 0.5 <= lo <= hi <= 2.0 or self.perturb_lateral < 0:
+            raise ValueError("search: scene budget must be >= 1, smooth basis 0..8, speed range lo <= hi within [0.5, 2], lateral >= 0")
 
-    @property
-    def budget(self) -> int:
-        """Most scorer calls per (scene, intent) group (a stopped group uses fewer)."""
-        return sum(self.round_sizes)
+
+def group_budget(settings: SearchSettings, groups_in_scene: int) -> int:
+    """Most scorer calls of one of a scene's ``groups_in_scene`` groups: an even share of the scene budget,
+    at most the sum of the round sizes."""
+    return min(sum(settings.round_sizes), settings.scene_budget // max(groups_in_scene, 1))
+
+
+def round_plan(settings: SearchSettings, budget: int) -> list[int]:
+    """Samples of each round for a group with ``budget`` calls: the round sizes, truncated so their sum is
+    at most ``budget`` (trailing rounds may get 0)."""
+    cum = np.minimum(np.cumsum(settings.round_sizes), budget)
+    return np.diff(np.concatenate([[0], cum])).astype(int).tolist()
 
 
 @dataclass
 class Group:
     """One (scene, intent) to search: ``scored`` is the scene carrying the intent's route; ``human_pdms`` the
     human GT's PDMS under the scene's own route; ``anchors_first`` how many leading anchors (PDM-Closed's)
-    round 0 always samples."""
+    round 0 always samples; ``budget`` its most scorer calls (:func:`group_budget`; 0: the sum of the round sizes)."""
 
     scene: Scene
     intent: str
@@ -74,12 +110,14 @@ class Group:
     anchors: Anchors
     human_pdms: float
     anchors_first: int = 0
+    budget: int = 0
 
 
 @dataclass
 class GroupResult:
     """All rounds' samples of a group: (N, 8, 3) ``poses`` and per sample round, index, parent, seed, noise scale,
-    PDMS; ``stopped`` the first round not run because no sample passed (-1: all rounds ran)."""
+    PDMS; ``stopped`` the first round not run because no sample passed (-1: all rounds ran); ``widened`` whether
+    round 1 was a widening round."""
 
     poses: np.ndarray
     rounds: np.ndarray
@@ -89,6 +127,7 @@ class GroupResult:
     scales: np.ndarray
     pdms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     stopped: int = -1
+    widened: bool = False
 
 
 def search_seed(run_seed: int, token: str, intent: str, round_: int, index: int) -> int:
@@ -111,56 +150,126 @@ def _round0_anchor_index(num_anchors: int, k: int, first: int = 0) -> np.ndarray
     return np.concatenate([head, len(head) + (np.arange(rest) * (num_anchors - len(head))) // max(rest, 1)])
 
 
-def _resample(fitness: np.ndarray, k: int, temperature: float, u0: float) -> np.ndarray:
-    """(k,) indices drawn by systematic resampling with softmax(fitness / temperature) weights."""
-    w = np.exp((fitness - fitness.max()) / temperature)
-    cdf = np.cumsum(w / w.sum())
-    cdf[-1] = 1.0
-    return np.searchsorted(cdf, (u0 + np.arange(k)) / k, side="right").clip(0, len(fitness) - 1)
+def farthest_point_order(poses: np.ndarray, fitness: np.ndarray) -> np.ndarray:
+    """(n,) order of (n, 8, 3) trajectories: the fittest first (lowest index on ties), then repeatedly the one
+    whose ADE to the nearest already taken is largest (lowest index on ties)."""
+    n = len(poses)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    d = pairwise_distance(poses, poses, "ade")
+    order = [int(np.argmax(fitness))]
+    nearest = d[order[0]].copy()
+    nearest[order[0]] = -np.inf
+    for _ in range(n - 1):
+        j = int(np.argmax(nearest))
+        order.append(j)
+        nearest = np.minimum(nearest, d[j])
+        nearest[order] = -np.inf
+    return np.asarray(order, dtype=np.int64)
+
+
+def passes(g: Group, res: GroupResult, settings: SearchSettings) -> np.ndarray:
+    """(N,) bool: the group's samples so far that pass (see the module docstring)."""
+    ok = (res.pdms > settings.pass_bar) & (res.pdms >= g.human_pdms)
+    if g.intent in GEOMETRIC_INTENTS:
+        ok &= agrees(np.full(len(ok), g.intent, dtype=object), res.poses[:, -1])
+    return ok
+
+
+def _perturbations(settings: SearchSettings, seed: int, k: int, widen: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(k,) speed scales and (k,) lateral shifts (m) of one group's round: uniform in ``speed_range`` and
+    +- ``perturb_lateral``; ``widen``: speed scales in [min(lo, 2 - hi), 2 hi - lo] and twice the lateral range."""
+    u = np.random.default_rng(seed).random((2, k))
+    lo, hi = settings.speed_range
+    if widen:
+        lo, hi = min(lo, 2.0 - hi), 2.0 * hi - lo
+    return lo + (hi - lo) * u[0], (1.0 + widen) * settings.perturb_lateral * (2.0 * u[1] - 1.0)
+
+
+#: a lateral shift is kept only if its end pose shifted this much further still shows the group's intent, m.
+GEOMETRY_MARGIN_M = 0.75
+
+
+def _perturbed(g: Group, poses: np.ndarray, speed: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """:func:`~fte_pipeline.planner.anchors.perturb` of (k, 8, 3) ``poses``; where the end pose shifted
+    :data:`GEOMETRY_MARGIN_M` beyond ``lateral`` would not show the group's (left / straight / right) intent,
+    the shift is dropped and only the speed changes (the planner step and the tracker move samples a little)."""
+    out = perturb(poses, speed, lateral)
+    if g.intent in GEOMETRIC_INTENTS:
+        beyond = perturb(poses, speed, lateral + GEOMETRY_MARGIN_M * np.sign(lateral))
+        off = ~agrees(np.full(len(out), g.intent, dtype=object), beyond[:, -1])
+        if off.any():
+            out[off] = perturb(poses[off], speed[off], np.zeros(int(off.sum())))
+    return out
+
+
+def _parents(g: Group, res: GroupResult, settings: SearchSettings, r: int, k: int, run_seed: int) -> tuple[np.ndarray | None, list[str], bool]:
+    """(k, 8, 3) parent poses of round r > 0, their names and whether it is a widening round; None: stop."""
+    passing = np.flatnonzero(passes(g, res, settings))
+    seed = search_seed(run_seed, g.scene.token, g.intent, r, -2)
+    if len(passing):
+        idx = passing[farthest_point_order(res.poses[passing], res.pdms[passing])][np.arange(k) % len(passing)]
+        speed, lateral = _perturbations(settings, seed, k, False)
+        names = [candidate_id(g.scene.token, g.intent, int(res.rounds[j]), int(res.indices[j])) for j in idx]
+        return _perturbed(g, res.poses[idx], speed, lateral), names, False
+    if r > 1 or res.widened:
+        return None, [], False
+    used = set(_round0_anchor_index(len(g.anchors.names), int((res.rounds == 0).sum()), g.anchors_first).tolist())
+    pool = np.array([j for j in range(len(g.anchors.names)) if j not in used] + sorted(used), dtype=np.int64)
+    idx = pool[np.arange(k) % len(pool)]
+    speed, lateral = _perturbations(settings, seed, k, True)
+    return _perturbed(g, g.anchors.poses[idx], speed, lateral), [f"anchor:{g.anchors.names[j]}" for j in idx], True
 
 
 def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int, scorer_config: ScorerConfig) -> list[GroupResult]:
-    """Runs every round for a batch of groups (one planner call per round over the groups still searching);
-    see the module docstring.
+    """Runs every round for a batch of groups (one planner call per round over the groups still searching,
+    padded to the round's largest sample count); see the module docstring.
 
-    ``planner`` needs ``features(scenes, intents)`` and ``refine_features(feats, anchors, start, noise_scale, seeds)``
+    ``planner`` needs ``features(scenes, intents)`` and
+    ``refine_features(feats, anchors, start, noise_scale, seeds, smooth_basis)``
     (:class:`~fte_pipeline.planner.interface.DiffusionPlanner`). Raises what the planner or scorer raises.
     """
     feats = planner.features([g.scene for g in groups], [g.intent for g in groups])
     results = [GroupResult(np.zeros((0, 8, 3)), np.zeros(0, np.int32), np.zeros(0, np.int32), [], np.zeros(0, np.int64),
                            np.zeros(0)) for _ in groups]
-    for r, (k, scale, start) in enumerate(zip(settings.round_sizes, settings.noise_scales, settings.start_steps)):
+    plans = [round_plan(settings, g.budget or sum(settings.round_sizes)) for g in groups]
+    for r, (scale, start) in enumerate(zip(settings.noise_scales, settings.start_steps)):
         active, parents_x, parent_names = [], [], []
         for b, (g, res) in enumerate(zip(groups, results)):
-            if res.stopped >= 0:
+            k = plans[b][r]
+            if res.stopped >= 0 or k == 0:
                 continue
             if r == 0:
                 idx = _round0_anchor_index(len(g.anchors.names), k, g.anchors_first)
-                parents_x.append(g.anchors.poses[idx])
-                parent_names.append([f"anchor:{g.anchors.names[j]}" for j in idx])
+                x, names = g.anchors.poses[idx], [f"anchor:{g.anchors.names[j]}" for j in idx]
             else:
-                passing = np.flatnonzero((res.pdms > settings.pass_bar) & (res.pdms >= g.human_pdms))
-                if len(passing) == 0:
+                x, names, widened = _parents(g, res, settings, r, k, run_seed)
+                if x is None:
                     res.stopped = r
                     continue
-                u0 = np.random.default_rng(search_seed(run_seed, g.scene.token, g.intent, r, -1)).random()
-                idx = passing[_resample(res.pdms[passing], k, settings.temperature, u0)]
-                parents_x.append(res.poses[idx])
-                parent_names.append([candidate_id(g.scene.token, g.intent, int(res.rounds[j]), int(res.indices[j])) for j in idx])
+                res.widened |= widened
             active.append(b)
+            parents_x.append(x)
+            parent_names.append(names)
         if not active:
-            break
+            continue
+        width = max(len(x) for x in parents_x)
         sub = {key: v[active] for key, v in feats.items()} if len(active) < len(groups) else feats
-        seeds = np.array([[search_seed(run_seed, groups[b].scene.token, groups[b].intent, r, i) for i in range(k)] for b in active], dtype=np.int64)
-        out = planner.refine_features(sub, np.stack(parents_x), start, scale, seeds)
+        seeds = np.zeros((len(active), width), dtype=np.int64)
+        padded = np.zeros((len(active), width, 8, 3))
+        for j, (b, x) in enumerate(zip(active, parents_x)):
+            seeds[j, : len(x)] = [search_seed(run_seed, groups[b].scene.token, groups[b].intent, r, i) for i in range(len(x))]
+            padded[j, : len(x)], padded[j, len(x) :] = x, x[:1]
+        out = planner.refine_features(sub, padded, start, scale, seeds, settings.smooth_basis)
         for j, b in enumerate(active):
-            g, res = groups[b], results[b]
-            pdms = score_trajectories(g.scored, out[j], config=scorer_config)["pdms"].to_numpy(np.float64)
-            res.poses = np.concatenate([res.poses, out[j]])
+            g, res, k = groups[b], results[b], len(parents_x[j])
+            poses = simulate_candidates(g.scored, out[j, :k], scorer_config)[:, 5::5, :3] if settings.project else out[j, :k]
+            pdms = score_trajectories(g.scored, poses, config=scorer_config)["pdms"].to_numpy(np.float64)
+            res.poses = np.concatenate([res.poses, poses])
             res.rounds = np.concatenate([res.rounds, np.full(k, r, np.int32)])
             res.indices = np.concatenate([res.indices, np.arange(k, dtype=np.int32)])
             res.parents += parent_names[j]
-            res.seeds = np.concatenate([res.seeds, seeds[j]])
+            res.seeds = np.concatenate([res.seeds, seeds[j, :k]])
             res.scales = np.concatenate([res.scales, np.full(k, float(scale))])
             res.pdms = np.concatenate([res.pdms, pdms])
     return results
@@ -177,7 +286,7 @@ class AnchorSettings:
 
 def build_groups(
     scenes: list[Scene], challenging: set[str], intra: bool, inter_intents: list[str], anchors: AnchorSettings,
-    scorer_config: ScorerConfig,
+    scorer_config: ScorerConfig, settings: SearchSettings | None = None,
 ) -> tuple[list[Group], list[tuple[str, str, str]], list[tuple[str, str]]]:
     """The search groups of a shard: the scene's own command for every scene (``intra``) and each of
     ``inter_intents`` but the own one for challenging scenes, each with its intent's route
@@ -185,6 +294,8 @@ def build_groups(
 
     Every group of left / straight / right (intra and inter) keeps only the anchors whose 4 s geometry shows
     its intent (:func:`~fte_pipeline.geometry.intent.agrees`), so its samples start where the label holds.
+    With ``settings``, each group's ``budget`` is its share of the scene budget (:func:`group_budget`) over
+    the scene's feasible groups.
 
     Returns:
         groups, infeasible (token, intent, reason) and failed (token, error) for scenes that cannot be scored.
@@ -193,6 +304,7 @@ def build_groups(
     infeasible: list[tuple[str, str, str]] = []
     failed: list[tuple[str, str]] = []
     for scene in scenes:
+        first_group = len(groups)
         own = scene.ego.command_name
         wanted = ([(own, "intra")] if intra else []) + (
             [(i, "inter") for i in inter_intents if i != own] if scene.token in challenging else [])
@@ -228,4 +340,7 @@ def build_groups(
                 infeasible.append((scene.token, intent, f"no anchor along its route shows {intent} geometry at 4 s"))
                 continue
             groups.append(Group(scene, intent, kind, scored, a, human, first))
+        if settings is not None:
+            for g in groups[first_group:]:
+                g.budget = group_budget(settings, len(groups) - first_group)
     return groups, infeasible, failed

@@ -19,10 +19,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fte_pipeline.geometry.distance import DISTANCES
 from fte_pipeline.geometry.intent import agrees
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
-from fte_pipeline.selection.diversity import DISTANCES, greedy_diverse
+from fte_pipeline.selection.diversity import greedy_diverse
 from fte_pipeline.selection.safety import safety_reasons
 
 HUMAN_KIND = "human"
