@@ -8,9 +8,11 @@ checkpoint's ``train_logs`` (log split: the planner never saw them); without ``.
 the planner run's own validation logs (``val_logs``), as does ``--heldout val``; ``--heldout RUN`` takes
 another run under ``--runs-root`` with ``ingest`` and ``filter`` done. Challenging flags come from that run's
 ``filter`` shards. Both samplers run through the
-expand stage's own code (``ExpandStage.expand``) with the same checkpoint and the same scorer budget per
-(scene, intent) group (ddim: k = 32 x noise scales 1.0, 1.5; search: rounds of 32 + 16 + 16), then the
-score stage's ``score_scene`` and the select stage's ``select_rows`` with their defaults.
+expand stage's own code (``ExpandStage.expand``) with the same checkpoint (ddim: k = 32 x noise scales 1.0,
+1.5 per (scene, intent) group, so up to 256 scorer calls in a challenging scene; search: the stage defaults,
+at most 256 scorer calls per scene split over its groups), then the score stage's ``score_scene`` and the
+select stage's ``select_rows`` with their defaults. ``--set FIELD=JSON`` changes search options for a
+comparison, ``--every N`` takes every N-th held-out scene, ``--samplers`` runs one of the two.
 
 One line per sampler (``sampler=ddim ...``), the search sampler's last and without the prefix:
 ``pass95=<share of scored samples with PDMS > 0.95 and >= human> kept_per_scene=<non-GT kept>
@@ -18,6 +20,7 @@ pfde_kept=<mean pairwise FDE of each scene's kept set incl. the human, m, over s
 inter_scenes=<share of challenging scenes with a kept sample of a non-GT intent> calls_per_scene=<scorer calls>
 s_per_scene=<expand + score wall seconds>``. Before them: the per-intent table (groups, samples, kept), the
 intent-geometry confusion table of the kept samples and their jerk / lateral acceleration against the human's.
+The search sampler also prints its widened / stopped groups and the pass share by round.
 ``--pictures DIR`` also draws anchors, rounds and kept samples of three scenes (BEV PNGs).
 
     .venv/bin/python benchmarks/bench_expansion.py [--run demo] [--runs-root runs] [--heldout auto|val|RUN] [--threads 1]
@@ -187,8 +190,8 @@ def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: P
         anchors = np.concatenate([pdm.poses, own.poses])
         fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
         plot_scene(scene, anchors, ax=axes[0], colors="#7f7f7f", title="anchors (own intent, PDM-Closed + map)")
-        colours = np.array(["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728"])[np.clip(rows["round"].to_numpy(), 0, 3)]
-        plot_scene(scene, poses, ax=axes[1], colors=list(colours), title="rounds 0 / 1 / 2 (blue / orange / green)")
+        colours = np.array(["#1f77b4", "#ff7f0e", "#2ca02c"])[np.clip(rows["round"].to_numpy(), 0, 2)]
+        plot_scene(scene, poses, ax=axes[1], colors=list(colours), title="round 0 / 1 / 2+ (blue / orange / green)")
         sel = rows.selected.to_numpy() & (rows.kind.to_numpy() != "human")
         intent_colour = {"left": "#1f77b4", "straight": "#2ca02c", "right": "#9467bd", "unknown": "#7f7f7f"}
         plot_scene(scene, poses[sel], ax=axes[2], colors=[intent_colour[i] for i in rows.intent[sel]],

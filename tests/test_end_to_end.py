@@ -95,15 +95,18 @@ def test_resumed_pipeline_skips_everything_and_adds_no_rows(demo_run):
 
 
 def test_search_sampler_on_real_scenes(demo_run):
-    """The search sampler through the expand stage's code with the run's checkpoint: rounds and parents link up,
-    inter-intent groups exist only for feasible intents, the in-loop scores are the score stage's, deterministic."""
+    """The search sampler through the expand stage's code with the run's checkpoint: the scene budget holds, rounds
+    and parents link up, inter-intent groups exist only for feasible intents, the in-loop scores are the score
+    stage's, samples are the tracker's rollouts, deterministic."""
     import numpy as np
 
+    from fte_pipeline.geometry.intent import agrees
     from fte_pipeline.planner.expand_stage import ExpandConfig, ExpandStage, _challenging_from_filter
     from fte_pipeline.planner.interface import DiffusionPlanner
     from fte_pipeline.runner.stage import RunContext
     from fte_pipeline.scene.codec import arrow_to_poses
     from fte_pipeline.scene.io import read_scenes
+    from fte_pipeline.scoring.api import simulate_candidates
     from fte_pipeline.scoring.stage import ScoreConfig, score_scene
     from fte_pipeline.sources.intent_route import intent_routes
 
@@ -114,26 +117,45 @@ def test_search_sampler_on_real_scenes(demo_run):
     scenes = [s for p in sorted((run / "ingest").glob("scenes-*.parquet")) for s in read_scenes(p)]
     scenes = [s for s in scenes if s.token in challenging][:3] + [s for s in scenes if s.token not in challenging][:2]
     planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
-    config = ExpandConfig(sampler="search", search_round_sizes=[4, 2, 2])
+    # a scene budget of 12: a lone group gets all 4 + 2 + 2 rounds, 2 groups 6 each (4 + 2), 3 or 4 groups 4 or 3 (round 0 only)
+    config = ExpandConfig(sampler="search", search_round_sizes=[4, 2, 2], search_noise_scales=[1.2, 1.0, 1.0],
+                          search_start_steps=[4, 4, 4], search_scene_budget=12)
     ctx = RunContext(run_dir=run, stage="expand", show_progress=False)
     table, failures, stats = ExpandStage().expand(planner, scenes, challenging, config, ctx, source="test")
     again, _, _ = ExpandStage().expand(planner, scenes, challenging, config, ctx, source="test")
     assert table.equals(again) and not failures
     frame = table.to_pandas()
-    # a group runs every round or stops after round 0 (nothing passed); only sampled rows count as scorer calls
+    groups = frame.groupby("token").intent.nunique()
+    assert (frame.groupby("token").size() <= 12).all() and (groups > 1).any() and (groups == 1).any()
+    # a group runs its planned rounds, or stops at round 2 when nothing passed after the widening round 1
     rounds = frame.groupby(["token", "intent"])["round"].apply(lambda r: sorted(r.value_counts().to_dict().items()))
-    assert rounds.map(lambda c: c in ([(0, 4), (1, 2), (2, 2)], [(0, 4)])).all()
-    stopped = int((rounds.map(len) == 1).sum())
-    assert frame.candidate_id.is_unique and stats["scorer_calls"] == len(frame) == 8 * stats["groups"] - 4 * stopped
-    assert stats["stopped_groups"] == ({"round1": stopped} if stopped else {})
+    plan = {1: [(0, 4), (1, 2), (2, 2)], 2: [(0, 4), (1, 2)], 3: [(0, 4)], 4: [(0, 3)]}
+    for (token, _), got in rounds.items():
+        full = plan[int(groups[token])]
+        assert got == full or (got == full[:2] and len(full) == 3), (token, got)
+    stopped = int(sum(len(got) == 2 and int(groups[t]) == 1 for (t, _), got in rounds.items()))
+    assert frame.candidate_id.is_unique and stats["scorer_calls"] == len(frame)
+    assert stats["stopped_groups"] == ({"round2": stopped} if stopped else {})
     ids = set(frame.candidate_id)
     later = frame[frame["round"] > 0]
+    widened = later[later.parent.str.startswith("anchor:")]
+    assert (widened["round"] == 1).all() and widened.groupby(["token", "intent"]).ngroups == stats["widened_groups"]
+    later = later[~later.parent.str.startswith("anchor:")]
     assert later.parent.isin(ids).all() and frame[frame["round"] == 0].parent.str.startswith("anchor:").all()
     assert frame[frame["round"] == 0].parent.str.startswith("anchor:pdm").any()  # PDM-Closed's proposals are anchors
     parent_round = later.parent.map(dict(zip(frame.candidate_id, frame["round"])))
     assert (parent_round < later["round"]).all()
-    # later rounds resample only parents that pass the select bar under the score stage's own scores
     all_poses = arrow_to_poses(table.column("poses"))
+    # every sample is the scorer's tracker rollout of the denoised one (round 0 starts from anchors either way)
+    raw, _, _ = ExpandStage().expand(planner, scenes[-1:], set(), ExpandConfig(**{**config.__dict__, "search_project": False}), ctx, "test")
+    raw_frame = raw.to_pandas()
+    first = raw_frame.index[raw_frame["round"] == 0].to_numpy()
+    rows = frame.index[(frame.token == scenes[-1].token) & (frame["round"] == 0)].to_numpy()
+    assert frame.candidate_id[rows].tolist() == raw_frame.candidate_id[first].tolist()
+    tracked = simulate_candidates(scenes[-1], arrow_to_poses(raw.column("poses"))[first])[:, 5::5, :3]
+    np.testing.assert_allclose(all_poses[rows], tracked, atol=1e-4)
+    assert np.abs(all_poses[rows] - arrow_to_poses(raw.column("poses"))[first]).max() > 0.05  # the projection moved them
+    # parents pass the select bar under the score stage's own scores and show their group's intent
     scores = {}
     for scene in scenes:
         rows = frame[frame.token == scene.token]
@@ -142,6 +164,8 @@ def test_search_sampler_on_real_scenes(demo_run):
         human = float(scored.pdms.iloc[0])
         scores |= {c: (p, human) for c, p in zip(scored.candidate_id.iloc[1:], scored.pdms.iloc[1:])}
     assert all(scores[p][0] > 0.95 and scores[p][0] >= scores[p][1] for p in later.parent)
+    end = dict(zip(frame.candidate_id, all_poses[:, -1]))
+    assert agrees(later.intent.to_numpy(object), np.stack([end[p] for p in later.parent])).all() if len(later) else True
     for scene in scenes:
         routes = intent_routes(scene)
         inter = set(frame[(frame.token == scene.token) & (frame.kind == "inter")].intent)

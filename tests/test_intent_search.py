@@ -9,9 +9,12 @@ import pytest
 import torch
 
 from fte_pipeline.geometry.intent import LATERAL_M, TURN_RAD, agrees, geometric_intent
-from fte_pipeline.planner.anchors import BRAKE_MAX, _leads, build_anchors, pdm_closed_anchors
+from fte_pipeline.planner.anchors import BRAKE_MAX, LATERAL_FULL_AT_M, _leads, build_anchors, pdm_closed_anchors, perturb
+from fte_pipeline.planner.interface import draw_noise, polynomial_projection, smooth_projection
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod, ddim_timesteps
-from fte_pipeline.planner.search import _resample, _round0_anchor_index
+from fte_pipeline.planner.search import (
+    Anchors, Group, GroupResult, SearchSettings, _parents, _round0_anchor_index, farthest_point_order, group_budget, round_plan,
+)
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.sources.intent_route import intent_routes, reach_m, scene_with_route
 
@@ -128,16 +131,94 @@ def test_truncated_chain_returns_a_consistent_anchor():
         sampler.sample_from(denoise, x0, 5, noise, 1.0, ac)
 
 
-def test_resampling_prefers_the_fit_and_round0_spreads_over_anchors():
-    fitness = np.array([0.1, 0.99, 0.5, 0.98])
-    idx = _resample(fitness, 16, 0.05, 0.3)
-    assert set(idx) <= {1, 3} and (idx == 1).sum() >= (idx == 3).sum()
-    assert np.array_equal(_resample(fitness, 16, 0.05, 0.3), idx)
-    assert len(set(_resample(fitness, 400, 100.0, 0.5))) == 4  # a high temperature is nearly uniform
+def test_farthest_point_parents_and_round0_spread_over_anchors():
+    t = np.arange(1, 9)[None, :, None] * 0.5
+    ends = np.array([[10.0, 0.0], [10.2, 0.0], [20.0, 0.0], [10.0, 6.0], [10.1, 0.1]])  # speeds (m/s) and lateral ends
+    poses = np.concatenate([ends[:, :1, None] * t, ends[:, 1:, None] * (t / 4.0), np.zeros_like(t).repeat(5, 0)], axis=2)
+    order = farthest_point_order(poses, np.array([0.96, 0.99, 0.97, 0.96, 0.98]))
+    assert order[0] == 1 and set(order[1:3]) == {2, 3} and sorted(order.tolist()) == list(range(5))  # spread first, duplicates last
+    assert np.array_equal(farthest_point_order(poses, np.ones(5)), farthest_point_order(poses, np.ones(5)))
+    assert farthest_point_order(poses[:0], np.zeros(0)).size == 0
     assert _round0_anchor_index(40, 8).tolist() == [0, 5, 10, 15, 20, 25, 30, 35]
     assert _round0_anchor_index(3, 5).tolist() == [0, 1, 2, 0, 1]
     assert _round0_anchor_index(40, 8, first=3).tolist() == [0, 1, 2, 3, 10, 17, 25, 32]  # the first 3 always, then spread
     assert _round0_anchor_index(40, 2, first=3).tolist() == [0, 1]
+
+
+def test_scene_budget_is_never_exceeded():
+    settings = SearchSettings()
+    assert sum(settings.round_sizes) <= settings.scene_budget == 256
+    for groups in range(1, 6):
+        budget = group_budget(settings, groups)
+        plan = round_plan(settings, budget)
+        assert groups * sum(plan) <= settings.scene_budget and sum(plan) == budget and len(plan) == len(settings.round_sizes)
+        assert all(k >= 0 for k in plan) and plan == sorted(plan, key=lambda k: k == 0)  # zeros only at the end
+    assert round_plan(settings, 85) == [32, 32, 21, 0, 0, 0]
+    with pytest.raises(ValueError):
+        SearchSettings(speed_range=(1.3, 1.0))
+    with pytest.raises(ValueError):
+        SearchSettings(round_sizes=(4, 2))
+
+
+def test_smooth_noise_is_smooth_and_deterministic():
+    seeds = np.arange(600, dtype=np.int64).reshape(20, 30)
+    white = draw_noise(seeds, 2).numpy()
+    smooth = draw_noise(seeds, 2, smooth_basis=3).numpy()
+    assert np.array_equal(smooth, draw_noise(seeds, 2, smooth_basis=3).numpy())
+    p = polynomial_projection(3)
+    np.testing.assert_allclose(p @ p, p, atol=1e-12)  # a projection
+    np.testing.assert_allclose(np.einsum("ij,bkdjc->bkdic", p, smooth), smooth, atol=1e-5)  # inside the polynomial span
+    np.testing.assert_allclose(np.einsum("ij,bkdjc->bkdic", smooth_projection(3).numpy(), white), smooth, atol=1e-5)
+    assert abs(float(smooth.var()) - 1.0) < 0.1 and abs(float(white.var()) - 1.0) < 0.1  # same mean per-waypoint variance
+    third = lambda z: np.abs(np.diff(np.concatenate([np.zeros_like(z[..., :1, :]), z], axis=-2), n=3, axis=-2)).mean()
+    assert third(smooth) < 0.1 * third(white)  # jerk-like third differences almost vanish
+    assert smooth[..., 0, :].var() < 0.5 * smooth[..., -1, :].var()  # grows from zero at t0
+
+
+def test_perturbation_retimes_and_shifts_along_the_path(scenes):
+    poses = np.stack([s.ego.future_poses for s in scenes])
+    moving = np.linalg.norm(poses[:, -1, :2], axis=1) > LATERAL_FULL_AT_M
+    n = len(poses)
+    same = perturb(poses, np.ones(n), np.zeros(n))
+    np.testing.assert_allclose(same[..., :2], poses[..., :2], atol=1e-9)
+    # a left turn on a 30 m circle at 10 m/s, retimed x 0.8: the points of the slower drive along the same circle
+    theta = 10.0 * np.arange(1, 9) * 0.5 / 30.0
+    circle = lambda th: np.stack([30 * np.sin(th), 30 * (1 - np.cos(th)), th], axis=-1)[None]
+    slower = perturb(circle(theta), np.array([0.8]), np.zeros(1))
+    np.testing.assert_allclose(slower[0, :, :2], circle(0.8 * theta)[0, :, :2], atol=0.15)
+    np.testing.assert_allclose(slower[0, :-1, 2], 0.8 * theta[:-1], atol=0.05)
+    shifted = perturb(poses, np.ones(n), np.full(n, 1.5))
+    h = poses[:, -1, 2]
+    normal = np.einsum("nc,nc->n", shifted[:, -1, :2] - poses[:, -1, :2], np.stack([-np.sin(h), np.cos(h)], axis=1))
+    travelled = np.linalg.norm(np.diff(np.concatenate([np.zeros((n, 1, 2)), poses[..., :2]], axis=1), axis=1), axis=2).sum(1)
+    np.testing.assert_allclose(normal, 1.5 * np.clip(travelled / LATERAL_FULL_AT_M, 0, 1), atol=0.1)  # less when short
+    assert moving.any() and (~moving).any()
+    np.testing.assert_allclose(shifted[:, 0, :2], poses[:, 0, :2], atol=0.15)  # ramped in from the ego
+    assert np.isfinite(shifted).all() and np.isfinite(perturb(np.zeros((2, 8, 3)), np.array([1.3, 0.7]), np.array([1.0, -1.0]))).all()
+
+
+def test_widening_and_perturbed_parents_keep_the_intent(scenes):
+    """Round 1 of a group with no passing sample widens from the anchors; later parents are passing samples,
+    spread, perturbed, and a shift never takes a straight group's parent across the intent boundary."""
+    scene = next(s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 30)
+    a = build_anchors(scene, scene.route, **OPTS)
+    keep = agrees(np.full(len(a.names), "straight", dtype=object), a.poses[:, -1])
+    a = Anchors(a.poses[keep], [n for n, k in zip(a.names, keep) if k])
+    g = Group(scene, "straight", "intra", scene, a, human_pdms=0.9)
+    settings = SearchSettings(round_sizes=(8, 16, 16), noise_scales=(1, 1, 1), start_steps=(4, 4, 4))
+    idx = _round0_anchor_index(len(a.names), 8)
+    res = GroupResult(a.poses[idx], np.zeros(8, np.int32), np.arange(8, dtype=np.int32), [], np.zeros(8, np.int64), np.zeros(8),
+                      pdms=np.zeros(8))
+    x, names, widened = _parents(g, res, settings, 1, 16, 0)
+    assert widened and all(n.startswith("anchor:") for n in names) and x.shape == (16, 8, 3)
+    assert not set(names[:4]) & {f"anchor:{a.names[j]}" for j in idx}  # the anchors round 0 skipped come first
+    assert _parents(g, res, settings, 2, 16, 0)[0] is None  # nothing passed again: stop
+    res.pdms = np.array([0.99, 0.2, 0.97, 0.2, 0.2, 0.96, 0.2, 0.2])
+    x, names, widened = _parents(g, res, settings, 1, 16, 0)
+    assert not widened and set(names) == {f"{scene.token}:straight:r0:{i}" for i in (0, 2, 5)}
+    assert agrees(np.full(16, "straight", dtype=object), x[:, -1]).all()
+    again, _, _ = _parents(g, res, settings, 1, 16, 0)
+    assert np.array_equal(x, again) and not np.array_equal(x, _parents(g, res, settings, 1, 16, 1)[0])
 
 
 def test_pdm_closed_anchors_are_the_scorers_proposals(scenes):
