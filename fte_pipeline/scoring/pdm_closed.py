@@ -95,30 +95,33 @@ UPDATE_STEPS = np.arange(LEAD_UPDATE_STEPS, NUM_STEPS + 1, LEAD_UPDATE_STEPS)
 
 
 def _objects(ctx: SceneContext) -> tuple:
-    """Lead candidates at the UPDATE_STEPS: (U, N + J) shapely polygons (forecast objects, then red lights),
-    their centroids (U, N + J, 2), t0 headings (N + J,), speeds (N + J,) (0 for static objects and red
-    lights), and their rings as arrays for :func:`_lead_search`: vertices (U, V, 2) (each ring unclosed, back
-    to back) and ring offsets (N + J + 1,). Red lanes the t0 ego box lies within are dropped (NAVSIM's
-    collided red lights)."""
+    """Lead candidates at the UPDATE_STEPS, the forecast objects (N) then the red lights (J): their rings as
+    arrays, vertices (U, V, 2) (each ring unclosed, back to back) with offsets (N + J + 1,), their bounding
+    boxes over all update steps (N + J, 4), the red lights' shapely polygons (J,), centroids (U, N + J, 2), t0
+    headings (N + J,) and speeds (N + J,) (0 for static objects and red lights). Red lanes the t0 ego box
+    lies within are dropped (NAVSIM's collided red lights)."""
     obs, heading = ctx.forecast, ctx.forecast_heading
     n_u = len(UPDATE_STEPS)
-    polys = shapely.polygons(obs.corners[:, UPDATE_STEPS]).T if len(obs.ids) else np.empty((n_u, 0), dtype=object)
     red = ctx.red_lights
     ego0 = shapely.polygons(ego_geometry.ego_coords(np.zeros(3))[:4])
     lights = [shapely.Polygon(r) for j, r in enumerate(red.rings) if red.active[j, 0]]
     lights = [p for p in lights if not ego0.within(p)]
     light_c = np.array([[p.centroid.x, p.centroid.y] for p in lights]).reshape(-1, 2)
-    all_polys = np.concatenate([polys.reshape(n_u, -1), np.tile(np.array(lights, dtype=object), (n_u, 1))], 1)
     centroids = np.concatenate(
         [obs.centroids[:, UPDATE_STEPS].transpose(1, 0, 2), np.broadcast_to(light_c, (n_u,) + light_c.shape)], 1
     )
     speeds = np.r_[np.where(obs.is_agent, obs.speed, 0.0), np.zeros(len(lights))]
     light_rings = [shapely.get_coordinates(p.exterior)[:-1] for p in lights]  # as GEOS holds them, unclosed
-    vertices = np.concatenate([obs.corners[:, UPDATE_STEPS].transpose(1, 0, 2, 3).reshape(n_u, -1, 2)]
+    boxes = obs.corners[:, UPDATE_STEPS]  # (N, U, 4, 2)
+    vertices = np.concatenate([boxes.transpose(1, 0, 2, 3).reshape(n_u, -1, 2)]
                               + [np.broadcast_to(r, (n_u,) + r.shape) for r in light_rings], axis=1)
     offsets = np.r_[0, np.cumsum([4] * len(obs.ids) + [len(r) for r in light_rings])].astype(np.int64)
-    return (all_polys, centroids, np.r_[heading, np.zeros(len(lights))], speeds, np.ascontiguousarray(vertices),
-            offsets)
+    bounds = np.concatenate([np.concatenate([boxes.min(axis=(1, 2)), boxes.max(axis=(1, 2))], axis=1).reshape(-1, 4),
+                             np.array([p.bounds for p in lights]).reshape(-1, 4)])
+    polys = np.concatenate([np.full((n_u, len(obs.ids)), None, dtype=object),
+                            np.tile(np.array(lights, dtype=object), (n_u, 1))], axis=1)
+    return (np.ascontiguousarray(vertices), offsets, bounds, polys, centroids, np.r_[heading, np.zeros(len(lights))],
+            speeds)
 
 
 @numba.njit(cache=True, inline="always")
@@ -264,21 +267,45 @@ def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed,
         lead[p, 2] = 0.0
 
 
+@numba.njit(cache=True)
+def _idm_step(s, v, lead, t, power, min_gap, headway, root, accel_max, decel_max):
+    """One 0.1 s IDM Euler step of every policy into s[:, t], v[:, t] (NAVSIM ``BatchIDMPolicy``), given
+    ``power`` = (v / v_target) ** 10 from numpy (its vectorised pow differs from libm's in the last bit for
+    some inputs, and the reference must stay bit-identical), in numpy's operation order."""
+    for p in range(s.shape[0]):
+        vp = v[p, t - 1]
+        s_star = min_gap + vp * headway + vp * (vp - lead[p, 1]) / root
+        s_alpha = max(lead[p, 0] - s[p, t - 1] - lead[p, 2], min_gap)
+        ratio = s_star / s_alpha
+        accel = accel_max * (1.0 - power[p] - ratio * ratio)
+        accel = min(max(accel, -decel_max), accel_max)
+        s[p, t] = s[p, t - 1] + DT * vp
+        v[p, t] = vp + DT * accel
+
+
 def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects: tuple, config: ScorerConfig) -> np.ndarray:
     """(P, 41, 3) path poses of P IDM policies (target speeds (P,)) on one path (NAVSIM ``PDMGenerator``)."""
-    polys, centroids, obj_heading, obj_speed, vertices, offsets = objects
+    vertices, offsets, bounds, polys, centroids, obj_heading, obj_speed = objects
     n_p = len(targets)
     s = np.empty((n_p, NUM_STEPS + 1))
     v = np.empty((n_p, NUM_STEPS + 1))
     s[:, 0] = shapely.line_locate_point(path.line, shapely.points(0.0, 0.0))
     v[:, 0] = ctx.start[VX]
-    # objects in the corridor at each update step and their progress along the path (all steps at once)
-    hits = np.zeros(polys.shape, dtype=bool)
-    obj_s = np.full(polys.shape, np.nan)
-    if polys.shape[1]:
+    # objects in the corridor at each update step and their progress along the path (all steps at once); only
+    # objects whose bounding box meets the corridor's can intersect it, and only they become shapely polygons
+    n_u, n_obj = polys.shape
+    hits = np.zeros((n_u, n_obj), dtype=bool)
+    obj_s = np.full((n_u, n_obj), np.nan)
+    if n_obj:
         corridor = path.corridor(s[0, 0], abs(float(targets.max())) * TRAJECTORY_STEPS * DT)
-        shapely.prepare(corridor)
-        hits = shapely.intersects(corridor, polys)
+        x0, y0, x1, y1 = corridor.bounds
+        near = np.flatnonzero((bounds[:, 0] <= x1) & (bounds[:, 2] >= x0) & (bounds[:, 1] <= y1) & (bounds[:, 3] >= y0))
+        if len(near):
+            new = near[np.equal(polys[0, near], None)]
+            if len(new):
+                polys[:, new] = shapely.polygons(ctx.forecast.corners[new][:, UPDATE_STEPS]).T.reshape(n_u, -1)
+            shapely.prepare(corridor)
+            hits[:, near] = shapely.intersects(corridor, polys[:, near])
         ui, oi = np.nonzero(hits)
         obj_s[ui, oi] = shapely.line_locate_point(path.line, shapely.points(centroids[ui, oi]))
     lead = np.zeros((n_p, 3))  # progress, speed, rear length: zero until the first update (NAVSIM)
@@ -288,12 +315,9 @@ def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects: tuple,
             u = t // LEAD_UPDATE_STEPS - 1
             _lead_search(s[:, t - 1], hits[u], obj_s[u], vertices[u], offsets, obj_heading, obj_speed, path.points,
                          path.heading, path.progress, lead)
-        s_star = config.pdm_min_gap + v[:, t - 1] * config.pdm_headway + v[:, t - 1] * (v[:, t - 1] - lead[:, 1]) / root
-        s_alpha = np.maximum(lead[:, 0] - s[:, t - 1] - lead[:, 2], config.pdm_min_gap)
-        accel = config.pdm_accel_max * (1.0 - (v[:, t - 1] / targets) ** IDM_EXPONENT - (s_star / s_alpha) ** 2)
-        accel = np.clip(accel, -config.pdm_decel_max, config.pdm_accel_max)
-        s[:, t] = s[:, t - 1] + DT * v[:, t - 1]
-        v[:, t] = v[:, t - 1] + DT * accel
+        power = (v[:, t - 1] / targets) ** IDM_EXPONENT  # numpy's pow (see _idm_step)
+        _idm_step(s, v, lead, t, power, config.pdm_min_gap, config.pdm_headway, root, config.pdm_accel_max,
+                  config.pdm_decel_max)
     return path.interpolate(s)
 
 
