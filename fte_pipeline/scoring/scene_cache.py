@@ -111,15 +111,19 @@ def save(folder: str | Path, ctx: SceneContext, baselines: dict[str, dict[str, f
     arrays: dict[str, np.ndarray] = {}
     _flatten("ctx/", ctx, arrays)
     _flatten("baseline/", baselines, arrays)
-    table, blobs, offset = [], [], 0
-    for name in sorted(arrays):
-        array = np.asarray(arrays[name], order="C")  # (ascontiguousarray would make 0-d arrays 1-d)
+    items = [np.asarray(arrays[name], order="C") for name in sorted(arrays)]  # (not ascontiguousarray: 0-d stays 0-d)
+    table, offset = [], 0
+    for name, array in zip(sorted(arrays), items):
         table.append([name, array.dtype.str, list(array.shape), offset])
-        blob = array.tobytes()
-        blobs.append(blob + b"\0" * (-len(blob) % 64))
-        offset += len(blobs[-1])
+        offset += array.nbytes + (-array.nbytes % 64)
     header = json.dumps({"key": cache_key(config), "arrays": table}, separators=(",", ":")).encode()
-    return atomic_write_bytes(cache_path(folder, ctx.token), _MAGIC + len(header).to_bytes(8, "little") + header + b"".join(blobs))
+    prefix = _MAGIC + len(header).to_bytes(8, "little") + header
+    data = bytearray(len(prefix) + offset)  # zero-filled: the padding; each array copied once, into place
+    data[: len(prefix)] = prefix
+    for array, (_, _, _, at) in zip(items, table):
+        if array.nbytes:
+            np.frombuffer(data, np.uint8, array.nbytes, len(prefix) + at)[:] = array.reshape(-1).view(np.uint8)
+    return atomic_write_bytes(cache_path(folder, ctx.token), data)
 
 
 def is_current(folder: str | Path, token: str, config: ScorerConfig) -> bool:

@@ -26,7 +26,8 @@ The manifest summary's ``human_dac_per_source`` gives, per source dataset and dr
 
 With ``scene_cache`` (default), each scored scene's scorer structures (map indices, observations, both
 PDM-Closed references, baseline metrics) are also written to ``cache/<hash of token>.scene``
-(:mod:`fte_pipeline.scoring.scene_cache`; skipped when a current entry exists, rebuilt when stale), so
+(:mod:`fte_pipeline.scoring.scene_cache`; skipped when a current entry exists, rebuilt when stale; written
+by one background thread, so the writes overlap the scoring of the next scenes), so
 ``fte serve-scorer --run`` answers at full speed from its first request.
 
 A scene the scorer rejects (no drivable area / route: ``ScoringInputError``) or that fails otherwise gets no
@@ -35,6 +36,7 @@ rows and one ``Failure``; candidates whose token is not in the scene shard are r
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -187,28 +189,32 @@ class ScoreStage(Stage):
             )
         counts = {"scenes": len(tokens), "scored_scenes": 0, "candidates": 0, "invalid_rows": 0}
         human_dac: dict[str, list[int]] = {}  # "source/drivable provenance" -> [scored scenes, human DAC passes]
-        for scene in ctx.progress(read_scenes(scene_path), desc=f"score {task.index}", total=len(tokens), unit="scene"):
-            rows = np.asarray(by_token.get(scene.token, []), dtype=np.int64)
-            try:
-                out = score_scene(scene, cand_ids.take(rows), cand_poses[rows], config, scorer_config)
-            except Exception as exc:  # ScoringInputError or a scorer bug: report the scene, score the rest
-                failures.append(Failure(str(scene_path), f"{type(exc).__name__}: {exc}", scene=scene.token, field="scene"))
-                continue
-            valid = out.column("valid").to_numpy(zero_copy_only=False)
-            if not valid.all():
-                bad = out.filter(pa.array(~valid))
-                for cid, error in zip(bad.column("candidate_id").to_pylist(), bad.column("error").to_pylist()):
-                    failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
-            if config.scene_cache and not scene_cache.is_current(cache_dir, scene.token, scorer_config):
-                scene_cache.save(cache_dir, *scene_entry(scene, scorer_config), scorer_config)
-            counts["scored_scenes"] += 1
-            dac_key = f"{scene.source}/{drivable_provenance(scene.map)}"
-            scenes_dac = human_dac.setdefault(dac_key, [0, 0])
-            scenes_dac[0] += 1
-            scenes_dac[1] += int(out.column("dac_v1")[0].as_py() == 1.0)  # row 0: the human GT, unfiltered DAC
-            counts["candidates"] += len(rows)
-            counts["invalid_rows"] += int((~valid).sum())
-            tables.append(out)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scene-cache") as writer:  # fsyncs overlap scoring
+            writes = []
+            for scene in ctx.progress(read_scenes(scene_path), desc=f"score {task.index}", total=len(tokens), unit="scene"):
+                rows = np.asarray(by_token.get(scene.token, []), dtype=np.int64)
+                try:
+                    out = score_scene(scene, cand_ids.take(rows), cand_poses[rows], config, scorer_config)
+                except Exception as exc:  # ScoringInputError or a scorer bug: report the scene, score the rest
+                    failures.append(Failure(str(scene_path), f"{type(exc).__name__}: {exc}", scene=scene.token, field="scene"))
+                    continue
+                valid = out.column("valid").to_numpy(zero_copy_only=False)
+                if not valid.all():
+                    bad = out.filter(pa.array(~valid))
+                    for cid, error in zip(bad.column("candidate_id").to_pylist(), bad.column("error").to_pylist()):
+                        failures.append(Failure(str(cand_path), error or "invalid trajectory", scene=scene.token, field=f"poses[{cid}]"))
+                if config.scene_cache and not scene_cache.is_current(cache_dir, scene.token, scorer_config):
+                    writes.append(writer.submit(scene_cache.save, cache_dir, *scene_entry(scene, scorer_config), scorer_config))
+                counts["scored_scenes"] += 1
+                dac_key = f"{scene.source}/{drivable_provenance(scene.map)}"
+                scenes_dac = human_dac.setdefault(dac_key, [0, 0])
+                scenes_dac[0] += 1
+                scenes_dac[1] += int(out.column("dac_v1")[0].as_py() == 1.0)  # row 0: the human GT, unfiltered DAC
+                counts["candidates"] += len(rows)
+                counts["invalid_rows"] += int((~valid).sum())
+                tables.append(out)
+            for done in writes:  # a failed cache write fails the shard, as before
+                done.result()
         table = _to_table(tables)
         stats = {"rows": table.num_rows, **counts, "human_dac": dict(sorted(human_dac.items()))}
         return ShardResult(table=table, failures=failures, stats=stats)

@@ -1,4 +1,7 @@
-"""All sub-metrics of K simulated rollouts before EP normalisation (both NAVSIM versions)."""
+"""All sub-metrics of K simulated rollouts before EP normalisation (both NAVSIM versions), in readable numpy.
+
+The scorer itself runs the fused compiled pass (``scoring/fused.py``) that computes the same values operation
+by operation; this module is the form it is checked against (tests/test_fused_scorer.py)."""
 
 from __future__ import annotations
 
