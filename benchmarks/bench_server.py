@@ -6,7 +6,7 @@ ingested into a temporary run. The server is started as a subprocess on an ephem
 
 1. ``first_request_s``: wall time of the first ``POST /score`` after ``GET /ping`` answers (a fresh server,
    nothing cached: scene decode, per-scene structures, PDM-Closed and human baselines, scoring);
-2. hot: ``--clients`` threads (default 8), each with its own keep-alive connection, send ``POST /score_group``
+2. hot: ``--clients`` threads (default 8), each with its own keep-alive connection (a plain socket), send ``POST /score_group``
    (G = 8 candidates: the logged GT and 7 perturbations from bench_scorer) for ``--seconds`` on
    ``--hot-tokens`` tokens (default 4), after one warm-up request per token;
 3. random: the same for ``--seconds`` on uniformly random tokens of all served scenes.
@@ -82,24 +82,55 @@ def _free_port() -> int:
 
 
 class _Client:
-    """One keep-alive loopback connection; ``post`` returns (ok, seconds)."""
+    """One keep-alive loopback HTTP/1.1 connection on a plain socket (``http.client`` costs the benchmark
+    process ~0.2 ms of CPU per request, taken from the 2 cores the server runs on); ``post`` returns
+    (ok, seconds, why)."""
 
     def __init__(self, port: int, timeout: float):
         self.port, self.timeout = port, timeout
-        self.conn: http.client.HTTPConnection | None = None
+        self.sock: socket.socket | None = None
 
     def post(self, path: str, body: bytes) -> tuple[bool, float, str]:
+        request = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                   f"Content-Length: {len(body)}\r\n\r\n").encode() + body
         t0 = time.perf_counter()
         try:
-            if self.conn is None:
-                self.conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=self.timeout)
-            self.conn.request("POST", path, body, {"Content-Type": "application/json"})
-            resp = self.conn.getresponse()
-            resp.read()
-            ok, why = resp.status == 200, f"HTTP {resp.status}"
-        except (OSError, http.client.HTTPException) as exc:
-            self.conn, ok, why = None, False, type(exc).__name__
+            if self.sock is None:
+                self.sock = socket.create_connection(("127.0.0.1", self.port), timeout=self.timeout)
+                self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.sock.sendall(request)
+            status, close = self._response()
+            ok, why = status == 200, f"HTTP {status}"
+            if close:
+                self._close()
+        except (OSError, ValueError) as exc:  # refused / reset / timed out / malformed answer
+            self._close()
+            ok, why = False, type(exc).__name__
         return ok, time.perf_counter() - t0, why
+
+    def _response(self) -> tuple[int, bool]:
+        """Reads one response; returns (status, whether the server closes the connection)."""
+        data = b""
+        while b"\r\n\r\n" not in data:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionResetError("connection closed before the response headers")
+            data += chunk
+        head, body = data.split(b"\r\n\r\n", 1)
+        lines = head.decode("latin-1").split("\r\n")
+        headers = dict(line.lower().split(": ", 1) for line in lines[1:])
+        length = int(headers["content-length"])
+        while len(body) < length:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionResetError("connection closed inside the response body")
+            body += chunk
+        return int(lines[0].split()[1]), headers.get("connection") == "close"
+
+    def _close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+        self.sock = None
 
 
 def _phase(port: int, bodies: dict[str, bytes], tokens: list[str], clients: int, seconds: float, timeout: float, seed: int):
