@@ -57,7 +57,8 @@ def _message(exc: BaseException) -> str:
 
 def _common_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default="demo", help="run name; outputs go to <runs-root>/<run>/<stage>/")
-    parser.add_argument("--runs-root", default="runs", help="folder holding all runs (default: runs)")
+    parser.add_argument("--runs-root", default="runs",
+                        help="folder or object-store URI (s3://bucket/prefix, gs://...) holding all runs (default: runs)")
     parser.add_argument("--config", type=Path, help="YAML of stage options (overridden by flags)")
     parser.add_argument("--force", action="store_true", help="redo every shard even if inputs and config are unchanged")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
@@ -88,6 +89,7 @@ def _summary(manifest: dict[str, Any]) -> str:
 
 def run_stage_cli(stage_name: str, argv: list[str]) -> int:
     from fte_pipeline.runner.executor import run_stage
+    from fte_pipeline.runner.storage import is_uri, join_uri
 
     stage_cls = load_stage(stage_name)
     description = stage_cls.description or STAGES.get(stage_name, ("", ""))[1]
@@ -101,7 +103,7 @@ def run_stage_cli(stage_name: str, argv: list[str]) -> int:
         file_options = yaml.safe_load(args.config.read_text()) if args.config else None
         manifest = run_stage(
             stage_name,
-            Path(args.runs_root) / args.run,
+            join_uri(args.runs_root, args.run) if is_uri(args.runs_root) else Path(args.runs_root) / args.run,
             options,
             file_options,
             force=args.force,

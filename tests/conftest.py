@@ -5,9 +5,40 @@ from __future__ import annotations
 import pytest
 
 from navsim_fixtures import NavsimFixture, build_navsim_fixture
+from pipeline_fixtures import run_pipeline
 
 
 @pytest.fixture(scope="session")
 def navsim_fixture(tmp_path_factory) -> NavsimFixture:
     """The NAVSIM / OpenScene fixture tree built once from the bundled nuScenes scenes (tests/navsim_fixtures.py)."""
     return build_navsim_fixture(tmp_path_factory.mktemp("navsim"))
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """The whole pipeline run locally on the bundled sample (FAST options): (run folder, manifests by stage).
+
+    Shared by the end-to-end tests and the object-store / Ray runs that must reproduce its bytes.
+    """
+    run = tmp_path_factory.mktemp("e2e") / "demo"
+    return run, run_pipeline(run)
+
+
+@pytest.fixture(scope="session")
+def moto_s3():
+    """A real S3 API on loopback (moto server mode), started and stopped here; os.environ points AWS clients at it."""
+    import os
+
+    pytest.importorskip("moto.server", reason="moto[server] is in the test extra")
+    from pipeline_fixtures import MotoS3
+
+    s3 = MotoS3().start()
+    saved = {k: os.environ.get(k) for k in s3.env}
+    os.environ.update(s3.env)
+    yield s3
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+    s3.stop()

@@ -9,21 +9,9 @@ from __future__ import annotations
 import json
 
 import pyarrow.parquet as pq
-import pytest
 
-from fte_pipeline.runner.executor import run_stage
-from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.report import write_report
-
-FAST = {
-    "train-planner": {"epochs": 3, "train_stride_s": 0.5, "d_model": 64, "num_layers": 2},
-    "expand": {"k": 8, "k_inter": 4, "noise_scales": [1.0], "sampler": "ddim"},
-    "stats": {"source": "navtrain"},  # as `make demo`: the sample's 91 GT futures are below min_points
-}
-
-
-def _run_all(run, **kwargs):
-    return {name: run_stage(name, run, FAST.get(name), show_progress=False, **kwargs) for name in STAGES}
+from pipeline_fixtures import FAST, run_pipeline
 
 
 def _sft_ids(run):
@@ -31,13 +19,6 @@ def _sft_ids(run):
     for p in sorted((run / "export" / "sft").glob("*.parquet")):
         ids += pq.read_table(p, columns=["id"]).column("id").to_pylist()
     return ids
-
-
-@pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
-    run = tmp_path_factory.mktemp("e2e") / "demo"
-    manifests = _run_all(run)
-    return run, manifests
 
 
 def test_every_stage_completes_on_the_real_sample(demo_run):
@@ -85,7 +66,7 @@ def test_exported_samples_are_selected_rows(demo_run):
 def test_resumed_pipeline_skips_everything_and_adds_no_rows(demo_run):
     run, first = demo_run
     before = _sft_ids(run)
-    again = _run_all(run)
+    again = run_pipeline(run)
     for name, m in again.items():
         assert m["status"] == "complete"
         assert all(e.get("skipped") for e in m["shards"].values()), name

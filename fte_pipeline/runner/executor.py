@@ -4,6 +4,10 @@ Executors: ``local`` (in-process, or a process pool with ``workers > 1``) and ``
 task per shard; needs the ``ray`` extra). Every executor writes each output atomically in the
 worker and the driver rewrites the manifest atomically after every finished task, so a run
 killed at any point resumes without duplicate or missing rows.
+
+A run folder may be an object-store URI (``s3://bucket/runs/demo``, :mod:`fte_pipeline.runner.storage`):
+then the driver and every worker work in a node-local scratch copy, a task pulls its inputs and
+pushes its outputs (:mod:`fte_pipeline.runner.remote`), and the manifest and lock live in the store.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import logging
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
@@ -22,9 +26,13 @@ from typing import Any, Iterator
 from fte_pipeline import __version__
 from fte_pipeline.runner.atomic import atomic_write_json, atomic_write_parquet, file_sha256, tree_sha256
 from fte_pipeline.runner.config import build_config, config_hash
-from fte_pipeline.runner.lock import holder_alive, read_lock, stage_lock, StageLockedError
-from fte_pipeline.runner.manifest import UpstreamMismatchError, load_manifest, manifest_path, recorded_hashes, task_key
-from fte_pipeline.runner.registry import load_stage
+from fte_pipeline.runner import remote
+from fte_pipeline.runner.lock import holder_alive, read_lock, read_store_lock, stage_lock, store_lock, StageLockedError
+from fte_pipeline.runner.manifest import (
+    MANIFEST_NAME, UpstreamMismatchError, load_manifest, manifest_path, recorded_hashes, task_key,
+)
+from fte_pipeline.runner.registry import STAGES, load_stage
+from fte_pipeline.runner.storage import ObjectStore, is_uri, scratch_run_dir
 from fte_pipeline.runner.stage import RunContext, ShardTask, Stage, config_to_dict
 
 log = logging.getLogger("fte.runner")
@@ -58,11 +66,28 @@ def task_inputs(task: ShardTask, limit: int = 3) -> str:
     return ", ".join(paths[:limit]) + more if paths else "no input files"
 
 
-def execute_task(stage_name: str, task: ShardTask, config: Any, ctx: RunContext) -> dict[str, Any]:
-    """Runs one task in the current process and writes its output; returns its manifest entry."""
+def _manifest_stages(stage: Stage) -> list[str]:
+    """Stages whose manifests a task may read: every registered stage plus this one's inputs (plug-ins)."""
+    return list(dict.fromkeys([*STAGES, *stage.inputs, *stage.optional_inputs]))
+
+
+def execute_task(
+    stage_name: str, task: ShardTask, config: Any, ctx: RunContext, input_hashes: dict[str, list[str]] | None = None
+) -> dict[str, Any]:
+    """Runs one task in the current process and writes its output; returns its manifest entry.
+
+    For a run on an object store (``ctx.store``) the task works in this node's scratch copy: it pulls its inputs
+    (checked against ``input_hashes``, the hashes the driver planned with) and pushes its outputs before returning.
+    """
     stage = load_stage(stage_name)()
     start = time.perf_counter()
+    store = ObjectStore(ctx.store) if ctx.store else None
     try:
+        if store is not None:
+            here = scratch_run_dir(ctx.store)
+            task, ctx = remote.relocate(task, ctx.run_dir, here), replace(ctx, run_dir=here)
+            remote.pull_manifests(store, here, _manifest_stages(stage))
+            remote.pull_inputs(store, here, task, input_hashes)
         result = stage.run_shard(task, config, ctx)
     except Exception as exc:  # a whole shard failed: record it, let the other shards go on
         return {
@@ -87,16 +112,22 @@ def execute_task(stage_name: str, task: ShardTask, config: Any, ctx: RunContext)
         atomic_write_parquet(path, result.table)
         entry["rows"] = result.table.num_rows
         entry["sha256"] = file_sha256(path)
+        if store is not None:
+            remote.push_file(store, ctx.run_dir, path)
     else:
         entry["rows"] = int(result.stats.get("rows", 0))
         entry["sha256"] = {a: tree_sha256(ctx.stage_dir / a) for a in result.artifacts}
+        if store is not None:
+            remote.push_artifacts(store, ctx.run_dir, ctx.stage, list(result.artifacts))
     entry["seconds"] = round(time.perf_counter() - start, 3)
     return entry
 
 
-def _is_done(entry: dict[str, Any] | None, key: str, stage_dir: Path, name: str) -> bool:
+def _is_done(entry: dict[str, Any] | None, key: str, stage_dir: Path, name: str, store: ObjectStore | None) -> bool:
     if not entry or entry.get("status") != "done" or entry.get("key") != key:
         return False
+    if store is not None:
+        return remote.output_done(store, stage_dir.name, name, entry)
     if entry.get("artifacts"):
         return all((stage_dir / a).exists() for a in entry["artifacts"])
     path = stage_dir / name
@@ -104,20 +135,21 @@ def _is_done(entry: dict[str, Any] | None, key: str, stage_dir: Path, name: str)
 
 
 def _run_tasks(
-    stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, executor: str, workers: int
+    stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, executor: str, workers: int,
+    hashes: dict[int, dict[str, list[str]]],
 ) -> Iterator[tuple[ShardTask, dict[str, Any]]]:
     if executor == "ray":
         from fte_pipeline.runner.ray_executor import run_tasks_on_ray
 
-        yield from run_tasks_on_ray(stage_name, tasks, config, ctx)
+        yield from run_tasks_on_ray(stage_name, tasks, config, ctx, hashes)
     elif workers > 1 and len(tasks) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(execute_task, stage_name, t, config, ctx): t for t in tasks}
+            futures = {pool.submit(execute_task, stage_name, t, config, ctx, hashes[t.index]): t for t in tasks}
             for fut in as_completed(futures):
                 yield futures[fut], fut.result()
     else:
         for t in tasks:
-            yield t, execute_task(stage_name, t, config, ctx)
+            yield t, execute_task(stage_name, t, config, ctx, hashes[t.index])
 
 
 def run_stage(
@@ -137,7 +169,7 @@ def run_stage(
 
     Args:
         stage_name: a registered stage ("ingest", "score", ...) or a ``module:Class`` spec.
-        run_dir: the run folder, ``runs/<name>``.
+        run_dir: the run folder, ``runs/<name>``, or an object-store URI (``s3://bucket/runs/<name>``, a str).
         options: stage options overriding ``stages/<stage>.yaml`` (after ``config_file_options``).
         force: redo every task even if its inputs and config are unchanged.
         workers: parallel worker processes (local) or the Ray CPU limit per task (ray).
@@ -147,18 +179,29 @@ def run_stage(
     stage = stage_cls()
     config = build_config(stage_cls.config_cls, stage_cls.name, config_file_options, options)
     cfg_hash = config_hash(config)
+    command = f"fte {stage_cls.name} --run {run_dir}"
+    if is_uri(run_dir):
+        store = ObjectStore(str(run_dir))
+        ctx = RunContext(scratch_run_dir(store.uri), stage_cls.name, seed=seed, device=device,
+                         show_progress=show_progress, store=store.uri)
+        ctx.stage_dir.mkdir(parents=True, exist_ok=True)
+        with store_lock(store, stage_cls.name, command):
+            remote.pull_manifests(store, ctx.run_dir, [*_manifest_stages(stage), stage_cls.name])
+            for name in stage.inputs + stage.optional_inputs:
+                remote.pull_outputs(store, ctx.run_dir, name)
+            return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed, store)
     ctx = RunContext(Path(run_dir), stage_cls.name, seed=seed, device=device, show_progress=show_progress)
     ctx.stage_dir.mkdir(parents=True, exist_ok=True)
-    with stage_lock(ctx.stage_dir, f"fte {stage_cls.name} --run {run_dir}"):
-        return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed)
+    with stage_lock(ctx.stage_dir, command):
+        return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed, None)
 
 
-def _upstream_expected(stage: Stage, ctx: RunContext) -> dict[Path, str]:
+def _upstream_expected(stage: Stage, ctx: RunContext, store: ObjectStore | None) -> dict[Path, str]:
     """sha256 of every upstream output as its manifest records it; refuses upstream stages being written now."""
     expected: dict[Path, str] = {}
     for name in stage.inputs + stage.optional_inputs:
         upstream = ctx.stage_output_dir(name)
-        holder = read_lock(upstream)
+        holder = read_store_lock(store, name) if store is not None else read_lock(upstream)
         if holder is not None and holder_alive(holder):
             raise StageLockedError(f"stage {name!r} (input of {stage.name!r}) is being written right now: pid "
                                    f"{holder.get('pid', '?')} on host {holder.get('host', '?')}; wait for it to finish")
@@ -180,14 +223,22 @@ def _verify_inputs(task: ShardTask, hashes: dict[str, list[str]], expected: dict
                 )
 
 
+def _write_manifest(ctx: RunContext, manifest: dict[str, Any], store: ObjectStore | None) -> None:
+    """The manifest, atomically: rename locally; for a store run also uploaded (temporary key, then its key)."""
+    atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+    if store is not None:
+        store.put(manifest_path(ctx.stage_dir), f"{ctx.stage}/{MANIFEST_NAME}")
+
+
 def _run_locked(
-    stage: Stage, stage_name: str, config: Any, cfg_hash: str, ctx: RunContext, force: bool, workers: int, executor: str, seed: int
+    stage: Stage, stage_name: str, config: Any, cfg_hash: str, ctx: RunContext, force: bool, workers: int, executor: str,
+    seed: int, store: ObjectStore | None,
 ) -> dict[str, Any]:
     """:func:`run_stage` while holding the stage's lock."""
     started = time.perf_counter()
     stage_cls = type(stage)
     tasks = stage.plan(config, ctx)
-    expected = _upstream_expected(stage, ctx)
+    expected = _upstream_expected(stage, ctx, store)
     previous = None if force else load_manifest(ctx.stage_dir)
     old_shards = (previous or {}).get("shards", {})
     hash_cache: dict[Path, str] = {}
@@ -207,28 +258,32 @@ def _run_locked(
     }
     pending: list[ShardTask] = []
     keys: dict[int, str] = {}
+    task_hashes: dict[int, dict[str, list[str]]] = {}
     for task in tasks:
-        hashes = _input_hashes(task, hash_cache)
+        hashes = task_hashes[task.index] = _input_hashes(task, hash_cache)
         _verify_inputs(task, hashes, expected)
         key = keys[task.index] = task_key(cfg_hash, hashes, __version__)
         name = _entry_name(stage, task)
-        if _is_done(old_shards.get(name), key, ctx.stage_dir, name):
+        if _is_done(old_shards.get(name), key, ctx.stage_dir, name, store):
             manifest["shards"][name] = {**old_shards[name], "skipped": True}
         else:
             manifest["shards"][name] = {"index": task.index, "status": "pending", "key": key, "input_hashes": hashes}
             pending.append(task)
     _remove_stale_outputs(ctx.stage_dir, {_entry_name(stage, t) for t in tasks}, stage)
-    atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+    if store is not None:
+        prefix = (stage.output_prefix or stage.name) + "-" if stage.kind == "map" else None
+        remote.remove_stale(store, ctx.stage, {_entry_name(stage, t) for t in tasks}, prefix)
+    _write_manifest(ctx, manifest, store)
     log.info("%s: %d tasks, %d to run, %d already done", stage_name, len(tasks), len(pending), len(tasks) - len(pending))
 
     bar = ctx.progress(range(len(pending)), desc=f"{stage_name}", total=len(pending), unit="shard")
     bar_iter = iter(bar)
-    for task, entry in _run_tasks(stage_name, pending, config, ctx, executor, workers):
+    for task, entry in _run_tasks(stage_name, pending, config, ctx, executor, workers, task_hashes):
         name = _entry_name(stage, task)
         entry["key"] = keys[task.index]
         entry["input_hashes"] = manifest["shards"][name]["input_hashes"]
         manifest["shards"][name] = entry
-        atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+        _write_manifest(ctx, manifest, store)
         if entry["status"] != "done":
             log.error("%s: %s failed: %s", stage_name, name, entry.get("error"))
         next(bar_iter, None)
@@ -241,10 +296,13 @@ def _run_locked(
     manifest["num_rows"] = int(sum(e.get("rows", 0) for e in shards))
     manifest["status"] = "failed" if failed else "complete"
     if not failed:
+        if store is not None:  # finalize reads the stage's outputs, which other nodes may have written
+            atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+            remote.pull_outputs(store, ctx.run_dir, ctx.stage)
         manifest.update(stage.finalize(config, ctx, manifest))
     manifest["finished_at"] = _now()
     manifest["seconds"] = round(time.perf_counter() - started, 3)
-    atomic_write_json(manifest_path(ctx.stage_dir), manifest)
+    _write_manifest(ctx, manifest, store)
     for failure in manifest["failures"]:
         log.warning("%s: skipped %s", stage_name, _describe(failure))
     return manifest

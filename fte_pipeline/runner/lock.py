@@ -5,6 +5,9 @@ releasing happen under an ``flock`` on the stage folder (so two takers never bot
 left by a writer that died (SIGKILL, power loss) is *stale*: on the same host its pid no longer runs (or now
 belongs to a process started after the lock), and it is taken over with a warning. A lock from another host
 cannot be checked from here; the message says which file to delete once that host's run is known to be gone.
+
+A run on an object store keeps the same record as the object ``<stage>/_lock.json`` (:func:`store_lock`), created
+with a conditional PUT where the store has one (S3 ``If-None-Match``); docs/scaling.md says what holds elsewhere.
 """
 
 from __future__ import annotations
@@ -18,7 +21,10 @@ import time
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
+
+if TYPE_CHECKING:
+    from fte_pipeline.runner.storage import ObjectStore
 
 LOCK_NAME = "_lock.json"
 log = logging.getLogger("fte.runner")
@@ -85,15 +91,55 @@ def _guard(stage_dir: Path) -> Iterator[None]:
         os.close(fd)  # closing releases the flock
 
 
+def _record(command: str) -> dict[str, Any]:
+    return {
+        "pid": os.getpid(), "host": socket.gethostname(), "time": time.time(),
+        "since": datetime.now(timezone.utc).isoformat(timespec="seconds"), "command": command,
+    }
+
+
+def read_store_lock(store: ObjectStore, stage: str) -> dict[str, Any] | None:
+    """The holder record of ``stage``'s lock object, or None when unlocked (an unreadable record reads as {})."""
+    data = store.read_bytes(f"{stage}/{LOCK_NAME}")
+    if data is None:
+        return None
+    try:
+        return json.loads(data)
+    except ValueError:
+        return {}
+
+
+@contextmanager
+def store_lock(store: ObjectStore, stage: str, command: str) -> Iterator[str]:
+    """:func:`stage_lock` for a run on an object store: the lock is the object ``<stage>/_lock.json``."""
+    rel = f"{stage}/{LOCK_NAME}"
+    record = _record(command)
+    data = (json.dumps(record, sort_keys=True) + "\n").encode()
+    if not store.create_exclusive(rel, data):
+        holder = read_store_lock(store, stage)
+        if holder is not None and holder_alive(holder):
+            raise StageLockedError(
+                f"{store.uri}/{stage} is being written by another run: {describe(holder, Path(rel))}; wait for it to "
+                f"finish, or delete the lock object {store.uri}/{rel} if that process is gone"
+            )
+        if holder is not None:
+            log.warning("taking over the stale lock of %s", describe(holder, Path(f"{store.uri}/{rel}")))
+            store.delete(rel)
+        if not store.create_exclusive(rel, data):
+            raise StageLockedError(f"{store.uri}/{rel}: another run took the lock at the same moment; try again")
+    try:
+        yield rel
+    finally:
+        if read_store_lock(store, stage) == record:
+            store.delete(rel)
+
+
 @contextmanager
 def stage_lock(stage_dir: Path, command: str) -> Iterator[Path]:
     """Holds ``stage_dir``'s lock while the block runs; raises StageLockedError if a live writer holds it."""
     path = lock_path(stage_dir)
     path.parent.mkdir(parents=True, exist_ok=True)
-    record = {
-        "pid": os.getpid(), "host": socket.gethostname(), "time": time.time(),
-        "since": datetime.now(timezone.utc).isoformat(timespec="seconds"), "command": command,
-    }
+    record = _record(command)
     with _guard(stage_dir):
         holder = read_lock(stage_dir)
         if holder is not None:

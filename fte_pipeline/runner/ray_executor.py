@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+from dataclasses import replace
 from typing import Any, Iterator
 
 from fte_pipeline.runner.stage import RunContext, ShardTask
@@ -25,7 +26,8 @@ def _ray():
 
 
 def run_tasks_on_ray(
-    stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, cpus_per_task: int = 1
+    stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, hashes: dict[int, dict[str, list[str]]],
+    cpus_per_task: int = 1,
 ) -> Iterator[tuple[ShardTask, dict[str, Any]]]:
     """Runs ``tasks`` as Ray tasks and yields (task, manifest entry) in completion order."""
     ray = _ray()
@@ -41,8 +43,8 @@ def run_tasks_on_ray(
         started_here = True
     try:
         remote = ray.remote(num_cpus=max(1, cpus_per_task), max_retries=1)(execute_task)
-        quiet_ctx = RunContext(ctx.run_dir.resolve(), ctx.stage, seed=ctx.seed, device=ctx.device, show_progress=False)
-        refs = {remote.remote(stage_name, t, config, quiet_ctx): t for t in tasks}
+        quiet_ctx = replace(ctx, run_dir=ctx.run_dir.resolve(), show_progress=False)
+        refs = {remote.remote(stage_name, t, config, quiet_ctx, hashes[t.index]): t for t in tasks}
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)

@@ -83,11 +83,12 @@ class RunContext:
     """Where a run lives and how it runs.
 
     Attributes:
-        run_dir: ``runs/<run>``.
+        run_dir: ``runs/<run>`` (for a run on an object store: this process's node-local scratch copy of it).
         stage: the stage being run.
         seed: the run seed (stages derive their per-item seeds from it and the item ids).
         device: "cpu" or "cuda".
         show_progress: whether tqdm bars are shown.
+        store: URI of the run on an object store (``s3://bucket/runs/demo``), "" for a local run.
     """
 
     run_dir: Path
@@ -95,6 +96,7 @@ class RunContext:
     seed: int = 0
     device: str = "cpu"
     show_progress: bool = True
+    store: str = ""
 
     @property
     def stage_dir(self) -> Path:

@@ -1,0 +1,179 @@
+"""Run folders on object stores (``s3://bucket/prefix``, ``gs://…``): a thin layer over ``pyarrow.fs``.
+
+A run whose root is a URI lives in the store; every process works on a node-local *scratch* copy
+(:func:`scratch_run_dir`) and moves whole files between the two: :meth:`ObjectStore.get` downloads
+into a temporary local name and renames it, :meth:`ObjectStore.put` uploads to a temporary key and
+then moves it to its final key. On S3 a single PUT is already all-or-nothing, so the final key holds
+either the old or the new object, never a part; what makes a shard *done* is its manifest entry,
+written after the object (see docs/scaling.md, "What atomic means").
+
+Credentials and endpoints come from the store's usual environment (``AWS_ACCESS_KEY_ID``,
+``AWS_ENDPOINT_URL``, ``GOOGLE_APPLICATION_CREDENTIALS`` …). Schemes pyarrow does not know are opened
+through fsspec when it has a driver for them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import uuid
+from pathlib import Path
+
+import pyarrow.fs as pafs
+
+_BLOCK = 1 << 20
+
+
+def is_uri(location: str | Path) -> bool:
+    """Whether ``location`` names an object store (``scheme://…`` other than ``file://``)."""
+    text = str(location)
+    return "://" in text and not text.startswith("file://")
+
+
+def join_uri(root: str, *parts: str) -> str:
+    """``root`` and ``parts`` joined with single slashes (``Path`` would fold ``s3://`` to ``s3:/``)."""
+    return "/".join([root.rstrip("/"), *(p.strip("/") for p in parts if p)])
+
+
+def _filesystem(uri: str) -> tuple[pafs.FileSystem, str]:
+    try:
+        return pafs.FileSystem.from_uri(uri)
+    except (ValueError, OSError) as exc:  # a scheme pyarrow lacks: try fsspec
+        try:
+            import fsspec
+        except ImportError:
+            raise ValueError(f"{uri}: no pyarrow file system for this scheme and fsspec is not installed") from exc
+        fs, path = fsspec.core.url_to_fs(uri)
+        return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), path
+
+
+def scratch_run_dir(uri: str) -> Path:
+    """The node-local working copy of the run at ``uri``: ``$FTE_SCRATCH`` (else the temp folder)/fte-scratch/<hash>."""
+    base = Path(os.environ.get("FTE_SCRATCH") or Path(tempfile.gettempdir()) / "fte-scratch")
+    digest = hashlib.sha256(uri.rstrip("/").encode()).hexdigest()[:16]
+    return base / digest / uri.rstrip("/").rsplit("/", 1)[-1]
+
+
+class ObjectStore:
+    """Files below ``uri``, addressed by paths relative to it (``"score/_manifest.json"``)."""
+
+    def __init__(self, uri: str):
+        self.uri = uri.rstrip("/")
+        self.fs, self.root = _filesystem(self.uri)
+        self.scheme = self.uri.split("://", 1)[0]
+
+    def __reduce__(self):  # Ray and process pools ship the URI, not a live connection
+        return (ObjectStore, (self.uri,))
+
+    def key(self, rel: str) -> str:
+        return f"{self.root.rstrip('/')}/{rel.strip('/')}"
+
+    def _info(self, rel: str) -> pafs.FileInfo:
+        return self.fs.get_file_info(self.key(rel))
+
+    def is_file(self, rel: str) -> bool:
+        return self._info(rel).type == pafs.FileType.File
+
+    def size(self, rel: str) -> int | None:
+        info = self._info(rel)
+        return info.size if info.type == pafs.FileType.File else None
+
+    def list_files(self, rel: str = "") -> list[str]:
+        """Every file below ``rel`` (recursive), as paths relative to the run, sorted."""
+        base = self.key(rel) if rel else self.root.rstrip("/")
+        selector = pafs.FileSelector(base, recursive=True, allow_not_found=True)
+        prefix = self.root.rstrip("/") + "/"
+        return sorted(i.path[len(prefix):] for i in self.fs.get_file_info(selector) if i.type == pafs.FileType.File)
+
+    def read_bytes(self, rel: str) -> bytes | None:
+        """The object's bytes, or None when it does not exist."""
+        try:
+            with self.fs.open_input_stream(self.key(rel)) as fh:
+                return fh.read()
+        except FileNotFoundError:
+            return None
+
+    def sha256(self, rel: str) -> str | None:
+        """sha256 of the object, streamed (None when it does not exist)."""
+        h = hashlib.sha256()
+        try:
+            with self.fs.open_input_stream(self.key(rel)) as fh:
+                while block := fh.read(_BLOCK):
+                    h.update(block)
+        except FileNotFoundError:
+            return None
+        return h.hexdigest()
+
+    def get(self, rel: str, local: Path) -> Path:
+        """Downloads ``rel`` to ``local`` (temporary name, then rename: a local reader never sees a part)."""
+        local.parent.mkdir(parents=True, exist_ok=True)
+        tmp = local.with_name(f".{local.name}.{uuid.uuid4().hex[:8]}.tmp")
+        try:
+            with self.fs.open_input_stream(self.key(rel)) as src, open(tmp, "wb") as dst:
+                while block := src.read(_BLOCK):
+                    dst.write(block)
+            os.replace(tmp, local)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return local
+
+    def put_bytes(self, rel: str, data: bytes) -> None:
+        """Uploads ``data`` to a temporary key beside ``rel``, then moves it to ``rel``."""
+        tmp = self._tmp_key(rel)
+        try:
+            with self.fs.open_output_stream(self.key(tmp)) as fh:
+                fh.write(data)
+            self.fs.move(self.key(tmp), self.key(rel))
+        except BaseException:
+            self.delete(tmp)
+            raise
+
+    def put(self, local: Path, rel: str) -> None:
+        """Uploads the local file ``local`` to ``rel`` through a temporary key (see :meth:`put_bytes`)."""
+        tmp = self._tmp_key(rel)
+        try:
+            with open(local, "rb") as src, self.fs.open_output_stream(self.key(tmp)) as dst:
+                while block := src.read(_BLOCK):
+                    dst.write(block)
+            self.fs.move(self.key(tmp), self.key(rel))
+        except BaseException:
+            self.delete(tmp)
+            raise
+
+    def _tmp_key(self, rel: str) -> str:
+        head, _, name = rel.rpartition("/")
+        return f"{head}/.{name}.{uuid.uuid4().hex[:8]}.tmp" if head else f".{name}.{uuid.uuid4().hex[:8]}.tmp"
+
+    def delete(self, rel: str) -> None:
+        try:
+            self.fs.delete_file(self.key(rel))
+        except FileNotFoundError:
+            pass
+
+    def create_exclusive(self, rel: str, data: bytes) -> bool:
+        """Creates ``rel`` only if it does not exist; True when this call created it.
+
+        On S3 this is a conditional PUT (``If-None-Match: *``, through boto3): of two racing creators exactly one
+        wins. Where that is unavailable (no boto3, another scheme) it is check-then-put: two creators that race
+        within one round trip can both win (docs/scaling.md says so).
+        """
+        if self.scheme == "s3":
+            try:
+                import boto3
+                from botocore.exceptions import ClientError
+            except ImportError:
+                boto3 = None
+            if boto3 is not None:
+                bucket, _, key = self.key(rel).partition("/")
+                try:
+                    boto3.client("s3").put_object(Bucket=bucket, Key=key, Body=data, IfNoneMatch="*")
+                    return True
+                except ClientError as exc:
+                    if exc.response.get("Error", {}).get("Code") in ("PreconditionFailed", "ConditionalRequestConflict"):
+                        return False
+                    raise
+        if self.is_file(rel):
+            return False
+        self.put_bytes(rel, data)
+        return True

@@ -1,0 +1,139 @@
+"""Runs on an object store: the demo pipeline with ``--runs-root s3://…`` against a real S3 API on loopback (moto).
+
+The store run is killed in the middle of a stage (while an output is half uploaded) and resumed; its shards must be
+byte-identical to the local run's, with no shard done twice and no temporary object taken for an output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from fte_pipeline.runner.executor import run_stage
+from fte_pipeline.runner.lock import StageLockedError, read_store_lock, store_lock
+from fte_pipeline.runner.registry import STAGES
+from fte_pipeline.runner.storage import ObjectStore, join_uri
+from pipeline_fixtures import FAST, WALL_CLOCK_FILES, output_hashes, run_pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: runs ``fte`` and dies (exit 137, like SIGKILL) while uploading the K-th output whose name starts with PREFIX,
+#: after a part of it reached a temporary key: the state a killed upload leaves behind.
+DIE_DURING_UPLOAD = """
+import os, sys
+from fte_pipeline.runner import storage
+prefix, k = sys.argv[1], int(sys.argv[2])
+real_put, seen = storage.ObjectStore.put, []
+def put(self, local, rel):
+    if rel.rsplit("/", 1)[-1].startswith(prefix):
+        seen.append(rel)
+        if len(seen) == k:
+            with self.fs.open_output_stream(self.key(self._tmp_key(rel))) as fh:
+                fh.write(open(local, "rb").read()[:100])
+            os._exit(137)
+    real_put(self, local, rel)
+storage.ObjectStore.put = put
+from fte_pipeline.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def _flags(stage: str) -> list[str]:
+    out = []
+    for key, value in FAST.get(stage, {}).items():
+        out += [f"--{key.replace('_', '-')}", *(map(str, value) if isinstance(value, list) else [str(value)])]
+    return out
+
+
+def _recorded(manifest: dict) -> dict:
+    """Shard name -> the sha256 its manifest entry records (artifacts that hold wall-clock times left out)."""
+    out = {}
+    for name, entry in manifest["shards"].items():
+        sha = entry["sha256"]
+        out[name] = {a: h for a, h in sha.items() if f"{manifest['stage']}/{a}" not in WALL_CLOCK_FILES} \
+            if isinstance(sha, dict) else sha
+    return out
+
+
+def _manifest(store: ObjectStore, stage: str) -> dict:
+    return json.loads(store.read_bytes(f"{stage}/_manifest.json"))
+
+
+def test_store_primitives(moto_s3, tmp_path):
+    store = ObjectStore(moto_s3.uri("prims"))
+    local = tmp_path / "a.bin"
+    local.write_bytes(b"x" * 3_000_000)
+    store.put(local, "s/a.bin")
+    assert store.list_files() == ["s/a.bin"] and store.size("s/a.bin") == 3_000_000
+    store.get("s/a.bin", tmp_path / "back" / "a.bin")
+    assert (tmp_path / "back" / "a.bin").read_bytes() == local.read_bytes()
+    assert store.read_bytes("s/missing") is None and store.sha256("s/missing") is None
+    # exactly one of two creators of the same object wins (S3 conditional PUT)
+    assert store.create_exclusive("s/_lock.json", b"first") and not store.create_exclusive("s/_lock.json", b"second")
+    assert store.read_bytes("s/_lock.json") == b"first"
+    assert join_uri("s3://b/runs/", "demo") == "s3://b/runs/demo"
+
+
+def test_a_live_writer_locks_the_stage(moto_s3, tmp_path, monkeypatch):
+    monkeypatch.setenv("FTE_SCRATCH", str(tmp_path / "scratch"))
+    run = moto_s3.uri("locked")
+    store = ObjectStore(run)
+    with store_lock(store, "ingest", "a test holding the lock"):
+        assert read_store_lock(store, "ingest")["pid"] == os.getpid()
+        with pytest.raises(StageLockedError, match="being written by another run"):
+            run_stage("ingest", run, show_progress=False)
+    assert read_store_lock(store, "ingest") is None
+
+
+def test_killed_store_run_resumes_byte_identical_to_the_local_run(demo_run, moto_s3, tmp_path, monkeypatch):
+    local_run, local_manifests = demo_run
+    scratch = tmp_path / "scratch"
+    monkeypatch.setenv("FTE_SCRATCH", str(scratch))
+    run = moto_s3.uri("runs", local_run.name)  # same run name: the export's dataset card names the run
+    store = ObjectStore(run)
+    stages = list(STAGES)
+    cut = stages.index("score")
+    before = run_pipeline(run, stages[:cut])
+
+    # the score stage dies while its third shard is half uploaded
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-c", DIE_DURING_UPLOAD, "scores-", "3", "score", "--runs-root", moto_s3.uri("runs"),
+           "--run", local_run.name, "--no-progress", *_flags("score")]
+    killed = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert killed.returncode == 137, killed.stderr[-2000:]
+    manifest = _manifest(store, "score")
+    assert manifest["status"] == "running"
+    done = sorted(e["index"] for e in manifest["shards"].values() if e["status"] == "done")
+    assert done == [0, 1]
+    files = store.list_files("score")
+    assert any(f.rsplit("/", 1)[-1].startswith(".scores-00002") and f.endswith(".tmp") for f in files)
+    assert "score/scores-00002-of-00004.parquet" not in files  # the half-written object is not at the final key
+    assert read_store_lock(store, "score")["pid"] != os.getpid()  # the dead writer's lock is still there
+
+    resumed = run_stage("score", run, FAST.get("score"), show_progress=False)  # takes over the stale lock
+    assert resumed["status"] == "complete"
+    assert sorted(e["index"] for e in resumed["shards"].values() if e.get("skipped")) == [0, 1]
+    assert not [f for f in store.list_files("score") if f.endswith(".tmp")] and read_store_lock(store, "score") is None
+    ids = [i for n in sorted(resumed["shards"]) for i in
+           pq.read_table(store.fs.open_input_file(store.key(f"score/{n}")), columns=["candidate_id"]).column(0).to_pylist()]
+    assert len(ids) == len(set(ids)) == local_manifests["score"]["num_rows"]
+
+    store_manifests = {**before, "score": resumed, **run_pipeline(run, stages[cut + 1:])}
+    for name in stages:
+        assert store_manifests[name]["status"] == "complete", name
+        assert store_manifests[name]["num_rows"] == local_manifests[name]["num_rows"], name
+    local_hashes, store_hashes = output_hashes(local_run), output_hashes(run)
+    assert len(store_hashes) > 30 and store_hashes == local_hashes
+    # the store's manifests record the same shard hashes as the local ones
+    for name in stages:
+        assert _recorded(_manifest(store, name)) == _recorded(local_manifests[name]), name
+
+    # a second pass over the store run skips every shard
+    again = run_pipeline(run)
+    assert all(e.get("skipped") for m in again.values() for e in m["shards"].values())
