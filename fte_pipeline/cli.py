@@ -62,7 +62,14 @@ def _common_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="YAML of stage options (overridden by flags)")
     parser.add_argument("--force", action="store_true", help="redo every shard even if inputs and config are unchanged")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
-    parser.add_argument("--executor", choices=("local", "ray"), default="local", help="local processes or a Ray cluster")
+    parser.add_argument("--executor", choices=("local", "ray"), default="local",
+                        help="local processes or a Ray cluster ($RAY_ADDRESS, else a local Ray instance)")
+    parser.add_argument("--actors", type=int, default=0,
+                        help="ray: run model stages (expand, filter, score, cot) on this many actors that keep their "
+                             "model loaded between shards (default 0: plain Ray tasks)")
+    parser.add_argument("--cpus-per-actor", type=float, default=1.0, help="ray: CPUs each actor reserves (default 1)")
+    parser.add_argument("--gpus-per-actor", type=float, default=0.0,
+                        help="ray: GPUs each actor reserves, fractions share a GPU (default 0; use with --device cuda)")
     parser.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     parser.add_argument("--device", default="cpu", help="torch device for model stages: cpu or cuda")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -88,7 +95,7 @@ def _summary(manifest: dict[str, Any]) -> str:
 
 
 def run_stage_cli(stage_name: str, argv: list[str]) -> int:
-    from fte_pipeline.runner.executor import run_stage
+    from fte_pipeline.runner.executor import ActorOptions, run_stage
     from fte_pipeline.runner.storage import is_uri, join_uri
 
     stage_cls = load_stage(stage_name)
@@ -112,6 +119,7 @@ def run_stage_cli(stage_name: str, argv: list[str]) -> int:
             seed=args.seed,
             device=args.device,
             show_progress=not args.no_progress,
+            actors=ActorOptions(args.actors, args.cpus_per_actor, args.gpus_per_actor),
         )
     except USER_ERRORS as exc:  # bad paths, options or run state: one line, no traceback (DEBUG shows it)
         logging.getLogger("fte").debug("traceback", exc_info=True)

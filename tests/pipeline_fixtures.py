@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -10,9 +11,11 @@ from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.storage import ObjectStore, is_uri
 
+#: torch results depend on its thread count (the default 0 is the machine's cores locally, the task's CPUs on Ray):
+#: one thread everywhere makes local, process-pool and Ray runs comparable byte for byte (docs/scaling.md).
 FAST = {
-    "train-planner": {"epochs": 3, "train_stride_s": 0.5, "d_model": 64, "num_layers": 2},
-    "expand": {"k": 8, "k_inter": 4, "noise_scales": [1.0], "sampler": "ddim"},
+    "train-planner": {"epochs": 3, "train_stride_s": 0.5, "d_model": 64, "num_layers": 2, "threads": 1},
+    "expand": {"k": 8, "k_inter": 4, "noise_scales": [1.0], "sampler": "ddim", "threads": 1},
     "stats": {"source": "navtrain"},  # as `make demo`: the sample's 91 GT futures are below min_points
 }
 
@@ -21,6 +24,36 @@ FAST = {
 NOT_OUTPUTS = ("_manifest.json", "_lock.json")
 NOT_OUTPUT_DIRS = ("score/cache/", "filter/vlm_cache/", "train-planner/windows/", "report/")
 WALL_CLOCK_FILES = ("train-planner/training.json",)
+
+
+#: ``python -c DIE_DURING_UPLOAD PREFIX K <fte args>`` runs ``fte`` and dies (exit 137, like SIGKILL) while it
+#: uploads the K-th file whose name starts with PREFIX, after a part of it reached a temporary key: the state a
+#: killed upload leaves behind.
+DIE_DURING_UPLOAD = """
+import os, sys
+from fte_pipeline.runner import storage
+prefix, k = sys.argv[1], int(sys.argv[2])
+real_put, seen = storage.ObjectStore.put, []
+def put(self, local, rel):
+    if rel.rsplit("/", 1)[-1].startswith(prefix):
+        seen.append(rel)
+        if len(seen) == k:
+            with self.fs.open_output_stream(self.key(self._tmp_key(rel))) as fh:
+                fh.write(open(local, "rb").read()[:100])
+            os._exit(137)
+    real_put(self, local, rel)
+storage.ObjectStore.put = put
+from fte_pipeline.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def cli_flags(stage: str) -> list[str]:
+    """The FAST options of ``stage`` as ``fte`` flags."""
+    out = []
+    for key, value in FAST.get(stage, {}).items():
+        out += [f"--{key.replace('_', '-')}", *(map(str, value) if isinstance(value, list) else [str(value)])]
+    return out
 
 
 def run_pipeline(run: Any, stages=tuple(STAGES), **kwargs) -> dict[str, dict]:
@@ -40,6 +73,21 @@ def output_hashes(location: str | Path) -> dict[str, str]:
     root = Path(location)
     files = (p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
     return {rel: hashlib.sha256((root / rel).read_bytes()).hexdigest() for rel in sorted(files) if _is_output(rel)}
+
+
+def recorded_hashes(manifest: dict) -> dict:
+    """Shard name -> the sha256 its manifest entry records (artifacts that hold wall-clock times left out)."""
+    out = {}
+    for name, entry in manifest["shards"].items():
+        sha = entry["sha256"]
+        out[name] = {a: h for a, h in sha.items() if f"{manifest['stage']}/{a}" not in WALL_CLOCK_FILES} \
+            if isinstance(sha, dict) else sha
+    return out
+
+
+def store_manifest(store: ObjectStore, stage: str) -> dict:
+    """The manifest of ``stage`` as the store holds it."""
+    return json.loads(store.read_bytes(f"{stage}/_manifest.json"))
 
 
 def free_port() -> int:

@@ -6,7 +6,6 @@ byte-identical to the local run's, with no shard done twice and no temporary obj
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -19,50 +18,11 @@ from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.runner.lock import StageLockedError, read_store_lock, store_lock
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.storage import ObjectStore, join_uri
-from pipeline_fixtures import FAST, WALL_CLOCK_FILES, output_hashes, run_pipeline
+from pipeline_fixtures import (
+    DIE_DURING_UPLOAD, FAST, cli_flags, output_hashes, recorded_hashes, run_pipeline, store_manifest,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-
-#: runs ``fte`` and dies (exit 137, like SIGKILL) while uploading the K-th output whose name starts with PREFIX,
-#: after a part of it reached a temporary key: the state a killed upload leaves behind.
-DIE_DURING_UPLOAD = """
-import os, sys
-from fte_pipeline.runner import storage
-prefix, k = sys.argv[1], int(sys.argv[2])
-real_put, seen = storage.ObjectStore.put, []
-def put(self, local, rel):
-    if rel.rsplit("/", 1)[-1].startswith(prefix):
-        seen.append(rel)
-        if len(seen) == k:
-            with self.fs.open_output_stream(self.key(self._tmp_key(rel))) as fh:
-                fh.write(open(local, "rb").read()[:100])
-            os._exit(137)
-    real_put(self, local, rel)
-storage.ObjectStore.put = put
-from fte_pipeline.cli import main
-sys.exit(main(sys.argv[3:]))
-"""
-
-
-def _flags(stage: str) -> list[str]:
-    out = []
-    for key, value in FAST.get(stage, {}).items():
-        out += [f"--{key.replace('_', '-')}", *(map(str, value) if isinstance(value, list) else [str(value)])]
-    return out
-
-
-def _recorded(manifest: dict) -> dict:
-    """Shard name -> the sha256 its manifest entry records (artifacts that hold wall-clock times left out)."""
-    out = {}
-    for name, entry in manifest["shards"].items():
-        sha = entry["sha256"]
-        out[name] = {a: h for a, h in sha.items() if f"{manifest['stage']}/{a}" not in WALL_CLOCK_FILES} \
-            if isinstance(sha, dict) else sha
-    return out
-
-
-def _manifest(store: ObjectStore, stage: str) -> dict:
-    return json.loads(store.read_bytes(f"{stage}/_manifest.json"))
 
 
 def test_store_primitives(moto_s3, tmp_path):
@@ -104,10 +64,10 @@ def test_killed_store_run_resumes_byte_identical_to_the_local_run(demo_run, moto
     # the score stage dies while its third shard is half uploaded
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-c", DIE_DURING_UPLOAD, "scores-", "3", "score", "--runs-root", moto_s3.uri("runs"),
-           "--run", local_run.name, "--no-progress", *_flags("score")]
+           "--run", local_run.name, "--no-progress", *cli_flags("score")]
     killed = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert killed.returncode == 137, killed.stderr[-2000:]
-    manifest = _manifest(store, "score")
+    manifest = store_manifest(store, "score")
     assert manifest["status"] == "running"
     done = sorted(e["index"] for e in manifest["shards"].values() if e["status"] == "done")
     assert done == [0, 1]
@@ -132,7 +92,7 @@ def test_killed_store_run_resumes_byte_identical_to_the_local_run(demo_run, moto
     assert len(store_hashes) > 30 and store_hashes == local_hashes
     # the store's manifests record the same shard hashes as the local ones
     for name in stages:
-        assert _recorded(_manifest(store, name)) == _recorded(local_manifests[name]), name
+        assert recorded_hashes(store_manifest(store, name)) == recorded_hashes(local_manifests[name]), name
 
     # a second pass over the store run skips every shard
     again = run_pipeline(run)

@@ -105,6 +105,7 @@ def _table(rows: list[dict[str, Any]], poses: list[np.ndarray]) -> pa.Table:
 
 class CotStage(Stage):
     name = "cot"
+    holds_model = True
     config_cls = CotConfig
     inputs = ("ingest", "select")
     output_prefix = "cot"

@@ -16,6 +16,8 @@ Output rows (docs/architecture.md): token, challenging, intents (COMMANDS names)
 from __future__ import annotations
 
 import functools
+import logging
+import os
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +35,8 @@ from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTas
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scenes
 from fte_pipeline.vlm.base import VLMBackend, VLMRequest, get_backend
+
+log = logging.getLogger("fte.filter")
 
 #: The paper's share of flagged scenes: 12k of the 103k navtrain scenes.
 PAPER_FLAGGED_FRACTION = 12_000 / 103_288
@@ -86,7 +90,9 @@ def _backend_label(config: FilterConfig) -> str:
 @functools.lru_cache(maxsize=2)
 def _model_backend(name: str, options: tuple[tuple[str, Any], ...]) -> VLMBackend:
     """One model backend per process and option set (a checkpoint loads once for all shards)."""
-    return get_backend(name, **dict(options))
+    backend = get_backend(name, **dict(options))
+    log.info("model loaded: VLM backend %s in pid %d", name, os.getpid())
+    return backend
 
 
 def _model_options(config: FilterConfig, ctx: RunContext) -> dict[str, Any]:
@@ -127,6 +133,7 @@ def _retry_seed(run_seed: int, token: str, attempt: int) -> int:
 
 class FilterStage(Stage):
     name = "filter"
+    holds_model = True
     config_cls = FilterConfig
     inputs = ("ingest",)
     output_prefix = "filter"

@@ -17,6 +17,8 @@ by default) or any ``module:Class`` implementing the planner interface.
 from __future__ import annotations
 
 import functools
+import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +39,7 @@ from fte_pipeline.scene.datatypes import COMMANDS, Scene
 from fte_pipeline.scene.io import read_scenes
 from fte_pipeline.scoring.config import ScorerConfig
 
+log = logging.getLogger("fte.expand")
 SAMPLERS = ("search", "ddim")
 #: the scorer configuration of the in-loop scores (the score stage's default: PDMS is the same either way).
 SCORER_CONFIG = ScorerConfig(human_penalty_filter=True)
@@ -84,7 +87,9 @@ def _search_settings(config: ExpandConfig) -> SearchSettings:
 @functools.lru_cache(maxsize=4)
 def _cached_planner(spec: str, checkpoint: str, stamp: tuple[int, int], device: str, options: tuple[tuple[str, Any], ...]) -> Planner:
     """One planner per process and (spec, checkpoint file version ``stamp``, device, sampler options)."""
-    return load_planner(spec, checkpoint, device, **dict(options))
+    planner = load_planner(spec, checkpoint, device, **dict(options))
+    log.info("model loaded: planner %s on %s in pid %d", spec or checkpoint, device, os.getpid())
+    return planner
 
 
 def _file_stamp(path: str) -> tuple[int, int]:
@@ -114,6 +119,7 @@ def _challenging_from_filter(path: Path) -> set[str]:
 
 class ExpandStage(Stage):
     name = "expand"
+    holds_model = True
     config_cls = ExpandConfig
     inputs = ("ingest",)
     optional_inputs = ("filter",)

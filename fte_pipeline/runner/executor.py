@@ -15,10 +15,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
@@ -135,21 +136,33 @@ def _is_done(entry: dict[str, Any] | None, key: str, stage_dir: Path, name: str,
 
 
 def _run_tasks(
-    stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, executor: str, workers: int,
-    hashes: dict[int, dict[str, list[str]]],
+    stage: Stage, stage_name: str, tasks: list[ShardTask], config: Any, ctx: RunContext, executor: str, workers: int,
+    hashes: dict[int, dict[str, list[str]]], actors: ActorOptions,
 ) -> Iterator[tuple[ShardTask, dict[str, Any]]]:
     if executor == "ray":
         from fte_pipeline.runner.ray_executor import run_tasks_on_ray
 
-        yield from run_tasks_on_ray(stage_name, tasks, config, ctx, hashes)
+        pool = actors.actors if stage.holds_model else 0
+        yield from run_tasks_on_ray(stage_name, tasks, config, ctx, hashes, actors=pool,
+                                    cpus_per_actor=actors.cpus_per_actor, gpus_per_actor=actors.gpus_per_actor)
     elif workers > 1 and len(tasks) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawned, not forked: a fork of a process whose torch / object-store threads already ran can hang
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {pool.submit(execute_task, stage_name, t, config, ctx, hashes[t.index]): t for t in tasks}
             for fut in as_completed(futures):
                 yield futures[fut], fut.result()
     else:
         for t in tasks:
             yield t, execute_task(stage_name, t, config, ctx, hashes[t.index])
+
+
+@dataclass(frozen=True)
+class ActorOptions:
+    """Ray actor pool of the stages that hold a model: pool size (0 = plain Ray tasks) and resources per actor."""
+
+    actors: int = 0
+    cpus_per_actor: float = 1.0
+    gpus_per_actor: float = 0.0
 
 
 def run_stage(
@@ -164,6 +177,7 @@ def run_stage(
     seed: int = 0,
     device: str = "cpu",
     show_progress: bool = True,
+    actors: ActorOptions = ActorOptions(),
 ) -> dict[str, Any]:
     """Runs (or resumes) one stage of a run and returns its manifest.
 
@@ -174,6 +188,7 @@ def run_stage(
         force: redo every task even if its inputs and config are unchanged.
         workers: parallel worker processes (local) or the Ray CPU limit per task (ray).
         executor: "local" or "ray".
+        actors: with ``executor="ray"``, the actor pool that runs model stages (:class:`ActorOptions`).
     """
     stage_cls = load_stage(stage_name)
     stage = stage_cls()
@@ -189,11 +204,11 @@ def run_stage(
             remote.pull_manifests(store, ctx.run_dir, [*_manifest_stages(stage), stage_cls.name])
             for name in stage.inputs + stage.optional_inputs:
                 remote.pull_outputs(store, ctx.run_dir, name)
-            return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed, store)
+            return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed, store, actors)
     ctx = RunContext(Path(run_dir), stage_cls.name, seed=seed, device=device, show_progress=show_progress)
     ctx.stage_dir.mkdir(parents=True, exist_ok=True)
     with stage_lock(ctx.stage_dir, command):
-        return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed, None)
+        return _run_locked(stage, stage_name, config, cfg_hash, ctx, force, workers, executor, seed, None, actors)
 
 
 def _upstream_expected(stage: Stage, ctx: RunContext, store: ObjectStore | None) -> dict[Path, str]:
@@ -232,7 +247,7 @@ def _write_manifest(ctx: RunContext, manifest: dict[str, Any], store: ObjectStor
 
 def _run_locked(
     stage: Stage, stage_name: str, config: Any, cfg_hash: str, ctx: RunContext, force: bool, workers: int, executor: str,
-    seed: int, store: ObjectStore | None,
+    seed: int, store: ObjectStore | None, actors: ActorOptions,
 ) -> dict[str, Any]:
     """:func:`run_stage` while holding the stage's lock."""
     started = time.perf_counter()
@@ -250,6 +265,7 @@ def _run_locked(
         "config_hash": cfg_hash,
         "seed": seed,
         "executor": executor,
+        "actors": asdict(actors) if executor == "ray" and stage.holds_model else None,
         "workers": workers,
         "status": "running",
         "started_at": _now(),
@@ -278,7 +294,7 @@ def _run_locked(
 
     bar = ctx.progress(range(len(pending)), desc=f"{stage_name}", total=len(pending), unit="shard")
     bar_iter = iter(bar)
-    for task, entry in _run_tasks(stage_name, pending, config, ctx, executor, workers, task_hashes):
+    for task, entry in _run_tasks(stage, stage_name, pending, config, ctx, executor, workers, task_hashes, actors):
         name = _entry_name(stage, task)
         entry["key"] = keys[task.index]
         entry["input_hashes"] = manifest["shards"][name]["input_hashes"]

@@ -125,6 +125,8 @@ class Stage:
         optional_inputs: upstream stages used when present (e.g. filter results for expand).
         output_prefix: output shard name prefix for map stages.
         kind: "map" or "reduce".
+        holds_model: whether tasks load a model (or per-process caches) worth keeping between shards: on Ray such
+            stages run on an actor pool (``fte <stage> --executor ray --actors N``).
         description: one line for ``fte --help``.
     """
 
@@ -134,6 +136,7 @@ class Stage:
     optional_inputs: ClassVar[tuple[str, ...]] = ()
     output_prefix: ClassVar[str] = ""
     kind: ClassVar[str] = "map"
+    holds_model: ClassVar[bool] = False
     description: ClassVar[str] = ""
 
     def plan(self, config: Any, ctx: RunContext) -> list[ShardTask]:

@@ -162,6 +162,7 @@ def _to_table(tables: list[pa.Table]) -> pa.Table:
 
 class ScoreStage(Stage):
     name = "score"
+    holds_model = True
     config_cls = ScoreConfig
     inputs = ("ingest", "expand")
     output_prefix = "scores"
