@@ -8,6 +8,7 @@ model once per actor ("model loaded" log lines counted per process).
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import secrets
@@ -41,11 +42,9 @@ def _short_tmp(prefix: str) -> Path:
 
 def _planner_loads(*ray_temp_dirs: Path) -> list[tuple[str, str]]:
     """(process id, log line) of every "model loaded: planner" line in the Ray worker logs below the folders."""
-    out = []
-    for root in ray_temp_dirs:
-        for log in sorted(root.glob("session_*/logs/worker-*.err")):
-            out += [(m.group(1), line) for line in log.read_text(errors="replace").splitlines() if (m := LOADED.search(line))]
-    return out
+    logs = sorted({log.resolve() for root in ray_temp_dirs for log in root.glob("session_*/logs/worker-*.err")})
+    return [(m.group(1), line) for log in logs for line in log.read_text(errors="replace").splitlines()
+            if (m := LOADED.search(line))]  # session_latest links to the session: each file once
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +68,13 @@ def test_local_ray_run_matches_the_local_run_and_loads_models_once_per_actor(dem
     local_run, manifests = demo_run
     reference = output_hashes(local_run)
     ray_run = tmp_path / "ray" / local_run.name
-    on_ray = run_pipeline(ray_run, executor="ray", actors=ActorOptions(actors=2, cpus_per_actor=0.5))
+    fte_log = logging.getLogger("fte")
+    level = fte_log.level
+    fte_log.setLevel(logging.INFO)  # the actors log at the driver's level
+    try:
+        on_ray = run_pipeline(ray_run, executor="ray", actors=ActorOptions(actors=2, cpus_per_actor=0.5))
+    finally:
+        fte_log.setLevel(level)
     assert all(m["status"] == "complete" for m in on_ray.values())
     assert on_ray["expand"]["actors"] == {"actors": 2, "cpus_per_actor": 0.5, "gpus_per_actor": 0.0}
     assert output_hashes(ray_run) == reference

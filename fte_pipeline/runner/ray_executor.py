@@ -38,7 +38,13 @@ class StageWorker:
     """A Ray actor running the shards of one stage; its process keeps the stage's models between shards."""
 
     def __init__(self, stage_name: str, log_level: int):
-        logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        fte = logging.getLogger("fte")  # the driver's log level; lines go to the actor's stderr (Ray's worker log)
+        fte.setLevel(log_level)
+        if not fte.handlers:
+            handler = logging.StreamHandler()
+            handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+            fte.addHandler(handler)
+            fte.propagate = False
         self.stage_name = stage_name
 
     def run(self, task: ShardTask, config: Any, ctx: RunContext, hashes: dict[str, list[str]]) -> tuple[int, dict[str, Any]]:
