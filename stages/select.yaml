@@ -6,4 +6,4 @@ human_tolerance: 0.0
 distance: ade                  # ade | fde | max, metres over the xy of the 8 poses
 margin: 1.0                    # metres; within-margin candidates of the GT or a kept one are pruned
 max_per_scene: 0               # 0 = no cap
-intent_geometry: true          # drop inter-intent candidates whose 4 s end pose does not show their intent
+intent_geometry: true          # drop candidates whose 4 s end pose shows neither their intent nor (intra) the human GT's maneuver

@@ -20,7 +20,8 @@ TOK = "a" * 16
 def _rows(token, human_pdms, candidates):
     rows = [{"token": token, "candidate_id": f"{token}:human", "kind": "human", "poses": straight(5.0), "pdms": human_pdms}]
     for name, poses, pdms in candidates:
-        rows.append({"token": token, "candidate_id": f"{token}:{name}", "kind": "intra", "poses": poses, "pdms": pdms})
+        # "unknown" agrees with every geometry: these tests are about safety and diversity, not intent
+        rows.append({"token": token, "candidate_id": f"{token}:{name}", "kind": "intra", "intent": "unknown", "poses": poses, "pdms": pdms})
     return rows
 
 
@@ -146,3 +147,32 @@ def test_scorer_flagged_rows_are_invalid():
     human_bad = score_table(rows).append_column("valid", pa.array([False, True, True]))
     out, failures = select_rows(human_bad, SelectConfig())
     assert set(_reasons(out).values()) == {"invalid"} and {f.field for f in failures} == {"poses", "kind"}
+
+
+def test_intent_geometry_inter_and_intra():
+    """Inter rows must show their intent; intra rows their command or else the human GT's own maneuver."""
+
+    def row(name, kind, intent, poses, token=TOK):
+        return {"token": token, "candidate_id": f"{token}:{name}", "kind": kind, "intent": intent, "poses": poses, "pdms": 0.99}
+
+    tok2 = "c" * 16
+    left_lane_change = straight(8.0, 3.5)  # ends 3.5 m left, heading 0: reads "left"
+    rows = [
+        {"token": TOK, "candidate_id": f"{TOK}:human", "kind": "human", "intent": "straight", "poses": straight(5.0), "pdms": 0.9},
+        row("intra_drift_left", "intra", "straight", left_lane_change),  # command straight, human straight: wrong
+        row("intra_straight", "intra", "straight", straight(8.0, 0.5)),
+        row("inter_left_ok", "inter", "left", straight(8.0, -3.0, heading=0.6)),  # heading 0.6 rad left wins
+        row("inter_left_straight", "inter", "left", straight(2.0, 0.2)),  # labelled left, drives straight: wrong
+        row("inter_unknown", "inter", "unknown", straight(2.0, -6.0)),
+        # scene 2: command "left" but the human drives straight (a logged command the human did not follow)
+        {"token": tok2, "candidate_id": f"{tok2}:human", "kind": "human", "intent": "left", "poses": straight(5.0), "pdms": 0.9},
+        row("intra_like_human", "intra", "left", straight(8.0), tok2),  # shows the human's maneuver: kept
+        row("intra_like_command", "intra", "left", straight(2.0, 3.0), tok2),  # shows the command: kept
+        row("intra_right", "intra", "left", straight(8.0, -3.0), tok2),  # neither: wrong
+    ]
+    r = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5))[0])
+    wrong = {k.split(":", 1)[1] for k, v in r.items() if v == "intent_geometry"}
+    assert wrong == {"intra_drift_left", "inter_left_straight", "intra_right"}
+    assert r[f"{TOK}:inter_left_ok"] == r[f"{tok2}:intra_like_human"] == r[f"{tok2}:intra_like_command"] == ""
+    off = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5, intent_geometry=False))[0])
+    assert "intent_geometry" not in off.values()

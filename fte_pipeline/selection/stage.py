@@ -4,8 +4,10 @@ Input: ``score`` shards (one row per candidate plus one ``kind="human"`` row per
 ``selected-0000i-of-0000N.parquet``: every input row, in input order, with the score columns unchanged plus
 ``selected`` (bool) and ``drop_reason`` (string, "" when kept). Human GT rows are always kept (they are the GT
 samples). Drop reasons, first failed check wins: ``invalid`` (non-finite poses or score, ``valid`` False from
-the scorer, or no valid human row for the scene), ``intent_geometry`` (an inter-intent candidate whose 4 s end
-pose does not show its intent, :mod:`fte_pipeline.geometry.intent`), ``unsafe_pdms``, ``below_human``,
+the scorer, or no valid human row for the scene), ``intent_geometry`` (a candidate whose 4 s end pose does not
+show its intent, :mod:`fte_pipeline.geometry.intent`: an inter-intent row must show the intent it was sampled and
+scored under; an intra-intent row the scene's command or, where the logged command and the human disagree, the
+maneuver the human GT's own end pose shows), ``unsafe_pdms``, ``below_human``,
 ``near_human``, ``near_selected:<candidate_id>``, ``cap``.
 Greedy order within a scene: score descending, then ``candidate_id`` ascending.
 """
@@ -20,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fte_pipeline.geometry.distance import DISTANCES
-from fte_pipeline.geometry.intent import agrees
+from fte_pipeline.geometry.intent import agrees, geometric_intent
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.selection.diversity import greedy_diverse
@@ -28,6 +30,7 @@ from fte_pipeline.selection.safety import safety_reasons
 
 HUMAN_KIND = "human"
 INTER_KIND = "inter"
+INTRA_KIND = "intra"
 INVALID = "invalid"
 WRONG_GEOMETRY = "intent_geometry"
 SCORE_COLUMNS = ("pdms", "epdms")
@@ -46,7 +49,11 @@ class SelectConfig:
     margin: float = field(default=1.0, metadata={"help": "metres; candidates within this distance of the GT or a kept one are pruned"})
     max_per_scene: int = field(default=0, metadata={"help": "keep at most this many candidates per scene (0 = no cap)"})
     intent_geometry: bool = field(
-        default=True, metadata={"help": "drop inter-intent candidates whose 4 s end pose does not show their intent (geometry/intent.py)"}
+        default=True,
+        metadata={
+            "help": "drop candidates whose 4 s end pose does not show their intent (geometry/intent.py); intra-intent "
+            "rows may instead show the human GT's maneuver"
+        },
     )
 
     def __post_init__(self) -> None:
@@ -108,7 +115,10 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
     reasons[valid] = safety_reasons(scores[valid], human_scores[valid], config.min_score, tolerance)
     if config.intent_geometry and "intent" in table.column_names:
         intents = np.array(table.column("intent").to_pylist(), dtype=object)
-        wrong = valid & (kinds == INTER_KIND) & ~agrees(intents, poses[:, -1])
+        shows_label = agrees(intents, poses[:, -1])
+        human_end = poses[np.maximum(human_idx, 0), -1]
+        shows_human = geometric_intent(poses[:, -1]) == geometric_intent(human_end)
+        wrong = valid & (((kinds == INTER_KIND) & ~shows_label) | ((kinds == INTRA_KIND) & ~shows_label & ~shows_human))
         reasons[wrong] = WRONG_GEOMETRY
 
     safe = np.flatnonzero(valid & (reasons == ""))
