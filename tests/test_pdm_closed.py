@@ -108,3 +108,39 @@ def test_compiled_lead_search_geometry_equals_geos_and_numpy():
     fp = rng.normal(size=len(xp))
     x = np.r_[rng.uniform(1e-5, xp[-1], 2000), xp[1:20], xp[-1]]
     np.testing.assert_array_equal([pdm_closed._interp(v, xp, fp) for v in x], np.interp(x, xp, fp))
+
+
+def test_compiled_line_locate_equals_geos():
+    """``line_locate`` equals shapely's ``line_locate_point`` bit for bit: points near and far, on vertices,
+    before the start and past the end, on a wiggly polyline and on one with a repeated vertex."""
+    rng = np.random.default_rng(11)
+    for it in range(40):
+        n = int(rng.integers(2, 60))
+        line = np.cumsum(rng.normal([1.0, 0.0], 0.8, (n, 2)), axis=0)
+        if it % 5 == 0 and n > 3:
+            line[2] = line[1]  # a zero-length segment
+        pts = np.concatenate([rng.uniform(line.min(0) - 10, line.max(0) + 10, (200, 2)), line, line[:3] + 1e-12])
+        want = shapely.line_locate_point(shapely.linestrings(line), shapely.points(pts))
+        np.testing.assert_array_equal(pdm_closed.line_locate(line, pts), want)
+
+
+def test_corridor_classes_agree_with_geos_where_they_decide():
+    """The compiled corridor pre-test: every object it classifies in (1) or out (0) is one GEOS finds intersecting
+    (not intersecting) the buffered corridor; only a band around the corridor's edge is left to GEOS (2)."""
+    rng = np.random.default_rng(3)
+    decided = 0
+    for it in range(30):
+        line = np.cumsum(rng.normal([2.0, 0.0], [0.5, 1.0], (int(rng.integers(2, 40)), 2)), axis=0)
+        corridor = shapely.buffer(shapely.linestrings(line), ego_coords(np.zeros(3))[0, 1], cap_style="square")
+        lo, hi = line.min(0) - 6, line.max(0) + 6
+        boxes = ego_coords(rng.uniform([lo[0], lo[1], -3.2], [hi[0], hi[1], 3.2], (60, 3)))[:, :4]
+        mid = boxes.mean(axis=1, keepdims=True)
+        boxes = mid + (boxes - mid) * rng.uniform(0.2, 1.5, (60, 1, 1))  # pedestrians to trucks
+        vertices = np.ascontiguousarray(boxes.reshape(1, -1, 2))
+        offsets = np.arange(0, 4 * len(boxes) + 1, 4)
+        cls = pdm_closed._corridor_classes(line, vertices, offsets, np.arange(len(boxes)), pdm_closed.CORRIDOR_INNER,
+                                           pdm_closed.CORRIDOR_OUTER)[0]
+        truth = shapely.intersects(corridor, shapely.polygons(boxes))
+        assert (truth[cls == 1]).all() and not truth[cls == 0].any(), it
+        decided += int((cls != 2).sum())
+    assert decided > 0.7 * 30 * 60

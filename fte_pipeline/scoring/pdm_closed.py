@@ -9,10 +9,13 @@ unrolled in 0.1 s Euler steps behind the lead object, which is searched every se
 brakes the first step) among the objects of the constant-velocity forecast (``observation.build_forecast``)
 and the red route lanes at t0 that intersect the path corridor (path from the start progress to
 + max target speed x 5 s, buffered by half the ego width with square caps) and lie ahead: gap = polygon
-distance from the ego box, lead speed = |v| projected on the ego heading. The corridor test and the
-projections onto the path run in shapely once per path; the per-step search (path pose, ego box, GEOS
-polygon distance, nearest object) is compiled (:func:`_lead_search`, operation by operation as GEOS and
-numpy compute it, so the reference is bit-identical to the shapely loop it replaced). Proposals are LQR-simulated
+distance from the ego box, lead speed = |v| projected on the ego heading. All paths and policies are
+stepped together (one compiled call per step, :func:`_step`; numpy's pow between). The corridor test is
+decided by the objects' distance to the corridor's centre line where that is conclusive
+(:func:`_corridor_classes`) and by GEOS on the buffered corridor in the band around its edge; projections
+onto the path (:func:`line_locate`) and the per-step search (path pose, ego box, GEOS polygon distance,
+nearest object, :func:`_lead_search`) are compiled operation by operation as GEOS and numpy compute them,
+so the reference is bit-identical to the shapely loop they replaced. Proposals are LQR-simulated
 and scored on the forecast with the version's own rules: v1.1 NC*DAC*(5 EP + 5 TTC + 2 C)/12 (DDC weight
 0), HEAD NC*DAC*DDC*TLC*(5 EP + 5 TTC + 2 LK + 2 HC)/14 (no history: HC 1), EP normalised over the 15
 proposals. The reference is the best proposal's (unsimulated) path poses, first pose = the projected
@@ -67,16 +70,18 @@ class _Path:
         y = np.interp(s, self.progress, self.points[:, 1])
         return np.stack([x, y, wrap_angle(np.interp(s, self.progress, self.heading))], axis=-1)
 
-    def corridor(self, start: float, length: float) -> shapely.Polygon:
-        """The driving corridor: vertices with progress in [start, start + length] (NAVSIM's ``substring``
-        fast path, else the exact substring), buffered by half the ego width with square caps."""
+    def corridor_line(self, start: float, length: float) -> shapely.LineString:
+        """The corridor's centre line: vertices with progress in [start, start + length] (NAVSIM's
+        ``substring`` fast path, else the exact substring)."""
         lo, hi = np.clip([start, start + length], 0.0, self.length)
         inside = (self.progress >= lo) & (self.progress <= hi)
         if inside.sum() > 1:
-            line = shapely.linestrings(self.points[inside])
-        else:
-            line = shapely.ops.substring(self.line, lo, hi)
-        return line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
+            return shapely.linestrings(self.points[inside])
+        return shapely.ops.substring(self.line, lo, hi)
+
+    def corridor(self, start: float, length: float) -> shapely.Polygon:
+        """The driving corridor: :meth:`corridor_line` buffered by half the ego width with square caps."""
+        return self.corridor_line(start, length).buffer(ego_geometry.HALF_WIDTH, cap_style="square")
 
 
 def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
@@ -208,6 +213,33 @@ def polygon_distance(a, a_lo, a_hi, b, b_lo, b_hi) -> float:
     return best
 
 
+@numba.njit(cache=True, error_model="numpy")
+def line_locate(line, points) -> np.ndarray:
+    """(Q,) GEOS ``LengthIndexOfPoint::indexOf`` (shapely ``line_locate_point``) of points (Q, 2) on the polyline
+    ``line`` (C, 2), operation by operation: the measure of the first segment at least distance."""
+    out = np.empty(points.shape[0])
+    for q in range(points.shape[0]):
+        px, py = points[q, 0], points[q, 1]
+        best, measure, start = np.finfo(np.float64).max, -1.0, 0.0
+        for i in range(line.shape[0] - 1):
+            ax, ay, bx, by = line[i, 0], line[i, 1], line[i + 1, 0], line[i + 1, 1]
+            seg_len = math.sqrt((ax - bx) * (ax - bx) + (ay - by) * (ay - by))
+            d = _point_to_segment(px, py, ax, ay, bx, by)
+            if px == ax and py == ay:
+                f = 0.0
+            elif px == bx and py == by:
+                f = 1.0
+            else:
+                dx, dy = bx - ax, by - ay
+                f = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
+            at = start if f <= 0.0 else (start + f * seg_len if f <= 1.0 else start + seg_len)
+            if d < best and at > -1.0:
+                measure, best = at, d
+            start += seg_len
+        out[q] = measure
+    return out
+
+
 @numba.njit(cache=True, inline="always")
 def _interp(x, xp, fp) -> float:
     """``numpy.interp`` of one x (xp strictly increasing, x within [xp[0], xp[-1]]), operation by operation."""
@@ -268,10 +300,19 @@ def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed,
 
 
 @numba.njit(cache=True)
-def _idm_step(s, v, lead, t, power, min_gap, headway, root, accel_max, decel_max):
-    """One 0.1 s IDM Euler step of every policy into s[:, t], v[:, t] (NAVSIM ``BatchIDMPolicy``), given
-    ``power`` = (v / v_target) ** 10 from numpy (its vectorised pow differs from libm's in the last bit for
-    some inputs, and the reference must stay bit-identical), in numpy's operation order."""
+def _step(t, s, v, lead, power, n_p, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading, progress,
+          min_gap, headway, root, accel_max, decel_max):
+    """One 0.1 s step of every (path, policy) row of s, v (R = paths x n_p, 51): on update steps the lead search
+    of each path's n_p rows (``_lead_search``; ``hits`` / ``obj_s`` (paths, U, M), path arrays (paths, C, ...)),
+    then the IDM Euler step into s[:, t], v[:, t] (NAVSIM ``BatchIDMPolicy``), given ``power`` = (v / v_target)
+    ** 10 from numpy (its vectorised pow differs from libm's in the last bit for some inputs, and the reference
+    must stay bit-identical), in numpy's operation order."""
+    if t % LEAD_UPDATE_STEPS == 0:
+        u = t // LEAD_UPDATE_STEPS - 1
+        for i in range(points.shape[0]):
+            rows = slice(i * n_p, (i + 1) * n_p)
+            _lead_search(s[rows, t - 1], hits[i, u], obj_s[i, u], vertices[u], offsets, obj_heading, obj_speed,
+                         points[i], heading[i], progress[i], lead[rows])
     for p in range(s.shape[0]):
         vp = v[p, t - 1]
         s_star = min_gap + vp * headway + vp * (vp - lead[p, 1]) / root
@@ -283,50 +324,109 @@ def _idm_step(s, v, lead, t, power, min_gap, headway, root, accel_max, decel_max
         v[p, t] = vp + DT * accel
 
 
-def _unroll(path: _Path, ctx: SceneContext, targets: np.ndarray, objects: tuple, config: ScorerConfig) -> np.ndarray:
-    """(P, 41, 3) path poses of P IDM policies (target speeds (P,)) on one path (NAVSIM ``PDMGenerator``)."""
-    vertices, offsets, bounds, polys, centroids, obj_heading, obj_speed = objects
-    n_p = len(targets)
-    s = np.empty((n_p, NUM_STEPS + 1))
-    v = np.empty((n_p, NUM_STEPS + 1))
-    s[:, 0] = shapely.line_locate_point(path.line, shapely.points(0.0, 0.0))
-    v[:, 0] = ctx.start[VX]
-    # objects in the corridor at each update step and their progress along the path (all steps at once); only
-    # objects whose bounding box meets the corridor's can intersect it, and only they become shapely polygons
+#: Corridor test margins (metres from the centre line): the buffered corridor holds every point nearer than
+#: CORRIDOR_INNER (its round joins are chords of the half-width circle, its input simplified by 1 % of the
+#: half width) and no point farther than CORRIDOR_OUTER (square caps reach half width x sqrt 2).
+CORRIDOR_INNER = 0.9 * ego_geometry.HALF_WIDTH
+CORRIDOR_OUTER = 1.5 * ego_geometry.HALF_WIDTH + 0.05
+
+
+@numba.njit(cache=True)
+def _corridor_classes(line, vertices, offsets, near, inner, outer):
+    """(U, K) int8 per update step and object near[k] (rings vertices[u, offsets[o]:offsets[o + 1]]): 1 when the
+    polygon lies nearer than ``inner`` to the polyline ``line`` (C, 2) (a vertex of it inside the polygon, or an
+    edge pair within ``inner``), 0 when farther than ``outer``, else 2 (left to GEOS)."""
+    n_u, n_k, n_c = vertices.shape[0], near.shape[0], line.shape[0]
+    out = np.full((n_u, n_k), 2, np.int8)
+    if n_c < 2:
+        return out
+    for u in range(n_u):
+        ring = vertices[u]
+        for k in range(n_k):
+            lo, hi = offsets[near[k]], offsets[near[k] + 1]
+            x0, y0 = ring[lo:hi, 0].min(), ring[lo:hi, 1].min()
+            x1, y1 = ring[lo:hi, 0].max(), ring[lo:hi, 1].max()
+            if _in_or_on_ring(line[0, 0], line[0, 1], ring, lo, hi):
+                out[u, k] = 1
+                continue
+            best = np.inf
+            for c in range(n_c - 1):
+                ax, ay, bx, by = line[c, 0], line[c, 1], line[c + 1, 0], line[c + 1, 1]
+                if (min(ax, bx) - x1 > outer or x0 - max(ax, bx) > outer or min(ay, by) - y1 > outer
+                        or y0 - max(ay, by) > outer):
+                    continue
+                for i in range(lo, hi):
+                    i2 = i + 1 if i + 1 < hi else lo
+                    d = _segment_to_segment(ax, ay, bx, by, ring[i, 0], ring[i, 1], ring[i2, 0], ring[i2, 1])
+                    best = min(best, d)
+                if best < inner:
+                    break
+            out[u, k] = 1 if best < inner else (0 if best > outer else 2)
+    return out
+
+
+def _corridor_objects(path: _Path, start: float, length: float, objects: tuple) -> tuple:
+    """(hits (U, M) bool, obj_s (U, M) progress along ``path``, NaN where no hit) of the lead candidates that
+    intersect the corridor of ``path`` from ``start`` over ``length`` metres at each update step. Objects whose
+    distance to the corridor's centre line decides the test (:func:`_corridor_classes`) skip GEOS; the rest
+    become shapely polygons and are tested against the buffered corridor."""
+    vertices, offsets, bounds, polys, centroids, _, _ = objects
     n_u, n_obj = polys.shape
     hits = np.zeros((n_u, n_obj), dtype=bool)
     obj_s = np.full((n_u, n_obj), np.nan)
     if n_obj:
-        corridor = path.corridor(s[0, 0], abs(float(targets.max())) * TRAJECTORY_STEPS * DT)
-        x0, y0, x1, y1 = corridor.bounds
+        line = path.corridor_line(start, length)
+        coords = shapely.get_coordinates(line)
+        (x0, y0), (x1, y1) = coords.min(axis=0) - CORRIDOR_OUTER, coords.max(axis=0) + CORRIDOR_OUTER
         near = np.flatnonzero((bounds[:, 0] <= x1) & (bounds[:, 2] >= x0) & (bounds[:, 1] <= y1) & (bounds[:, 3] >= y0))
         if len(near):
-            new = near[np.equal(polys[0, near], None)]
-            if len(new):
-                polys[:, new] = shapely.polygons(ctx.forecast.corners[new][:, UPDATE_STEPS]).T.reshape(n_u, -1)
-            shapely.prepare(corridor)
-            hits[:, near] = shapely.intersects(corridor, polys[:, near])
+            cls = _corridor_classes(coords, vertices, offsets, near, CORRIDOR_INNER, CORRIDOR_OUTER)
+            hits[:, near] = cls == 1
+            ui, ki = np.nonzero(cls == 2)
+            if len(ui):
+                oi = near[ki]
+                rings = polys[ui, oi]
+                box = np.equal(rings, None)  # forecast boxes (4 vertices each); red lights keep their polygons
+                starts = offsets[oi[box]]
+                rings[box] = shapely.polygons(vertices[ui[box][:, None], starts[:, None] + np.arange(4)])
+                corridor = line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
+                shapely.prepare(corridor)
+                hits[ui, oi] = shapely.intersects(corridor, rings)
         ui, oi = np.nonzero(hits)
-        obj_s[ui, oi] = shapely.line_locate_point(path.line, shapely.points(centroids[ui, oi]))
-    lead = np.zeros((n_p, 3))  # progress, speed, rear length: zero until the first update (NAVSIM)
+        obj_s[ui, oi] = line_locate(path.points, np.ascontiguousarray(centroids[ui, oi]))
+    return hits, obj_s
+
+
+def _unroll(paths: list[_Path], ctx: SceneContext, targets: np.ndarray, objects: tuple,
+            config: ScorerConfig) -> np.ndarray:
+    """(paths x P, 41, 3) path poses of P IDM policies (target speeds (P,)) on each path (NAVSIM
+    ``PDMGenerator``), all paths stepped together."""
+    vertices, offsets, _, _, _, obj_heading, obj_speed = objects
+    n_p = len(targets)
+    s = np.empty((len(paths) * n_p, NUM_STEPS + 1))
+    v = np.empty((len(paths) * n_p, NUM_STEPS + 1))
+    starts = np.array([line_locate(path.points, np.zeros((1, 2)))[0] for path in paths])
+    s[:, 0] = np.repeat(starts, n_p)
+    v[:, 0] = ctx.start[VX]
+    length = abs(float(targets.max())) * TRAJECTORY_STEPS * DT
+    hits, obj_s = map(np.stack, zip(*[_corridor_objects(path, float(start), length, objects)
+                                      for path, start in zip(paths, starts)]))
+    points, heading, progress = (np.stack([getattr(path, a) for path in paths]) for a in ("points", "heading", "progress"))
+    lead = np.zeros((len(s), 3))  # progress, speed, rear length: zero until the first update (NAVSIM)
     root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
+    all_targets = np.tile(targets, len(paths))
     for t in range(1, NUM_STEPS + 1):
-        if t % LEAD_UPDATE_STEPS == 0:
-            u = t // LEAD_UPDATE_STEPS - 1
-            _lead_search(s[:, t - 1], hits[u], obj_s[u], vertices[u], offsets, obj_heading, obj_speed, path.points,
-                         path.heading, path.progress, lead)
-        power = (v[:, t - 1] / targets) ** IDM_EXPONENT  # numpy's pow (see _idm_step)
-        _idm_step(s, v, lead, t, power, config.pdm_min_gap, config.pdm_headway, root, config.pdm_accel_max,
-                  config.pdm_decel_max)
-    return path.interpolate(s)
+        power = (v[:, t - 1] / all_targets) ** IDM_EXPONENT  # numpy's pow (see _step)
+        _step(t, s, v, lead, power, n_p, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading,
+              progress, config.pdm_min_gap, config.pdm_headway, root, config.pdm_accel_max, config.pdm_decel_max)
+    return np.concatenate([path.interpolate(s[i * n_p:(i + 1) * n_p]) for i, path in enumerate(paths)])
 
 
 def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
     """(15, 41, 3) proposal path poses (path major in ``pdm_lateral_offsets`` order, speed fraction minor)."""
     limit = ctx.speed_limit if np.isfinite(ctx.speed_limit) else config.pdm_fallback_target_speed
     targets = limit * np.asarray(config.pdm_speed_fractions, dtype=np.float64)
-    objects = _objects(ctx)
-    return np.concatenate([_unroll(path, ctx, targets, objects, config) for path in proposal_paths(ctx, config)])
+    return _unroll(proposal_paths(ctx, config), ctx, targets, _objects(ctx), config)
 
 
 def _forecast_context(ctx: SceneContext) -> SceneContext:
