@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -14,7 +16,8 @@ from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.scoring.reward import spanning_driving_reward
 from fte_pipeline.sources.intent_route import intent_routes, route_label, scene_with_route
-from fte_pipeline.scoring.stage import METRIC_COLUMNS, SCORES_SCHEMA, ScoreConfig
+from fte_pipeline.runner.stage import RunContext
+from fte_pipeline.scoring.stage import METRIC_COLUMNS, SCORES_SCHEMA, ScoreConfig, ScoreStage
 from score_stage_fixtures import candidates_table, road_scene, unscoreable_scene
 from scoring_fixtures import LANE_WIDTH, straight
 
@@ -102,6 +105,16 @@ def test_summary_and_determinism(run):
     assert summary["human_mean"]["pdms"] == pytest.approx(frame.loc[frame["kind"] == "human", "pdms"].mean(), abs=1e-6)
     assert set(summary["human_mean"]) == set(METRIC_COLUMNS)
     assert (summary["scenes"], summary["scored_scenes"], summary["candidates"], summary["invalid_rows"]) == (3, 2, 5, 2)
+    cand = frame.loc[frame["kind"] != "human"]
+    for m in METRIC_COLUMNS:  # the shards' exact sums give pandas' means over the rows read back
+        want = cand[m].mean()
+        assert summary["candidate_mean"][m] == (None if np.isnan(want) else pytest.approx(want, abs=1e-6)), m
+    # a shard recorded without its sums (an older run being resumed) is read back instead: same summary
+    stripped = copy.deepcopy(manifest)
+    for entry in stripped["shards"].values():
+        del entry["stats"]["metric_sums"]
+    context = RunContext(run_dir=run_dir, stage="score")
+    assert ScoreStage().finalize(ScoreConfig(), context, stripped)["summary"] == summary
     first = manifest["shards"]["scores-00000-of-00001.parquet"]["sha256"]
     again = run_stage("score", run_dir, force=True, show_progress=False)
     assert again["shards"]["scores-00000-of-00001.parquet"]["sha256"] == first

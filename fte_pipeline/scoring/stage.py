@@ -36,12 +36,12 @@ rows and one ``Failure``; candidates whose token is not in the scene shard are r
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -217,33 +217,52 @@ class ScoreStage(Stage):
             for done in writes:  # a failed cache write fails the shard, as before
                 done.result()
         table = _to_table(tables)
-        stats = {"rows": table.num_rows, **counts, "human_dac": dict(sorted(human_dac.items()))}
+        stats = {"rows": table.num_rows, **counts, "human_dac": dict(sorted(human_dac.items())),
+                 "metric_sums": metric_sums(table)}
         return ShardResult(table=table, failures=failures, stats=stats)
 
     def finalize(self, config: ScoreConfig, ctx: RunContext, manifest: dict[str, Any]) -> dict[str, Any]:
-        """Summary: mean human PDMS / EPDMS / SDR and each sub-metric, candidate means, counts."""
-        names = sorted(n for n, e in manifest["shards"].items() if e.get("status") == "done")
+        """Summary: mean human PDMS / EPDMS / SDR and each sub-metric, candidate means, counts, from the done
+        shards' ``metric_sums`` (a shard recorded without them is read back)."""
+        done = {n: e for n, e in manifest["shards"].items() if e.get("status") == "done"}
         cols = ["kind", "valid", *METRIC_COLUMNS]
-        frame = pd.concat([pq.read_table(ctx.stage_dir / n, columns=cols).to_pandas() for n in names], ignore_index=True)
-        human = frame[frame["kind"] == HUMAN_KIND]
-        cand = frame[frame["kind"] != HUMAN_KIND]
+        sums = [e.get("stats", {}).get("metric_sums") or metric_sums(pq.read_table(ctx.stage_dir / n, columns=cols))
+                for n, e in sorted(done.items())]
 
-        def means(part: pd.DataFrame) -> dict[str, float | None]:
-            return {m: (None if part[m].isna().all() else round(float(part[m].mean()), 6)) for m in METRIC_COLUMNS}
+        def means(part: str) -> dict[str, float | None]:
+            out = {}
+            for m in METRIC_COLUMNS:
+                total, count = math.fsum(s[part][m][0] for s in sums), sum(s[part][m][1] for s in sums)
+                out[m] = round(total / count, 6) if count else None
+            return out
 
         stats = [e.get("stats", {}) for e in manifest["shards"].values()]
         summary = {
-            "human_mean": means(human),
-            "candidate_mean": means(cand),
+            "human_mean": means(HUMAN_KIND),
+            "candidate_mean": means("candidate"),
             "scenes": int(sum(s.get("scenes", 0) for s in stats)),
-            "scored_scenes": int(len(human)),
-            "candidates": int(len(cand)),
-            "invalid_rows": int((~frame["valid"]).sum()),
+            "scored_scenes": int(sum(s[HUMAN_KIND]["rows"] for s in sums)),
+            "candidates": int(sum(s["candidate"]["rows"] for s in sums)),
+            "invalid_rows": int(sum(s["invalid_rows"] for s in sums)),
             "failures": int(manifest.get("num_failures", 0)),
             "sdr_variant": config.sdr_variant,
             "human_dac_per_source": human_dac_per_source(stats),
         }
         return {"summary": summary}
+
+
+def metric_sums(table: pa.Table) -> dict[str, Any]:
+    """Per part ("human" rows, "candidate" rows): ``rows`` and per metric [exact sum (``math.fsum``) of its
+    non-NaN values, their count]; plus ``invalid_rows``: what ``finalize`` averages over the shards."""
+    kind = table.column("kind").to_numpy(zero_copy_only=False)
+    out: dict[str, Any] = {"invalid_rows": int((~table.column("valid").to_numpy(zero_copy_only=False)).sum())}
+    for part, rows in ((HUMAN_KIND, kind == HUMAN_KIND), ("candidate", kind != HUMAN_KIND)):
+        out[part] = {"rows": int(rows.sum())}
+        for m in METRIC_COLUMNS:
+            values = table.column(m).to_numpy()[rows]
+            values = values[~np.isnan(values)]
+            out[part][m] = [math.fsum(values.tolist()), int(len(values))]
+    return out
 
 
 def human_dac_per_source(shard_stats: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
