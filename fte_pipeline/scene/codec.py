@@ -116,26 +116,31 @@ def _decode_list_column(col: pa.ChunkedArray | pa.Array) -> list[np.ndarray | No
     offsets = arr.offsets.to_numpy()
     values = arr.values
     if pa.types.is_string(values.type) or pa.types.is_large_string(values.type):
-        np_values = np.array(values.to_pylist(), dtype=object)
+        np_values = values.to_numpy(zero_copy_only=False).astype(object, copy=False)
     else:
         np_values = values.to_numpy(zero_copy_only=False)
     valid = arr.is_valid().to_numpy(zero_copy_only=False)
     return [np_values[offsets[i] : offsets[i + 1]].copy() if valid[i] else None for i in range(len(arr))]
 
 
-def _build(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
+@functools.lru_cache(maxsize=None)
+def _fields(cls: type) -> tuple[tuple[str, type, bool], ...]:
+    """(name, type, optional?) of each field of the dataclass ``cls`` (resolved once per class)."""
     hints = typing.get_type_hints(cls)
+    return tuple((f.name, *_unwrap_optional(hints[f.name])) for f in dataclasses.fields(cls))
+
+
+def _build(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        tp, optional = _unwrap_optional(hints[f.name])
-        path = f"{prefix}{f.name}"
+    for name, tp, optional in _fields(cls):
+        path = f"{prefix}{name}"
         if dataclasses.is_dataclass(tp):
             if optional and values.get(("__null__", path), False):
-                kwargs[f.name] = None
+                kwargs[name] = None
             else:
-                kwargs[f.name] = _build(tp, values, path + ".")
+                kwargs[name] = _build(tp, values, path + ".")
         else:
-            kwargs[f.name] = values[path]
+            kwargs[name] = values[path]
     return cls(**kwargs)
 
 
