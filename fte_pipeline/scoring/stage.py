@@ -22,7 +22,8 @@ candidates in expand order:
 
 The manifest summary's ``human_dac_per_source`` gives, per source dataset and drivable-area provenance
 (:mod:`fte_pipeline.scene.provenance`), the fraction of scenes whose logged GT passes DAC (unfiltered
-``dac_v1``); below 1 it points at map defects rather than bad driving.
+``dac_v1``); below 1 it points at map defects rather than bad driving. The summary's means come from each
+shard's exact metric sums (its stats' ``metric_sums``), so ``finalize`` reads no shard back.
 
 With ``scene_cache`` (default), each scored scene's scorer structures (map indices, observations, both
 PDM-Closed references, baseline metrics) are also written to ``cache/<hash of token>.scene``
