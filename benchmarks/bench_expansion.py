@@ -55,11 +55,11 @@ from fte_pipeline.selection.stage import SelectConfig, select_rows  # noqa: E402
 
 SAMPLERS = {
     "ddim": {"sampler": "ddim", "k": 32, "k_inter": 32, "noise_scales": [1.0, 1.5]},
-    "search": {"sampler": "search"},  # the stage defaults: rounds of 32 + 16 + 16
+    "search": {"sampler": "search"},  # the stage defaults (stages/expand.yaml)
 }
 
 
-SHARED_SOURCES = ("av2:data/av2/sensor", "av2_motion:data/av2/motion_forecasting", "scenarionet:data/nuscenes_mini_scenarionet")
+SHARED_SOURCES = ("av2:av2/sensor", "av2_motion:av2/motion_forecasting", "scenarionet:nuscenes_mini_scenarionet")
 
 
 def _ingest_shared(runs_root: Path, name: str, shared: Path) -> None:
