@@ -10,6 +10,7 @@ map_radius: 100.0
 agent_radius: 60.0
 camera_windows: true
 logs_per_shard: 1
+parts_per_log: 1
 navsim_scene_filter: ""
 navsim_maps_root: ""
 navsim_sensor_root: ""

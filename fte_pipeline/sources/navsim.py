@@ -54,6 +54,7 @@ from fte_pipeline.sources.nuplan_map import NuPlanMap, load_map, maps_root
 from fte_pipeline.sources.nuplan_route import navsim_route
 from fte_pipeline.sources.nuscenes_camera import jpeg_size
 from fte_pipeline.sources.route import build_route
+from fte_pipeline.sources.windowing import part_range
 
 LICENSE = "CC BY-NC-SA 4.0 (nuPlan / OpenScene terms of use)"
 #: nuplan-devkit ``get_pacifica_parameters``: length, width, height (m) and rear axle -> box centre (m).
@@ -371,7 +372,8 @@ class NavsimAdapter(SourceAdapter):
         windows = select_windows(frames, self.scene_filter)
         if self._limit():
             windows = windows[: _budgets(str(item.parent), self.scene_filter, self._limit()).get(str(item), 0)]
-        if not windows:
+        mine = part_range(len(windows), config.part, config.parts)
+        if not mine:
             return [], []
         location = str(frames[windows[0][0] + T0_FRAME]["map_location"])
         nmap = load_map(maps_root(self.options.maps_root), location)
@@ -390,7 +392,7 @@ class NavsimAdapter(SourceAdapter):
                 per_frame[k] = (pose, *_frame_boxes(frames[k], pose, item, str(frames[k]["token"])))
             return per_frame[k]
 
-        for start, token in windows:
+        for start, token in windows[mine.start : mine.stop]:
             window = frames[start : start + num]
             if str(window[T0_FRAME]["map_location"]) != location:
                 failures.append(Failure(str(item), f"map_location changes within the log ({location!r} -> {window[T0_FRAME]['map_location']!r})", token, "map_location"))
@@ -404,7 +406,9 @@ class NavsimAdapter(SourceAdapter):
                 continue
             scenes.append(scene)
             failures += dropped
-        failures += [f for k in sorted(per_frame) for f in per_frame[k][2]]  # dropped boxes, once per frame
+        # dropped boxes, once per frame: by the part of the frame's first window (windows are sorted by start)
+        owned = windows[mine.start - 1][0] + num if mine.start else 0
+        failures += [f for k in sorted(per_frame) if k >= owned for f in per_frame[k][2]]
         return scenes, failures
 
 

@@ -1,12 +1,15 @@
 """The ``ingest`` stage: raw driving logs of every configured source -> canonical scene shards.
 
 Planning lists each source's raw items (``SourceAdapter.discover``, sorted) and groups
-``logs_per_shard`` consecutive items of one source into a task; task ``i`` of ``N`` writes
+``logs_per_shard`` consecutive items of one source into a task, or splits each item into
+``parts_per_log`` tasks (part ``k`` of a log builds the contiguous ``k``-th share of its windows,
+:func:`~fte_pipeline.sources.windowing.part_range`; planning reads no log). Task ``i`` of ``N`` writes
 ``scenes-0000i-of-0000N.parquet`` (one row per scene, the codec of docs/data-model.md). A task
 loads each item into a :class:`~fte_pipeline.sources.base.Recording`, cuts its windows
 (:mod:`fte_pipeline.sources.windowing`) and validates every scene. Bad input never stops the run:
 an unreadable item, an unusable window or a scene failing validation is skipped and recorded as
-a ``Failure`` naming the file, scene and field; a bad agent is dropped and its scene kept.
+a ``Failure`` naming the file, scene and field; a bad agent is dropped and its scene kept. A failure
+of a whole item is recorded by its part 0 only (every part reads the item and fails alike).
 """
 
 from __future__ import annotations
@@ -56,6 +59,13 @@ class IngestConfig:
         metadata={"help": "also cut a scene at every camera frame lacking the full 1.5 s history (history extrapolated)"},
     )
     logs_per_shard: int = field(default=1, metadata={"help": "raw logs (items) per output shard / task"})
+    parts_per_log: int = field(
+        default=1,
+        metadata={
+            "help": "split every raw log into this many tasks / shards, each building a contiguous share of the log's "
+            "windows (same scenes as 1, in finer shards; each part re-reads its log); needs logs_per_shard 1"
+        },
+    )
     navsim_scene_filter: str = field(
         default="",
         metadata={
@@ -105,9 +115,11 @@ def resolve_root(root: str) -> Path:
     return (REPO_ROOT / path).resolve()
 
 
-def window_config(config: IngestConfig) -> WindowConfig:
+def window_config(config: IngestConfig, part: int = 0) -> WindowConfig:
+    """The windowing options of ``config`` for part ``part`` of each log."""
     return WindowConfig(
-        stride_s=config.stride_s, map_radius=config.map_radius, agent_radius=config.agent_radius, camera_windows=config.camera_windows
+        stride_s=config.stride_s, map_radius=config.map_radius, agent_radius=config.agent_radius,
+        camera_windows=config.camera_windows, parts=config.parts_per_log, part=part,
     )
 
 
@@ -138,8 +150,12 @@ class IngestStage(Stage):
     description = "real driving logs (AV2, ScenarioNet, ...) -> canonical NAVSIM-style scene shards"
 
     def plan(self, config: IngestConfig, ctx: RunContext) -> list[ShardTask]:
-        if config.logs_per_shard < 1:
-            raise ValueError(f"ingest.logs_per_shard must be >= 1, got {config.logs_per_shard}")
+        if config.logs_per_shard < 1 or config.parts_per_log < 1:
+            raise ValueError(f"ingest.logs_per_shard and parts_per_log must be >= 1, got {config.logs_per_shard} "
+                             f"and {config.parts_per_log}")
+        if config.logs_per_shard > 1 and config.parts_per_log > 1:
+            raise ValueError(f"ingest: logs_per_shard={config.logs_per_shard} groups logs into shards and "
+                             f"parts_per_log={config.parts_per_log} splits them; set one of them to 1")
         groups: list[tuple[str, list[Path]]] = []
         for spec in parse_sources(config.sources):
             adapter = get_adapter(spec.type)
@@ -151,7 +167,7 @@ class IngestStage(Stage):
             if not items:
                 raise FileNotFoundError(f"ingest source {spec.type!r}: no raw logs found below {root}")
             for k in range(0, len(items), config.logs_per_shard):
-                groups.append((spec.type, list(items[k : k + config.logs_per_shard])))
+                groups += [(spec.type, list(items[k : k + config.logs_per_shard]))] * config.parts_per_log
         n = len(groups)
         return [
             ShardTask(i, n, {kind: items}, output=f"{self.output_prefix}-{i:05d}-of-{n:05d}.parquet")
@@ -162,17 +178,19 @@ class IngestStage(Stage):
         ((kind, items),) = task.inputs.items()
         adapter = get_adapter(kind)
         adapter.configure(config)
-        wcfg = window_config(config)
+        part = task.index % config.parts_per_log  # plan() lays out each log's parts 0 ... P - 1 consecutively
+        wcfg = window_config(config, part)
         scenes: list[Scene] = []
         failures: list[Failure] = []
         for item in ctx.progress(items, desc=f"ingest {kind} [{task.index + 1}/{task.num_tasks}]", unit="log"):
             try:
                 built, dropped = adapter.build_scenes(Path(item), wcfg)
-            except SourceError as exc:
-                failures.append(Failure(exc.source, exc.detail, exc.scene, exc.field))
-                continue
-            except Exception as exc:  # any other defect of this item's data: record it, go on with the rest
-                failures.append(Failure(str(item), f"{type(exc).__name__}: {exc}"))
+            except Exception as exc:  # a defect of this item's data: record it (once per item), go on with the rest
+                if part == 0:
+                    failures.append(Failure(exc.source, exc.detail, exc.scene, exc.field) if isinstance(exc, SourceError)
+                                    else Failure(str(item), f"{type(exc).__name__}: {exc}"))
+                else:
+                    ctx.logger().warning("ingest: %s part %d: %s (recorded by part 0)", item, part, exc)
                 continue
             failures.extend(dropped)
             for scene in built:
@@ -188,8 +206,9 @@ class IngestStage(Stage):
             stats={
                 "scenes_per_source": dict(sorted(Counter(s.source for s in scenes).items())),
                 "licenses": dict(sorted({s.source: s.license for s in scenes}.items())),
-                "logs": len(items),
+                "logs": len(items) if part == 0 else 0,
                 "rows": len(scenes),
+                **({"part": [part, config.parts_per_log]} if config.parts_per_log > 1 else {}),
             },
         )
 

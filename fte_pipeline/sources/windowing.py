@@ -62,12 +62,27 @@ class WindowConfig:
         map_radius: metres around the ego t0 position within which map objects are kept.
         agent_radius: metres; an object is kept if within this distance of the ego at any window step.
         camera_windows: also cut a window at every camera frame that lacks the full 1.5 s history.
+        parts: split each log's windows into this many contiguous parts (ingest's ``parts_per_log``).
+        part: which part (0 ... parts - 1) to build; see :func:`part_range`.
     """
 
     stride_s: float = 0.5
     map_radius: float = 100.0
     agent_radius: float = 60.0
     camera_windows: bool = True
+    parts: int = 1
+    part: int = 0
+
+
+def part_range(num_windows: int, part: int, parts: int) -> range:
+    """Indices ``w`` (in a log's window order) of part ``part`` of ``parts``: those with ``w * parts // num_windows == part``.
+
+    Contiguous, and the parts 0 ... parts - 1 together cover ``range(num_windows)`` once, in order; a part
+    is empty when the log has fewer windows than parts.
+    """
+    if not 0 <= part < parts:
+        raise ValueError(f"window part {part} is not in 0 ... {parts - 1}")
+    return range(-(-part * num_windows // parts), -(-(part + 1) * num_windows // parts))
 
 
 def scene_token(source: str, log_id: str, timestamp_us: int) -> str:
@@ -252,7 +267,7 @@ def build_scene(rec: Recording, t0: int, config: WindowConfig) -> tuple[Scene, l
 
 
 def cut_windows(rec: Recording, config: WindowConfig | None = None) -> tuple[list[Scene], list[Failure]]:
-    """All scenes of a recording (in time order) and the per-scene failures.
+    """The scenes of a recording (in time order; only part ``config.part`` of its windows) and the per-scene failures.
 
     A window that cannot be built is skipped with a ``Failure`` naming ``rec.origin_file``, the scene
     token and the field; the other windows go on. Raises ``SourceError`` only for a malformed recording.
@@ -261,7 +276,9 @@ def cut_windows(rec: Recording, config: WindowConfig | None = None) -> tuple[lis
     _check_recording(rec)
     camera_steps = sorted(rec.cameras) if config.camera_windows else []
     scenes, failures = [], []
-    for t0 in window_starts(rec.num_steps, config.stride_s, camera_steps):
+    starts = window_starts(rec.num_steps, config.stride_s, camera_steps)
+    for w in part_range(len(starts), config.part, config.parts):
+        t0 = starts[w]
         try:
             scene, dropped = build_scene(rec, t0, config)
         except SourceError as exc:
