@@ -233,7 +233,7 @@ def main() -> None:
             cand = frame[frame.kind != "human"]
             ok = (cand.pdms > 0.95) & (cand.pdms >= cand.token.map(frame[frame.kind == "human"].set_index("token").pdms))
             print(f"# search: {stats.get('groups')} groups, widened {stats.get('widened_groups')}, stopped {stats.get('stopped_groups')}; "
-                  f"samples / pass share by round: {dict(zip(*np.unique(cand['round'], return_counts=True)))} / "
+                  f"samples / pass share by round: {cand['round'].value_counts().sort_index().to_dict()} / "
                   f"{ok.groupby(cand['round']).mean().round(2).to_dict()}")
             if args.pictures:
                 pictures(Path(args.pictures), frame, scenes, run)
