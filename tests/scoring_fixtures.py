@@ -133,3 +133,22 @@ def make_scene(
 def straight(speed: float, lateral: float = 0.0) -> np.ndarray:
     """(8, 3) constant-speed trajectory along x at lateral offset y."""
     return np.stack([speed * EGO_FUTURE_TIMES, np.full(8, lateral), np.zeros(8)], 1)
+
+
+def sample_av2_windows(count: int, stride_parts: int, per_log: int | None = None) -> list:
+    """Up to ``count`` real scenes of the bundled AV2 logs: every (windows // stride_parts)-th window of each log,
+    at most ``per_log`` per log; [] where the sample is absent."""
+    from pathlib import Path
+
+    from fte_pipeline.sources.registry import get_adapter
+    from fte_pipeline.sources.windowing import cut_windows
+
+    root = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
+    if not root.exists():
+        return []
+    adapter = get_adapter("av2")
+    scenes = []
+    for item in adapter.discover(root):
+        got = cut_windows(adapter.load(item))[0]
+        scenes += got[:: max(1, len(got) // stride_parts)][:per_log]
+    return scenes[:count]

@@ -5,7 +5,6 @@ that reach the red-light, collision, history and extended-comfort branches, with
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,23 +14,7 @@ from fte_pipeline.scoring.aggregate import columns_from_raw
 from fte_pipeline.scoring.api import SCORE_COLUMNS, ScorerConfig, _baselines, scene_context, score_columns
 from fte_pipeline.scoring.metrics.evaluate import raw_metrics
 from fte_pipeline.scoring.pdm_closed import _forecast_context, pdm_closed_proposals
-from scoring_fixtures import agent_track, make_scene
-
-SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
-
-
-def _sample_scenes(count: int):
-    if not SAMPLE.exists():
-        return []
-    from fte_pipeline.sources.registry import get_adapter
-    from fte_pipeline.sources.windowing import cut_windows
-
-    adapter = get_adapter("av2")
-    scenes = []
-    for item in adapter.discover(SAMPLE):
-        got = cut_windows(adapter.load(item))[0]
-        scenes += got[:: max(1, len(got) // 3)]
-    return scenes[:count]
+from scoring_fixtures import agent_track, make_scene, sample_av2_windows
 
 
 def _constructed_scenes():
@@ -73,7 +56,7 @@ def _numpy_columns(scene, cands, config, previous=None):
 @pytest.mark.parametrize("config", [ScorerConfig(), ScorerConfig(human_penalty_filter=False)], ids=["filter", "raw"])
 def test_fused_columns_equal_the_numpy_path_bit_for_bit(config):
     rng = np.random.default_rng(11)
-    scenes = _constructed_scenes() + _sample_scenes(6)
+    scenes = _constructed_scenes() + sample_av2_windows(6, 3)
     checked = 0
     for scene in scenes:
         cands = _candidates(scene, 24, rng)
@@ -104,7 +87,7 @@ def test_fused_extended_comfort_and_history_equal_the_numpy_path():
 def test_fused_raw_metrics_of_pdm_closed_proposals_equal_raw_metrics():
     """The cold path scores PDM-Closed's 15 proposals on the forecast (red lights held) with the fused kernel."""
     config = ScorerConfig()
-    for scene in _constructed_scenes() + _sample_scenes(3):
+    for scene in _constructed_scenes() + sample_av2_windows(3, 3):
         ctx = scene_context(scene, config)
         proposals = pdm_closed_proposals(ctx, config)
         forecast = _forecast_context(ctx)
@@ -120,7 +103,7 @@ def test_fused_kernel_reaches_red_lights_and_collisions():
     their EP / PDMS take many values."""
     rng = np.random.default_rng(11)
     got = [score_columns(s, _candidates(s, 24, rng), config=ScorerConfig(human_penalty_filter=False))
-           for s in _constructed_scenes() + _sample_scenes(6)]
+           for s in _constructed_scenes() + sample_av2_windows(6, 3)]
     cols = {name: np.concatenate([g[name][g["valid"]] for g in got]) for name in SCORE_COLUMNS}
     for name in ("tlc", "nc", "ttc", "dac", "c", "hc"):
         assert (cols[name] < 1.0).any() and (cols[name] == 1.0).any(), name

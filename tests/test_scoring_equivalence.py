@@ -10,7 +10,6 @@ points; docs/scoring.md reports a larger offline run (2,940 rollouts).
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,24 +20,9 @@ from fte_pipeline.scoring.api import ScorerConfig, scene_context
 from fte_pipeline.scoring.map_index import PolygonIndex
 from fte_pipeline.scoring.metrics.evaluate import raw_metrics
 from fte_pipeline.scoring.reference_scorer import reference_raw_metrics, simulate_one
-from scoring_fixtures import agent_track, make_scene
+from scoring_fixtures import agent_track, make_scene, sample_av2_windows
 
-SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
 BINARY = ("dac", "ddc", "ddc_v1", "nc", "nc_v1", "ttc", "ttc_v1", "tlc", "lk", "c", "hc")
-
-
-def _real_scenes(count: int):
-    if not SAMPLE.exists():
-        return []
-    from fte_pipeline.sources.registry import get_adapter
-    from fte_pipeline.sources.windowing import cut_windows
-
-    adapter = get_adapter("av2")
-    scenes = []
-    for item in adapter.discover(SAMPLE):
-        got = cut_windows(adapter.load(item))[0]
-        scenes += got[:: max(1, len(got) // count)][: count // 2 + 1]
-    return scenes[:count]
 
 
 def _busy_scene():
@@ -127,7 +111,7 @@ def test_map_index_matches_shapely_on_many_points():
 def test_metrics_match_reference(which):
     rng = np.random.default_rng(2)
     config = ScorerConfig()
-    scenes = [_busy_scene()] if which == "busy" else _real_scenes(3)
+    scenes = [_busy_scene()] if which == "busy" else sample_av2_windows(3, 3, 2)
     if not scenes:
         pytest.skip("data/sample/av2 not present")
     per_scene = 100 if which == "busy" else 50
