@@ -14,6 +14,25 @@ def navsim_fixture(tmp_path_factory) -> NavsimFixture:
     return build_navsim_fixture(tmp_path_factory.mktemp("navsim"))
 
 
+@pytest.fixture
+def kill_ingest_task(monkeypatch):
+    """``undo = kill_ingest_task(i)``: ingest task ``i`` raises, as if its worker were killed, until ``undo()``."""
+    from fte_pipeline.sources.stage import IngestStage
+
+    original = IngestStage.run_shard
+
+    def kill(index: int):
+        def dies(self, task, config, ctx):
+            if task.index == index:
+                raise RuntimeError(f"simulated kill of ingest task {index}")
+            return original(self, task, config, ctx)
+
+        monkeypatch.setattr(IngestStage, "run_shard", dies)
+        return lambda: monkeypatch.setattr(IngestStage, "run_shard", original)
+
+    return kill
+
+
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory):
     """The whole pipeline run locally on the bundled sample (FAST options): (run folder, manifests by stage).

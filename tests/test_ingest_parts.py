@@ -14,7 +14,7 @@ from fte_pipeline.runner.atomic import file_sha256
 from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.sources.navsim import NavsimAdapter
-from fte_pipeline.sources.stage import IngestConfig, IngestStage, window_config
+from fte_pipeline.sources.stage import IngestConfig, window_config
 from fte_pipeline.sources.windowing import part_range
 
 from navsim_fixtures import write_log
@@ -116,21 +116,14 @@ def test_every_downstream_stage_runs_on_the_finer_shards_and_passes_empty_ones(t
     assert rl == len(tokens)
 
 
-def test_resume_after_lost_part_and_failed_part(runs, tmp_path, monkeypatch):
+def test_resume_after_lost_part_and_failed_part(runs, tmp_path, kill_ingest_task):
     run3, _ = runs[3]
     expected = {p.name: file_sha256(p) for p in sorted((run3 / "ingest").glob("scenes-*.parquet"))}
     run = tmp_path / "run"
-    original = IngestStage.run_shard
-
-    def dies_on_part_two(self, task, config, ctx):
-        if task.index == 4:
-            raise RuntimeError("killed")
-        return original(self, task, config, ctx)
-
-    monkeypatch.setattr(IngestStage, "run_shard", dies_on_part_two)
+    revive = kill_ingest_task(4)  # part 2 of the second log
     first = _ingest(run, 3)
     assert first["shards"]["scenes-00004-of-00012.parquet"]["status"] == "failed"
-    monkeypatch.setattr(IngestStage, "run_shard", original)
+    revive()
     (run / "ingest" / "scenes-00007-of-00012.parquet").unlink()
     again = _ingest(run, 3)
     redone = sorted(n for n, e in again["shards"].items() if not e.get("skipped"))

@@ -16,7 +16,7 @@ from fte_pipeline.cli import main as cli_main
 from fte_pipeline.runner.atomic import file_sha256
 from fte_pipeline.runner.executor import run_stage
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
-from fte_pipeline.sources.stage import IngestConfig, IngestStage, parse_sources
+from fte_pipeline.sources.stage import IngestConfig, parse_sources
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_AV2 = REPO / "data" / "sample" / "av2"
@@ -71,22 +71,15 @@ def test_two_ingests_are_byte_identical_and_rerun_skips(clean_run, tmp_path):
     assert again["summary"]["scenes_per_source"] == {"av2": 38}
 
 
-def test_resume_after_lost_shard_and_failed_task(clean_run, tmp_path, monkeypatch):
+def test_resume_after_lost_shard_and_failed_task(clean_run, tmp_path, kill_ingest_task):
     run_dir, _ = clean_run
     expected = _shards(run_dir)
     resumed = tmp_path / "resumed"
-    original = IngestStage.run_shard
-
-    def dies_on_second(self, task, config, ctx):
-        if task.index == 1:
-            raise RuntimeError("simulated kill")
-        return original(self, task, config, ctx)
-
-    monkeypatch.setattr(IngestStage, "run_shard", dies_on_second)
+    revive = kill_ingest_task(1)
     first = _run(resumed)
     assert first["status"] == "failed" and "summary" not in first
     assert list(_shards(resumed)) == ["scenes-00000-of-00002.parquet"]
-    monkeypatch.setattr(IngestStage, "run_shard", original)
+    revive()
     second = _run(resumed)
     assert second["status"] == "complete"
     assert second["shards"]["scenes-00000-of-00002.parquet"].get("skipped")
