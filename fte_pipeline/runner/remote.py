@@ -26,15 +26,18 @@ def _rel(path: Path, run_dir: Path) -> str | None:
         return None
 
 
-def _pull_tree(store: ObjectStore, rel: str, local: Path, want: str | None) -> None:
-    """Makes ``local`` hold the object (or every object below the prefix) ``rel``, unless it already hashes to ``want``."""
+def _pull_tree(store: ObjectStore, rel: str, local: Path, want: str | None) -> bool:
+    """Makes ``local`` hold the object (or every object below the prefix) ``rel``, unless it already hashes to ``want``.
+
+    Returns whether it downloaded (False: the local copy already had the wanted hash).
+    """
     if want is not None and local.exists() and tree_sha256(local) == want:
-        return
+        return False
     if store.is_file(rel):
         if local.is_dir():
             shutil.rmtree(local)
         store.get(rel, local)
-        return
+        return True
     files = store.list_files(rel)
     if not files:
         raise FileNotFoundError(f"{store.uri}/{rel}: no such object or prefix in the store")
@@ -43,6 +46,7 @@ def _pull_tree(store: ObjectStore, rel: str, local: Path, want: str | None) -> N
     shutil.rmtree(local, ignore_errors=True)
     for f in files:
         store.get(f, local / f[len(rel) + 1:])
+    return True
 
 
 def pull_manifests(store: ObjectStore, run_dir: Path, stages: Iterable[str]) -> None:
@@ -79,9 +83,10 @@ def pull_inputs(store: ObjectStore, run_dir: Path, task: ShardTask, hashes: dict
             if rel is None:
                 continue  # a file outside the run (raw logs, a token list): read where it is
             want = hashes[name][i] if hashes else None
-            _pull_tree(store, rel, Path(path), want)
+            if not _pull_tree(store, rel, Path(path), want) or want is None:
+                continue  # already held with the planned hash, or nothing to check against
             got = tree_sha256(path)
-            if want is not None and got != want:
+            if got != want:
                 raise UpstreamMismatchError(
                     f"{store.uri}/{rel}: content differs from what the driver planned with (sha256 {got[:12]} != "
                     f"{want[:12]}: rewritten while this stage ran); re-run the stage"
