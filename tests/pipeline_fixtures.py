@@ -56,9 +56,20 @@ def cli_flags(stage: str) -> list[str]:
     return out
 
 
-def run_pipeline(run: Any, stages=tuple(STAGES), **kwargs) -> dict[str, dict]:
-    """Runs ``stages`` in order on ``run`` (a folder or a store URI) with the FAST options; returns the manifests."""
-    return {name: run_stage(name, run, FAST.get(name), show_progress=False, **kwargs) for name in stages}
+def run_pipeline(run: Any, stages=tuple(STAGES), options: dict[str, dict] | None = None, **kwargs) -> dict[str, dict]:
+    """Runs ``stages`` in order on ``run`` (a folder or a store URI) with the FAST options (``options``: more, per
+    stage); returns the manifests."""
+    extra = options or {}
+    return {name: run_stage(name, run, {**FAST.get(name, {}), **extra.get(name, {})}, show_progress=False, **kwargs)
+            for name in stages}
+
+
+def upload_tree(local: Path, uri: str) -> str:
+    """Uploads every file below the folder ``local`` to the store prefix ``uri`` (same relative keys); returns ``uri``."""
+    store = ObjectStore(uri)
+    for path in sorted(p for p in Path(local).rglob("*") if p.is_file()):
+        store.put(path, path.relative_to(local).as_posix())
+    return uri
 
 
 def _is_output(rel: str) -> bool:

@@ -1,7 +1,8 @@
 """Runs on an object store: the demo pipeline with ``--runs-root s3://…`` against a real S3 API on loopback (moto).
 
-The store run is killed in the middle of a stage (while an output is half uploaded) and resumed; its shards must be
-byte-identical to the local run's, with no shard done twice and no temporary object taken for an output.
+The store run reads its raw logs from the store too (the bundled sample uploaded, ``--sources av2:s3://…``). It is
+killed in the middle of a stage (while an output is half uploaded) and resumed; its shards must be byte-identical
+to the local run's, with no shard done twice and no temporary object taken for an output.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from fte_pipeline.runner.lock import StageLockedError, read_store_lock, store_lo
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.storage import ObjectStore, join_uri
 from pipeline_fixtures import (
-    DIE_DURING_UPLOAD, FAST, cli_flags, output_hashes, recorded_hashes, run_pipeline, store_manifest,
+    DIE_DURING_UPLOAD, FAST, cli_flags, output_hashes, recorded_hashes, run_pipeline, store_manifest, upload_tree,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,9 +58,12 @@ def test_killed_store_run_resumes_byte_identical_to_the_local_run(demo_run, moto
     monkeypatch.setenv("FTE_SCRATCH", str(scratch))
     run = moto_s3.uri("runs", local_run.name)  # same run name: the export's dataset card names the run
     store = ObjectStore(run)
+    raw = upload_tree(REPO / "data" / "sample", moto_s3.uri("raw-sample"))  # the local run's sources, on the store
+    on_store = {"ingest": {"sources": [f"av2:{raw}/av2", f"scenarionet:{raw}/nuscenes"]}}
     stages = list(STAGES)
     cut = stages.index("score")
-    before = run_pipeline(run, stages[:cut])
+    before = run_pipeline(run, stages[:cut], on_store)
+    assert before["ingest"]["num_rows"] == local_manifests["ingest"]["num_rows"] and not before["ingest"]["failures"]
 
     # the score stage dies while its third shard is half uploaded
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
@@ -95,5 +99,69 @@ def test_killed_store_run_resumes_byte_identical_to_the_local_run(demo_run, moto
         assert recorded_hashes(store_manifest(store, name)) == recorded_hashes(local_manifests[name]), name
 
     # a second pass over the store run skips every shard
-    again = run_pipeline(run)
+    again = run_pipeline(run, options=on_store)
     assert all(e.get("skipped") for m in again.values() for e in m["shards"].values())
+
+
+def test_report_and_scorer_server_read_a_store_run(demo_run, moto_s3, tmp_path, monkeypatch):
+    """``fte report`` and ``fte serve-scorer`` with ``--runs-root s3://…``: the demo run uploaded to the store (every
+    manifest, the shards the two read, two scene-cache entries) gives the local run's summary and scores."""
+    import json
+    import socket
+    import time
+    import urllib.request
+
+    from fte_pipeline.runner.report import READ_STAGES, collect_summary
+    from fte_pipeline.scene.io import read_scene_tokens
+    from fte_pipeline.scoring import scene_cache
+    from fte_pipeline.scoring.server import SceneStore, ScoringService, scene_shards
+
+    local_run, _ = demo_run
+    scratch = tmp_path / "scratch"
+    monkeypatch.setenv("FTE_SCRATCH", str(scratch))
+    run = moto_s3.uri("served", local_run.name)
+    store = ObjectStore(run)
+    for path in sorted(p for p in local_run.rglob("*") if p.is_file()):
+        rel = path.relative_to(local_run).as_posix()
+        if path.name == "_manifest.json" or (rel.split("/")[0] in READ_STAGES and "/cache/" not in rel and "/" in rel):
+            store.put(path, rel)
+    tokens = sorted(read_scene_tokens(scene_shards(local_run)[0]))[:3]
+    for token in tokens[:2]:
+        entry = scene_cache.cache_path(local_run / "score" / "cache", token)
+        store.put(entry, entry.relative_to(local_run).as_posix())
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    fte = [sys.executable, "-m", "fte_pipeline.cli"]
+    report = subprocess.run([*fte, "report", "--runs-root", moto_s3.uri("served"), "--run", local_run.name],
+                            env=env, capture_output=True, text=True, timeout=300)
+    assert report.returncode == 0, report.stderr[-2000:]
+    assert f"report: {run}/report/report.md" in report.stdout
+    assert json.loads(store.read_bytes("report/summary.json")) == json.loads(json.dumps(collect_summary(local_run)))
+    assert store.is_file("report/report.md") and store.is_file("report/pdms_hist.png")
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([*fte, "serve-scorer", "--runs-root", moto_s3.uri("served"), "--run", local_run.name,
+                               "--port", str(port), "--workers", "1", "--log-level", "WARNING"], env=env)
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=5).read()
+                break
+            except OSError:
+                assert server.poll() is None and time.time() < deadline, "server did not come up"
+                time.sleep(0.2)
+        local = ScoringService(SceneStore(scene_shards(local_run)), cache_dir=local_run / "score" / "cache")
+        poses = [[1.0 * k, 0.05 * k, 0.0] for k in range(1, 9)]
+        for token in tokens:  # two answered from the pulled scene cache, one built from the pulled scenes
+            body = json.dumps({"token": token, "poses": poses}).encode()
+            request = urllib.request.Request(f"http://127.0.0.1:{port}/score", data=body, headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(request, timeout=60) as response:
+                assert response.read() == local.score(body, group=False), token
+    finally:
+        server.terminate()
+        assert server.wait(timeout=20) in (0, -15)
+    cached = sorted(p.name for p in scratch.rglob("score/cache/*") if p.is_file())
+    assert cached == sorted(scene_cache.cache_path(local_run, t).name for t in tokens[:2])

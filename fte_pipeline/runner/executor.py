@@ -33,7 +33,7 @@ from fte_pipeline.runner.manifest import (
     MANIFEST_NAME, UpstreamMismatchError, load_manifest, manifest_path, recorded_hashes, task_key,
 )
 from fte_pipeline.runner.registry import STAGES, load_stage
-from fte_pipeline.runner.storage import ObjectStore, is_uri, scratch_run_dir
+from fte_pipeline.runner.storage import ObjectStore, is_uri, scratch_run_dir, uri_fingerprint
 from fte_pipeline.runner.stage import RunContext, ShardTask, Stage, config_to_dict
 
 log = logging.getLogger("fte.runner")
@@ -43,14 +43,16 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def _input_hashes(task: ShardTask, cache: dict[Path, str]) -> dict[str, list[str]]:
+def _input_hashes(task: ShardTask, cache: dict[Path | str, str], stores: dict[str, ObjectStore]) -> dict[str, list[str]]:
+    """Per input name, the sha256 of each input file (folder: its tree); an object-store input (a URI, e.g. a raw
+    log read by ingest) by its listing's fingerprint (sizes and ETags, nothing downloaded)."""
     out = {}
     for name, paths in sorted(task.inputs.items()):
         hashes = []
         for p in paths:
-            p = Path(p)
+            p = str(p) if is_uri(p) else Path(p)
             if p not in cache:
-                cache[p] = tree_sha256(p)
+                cache[p] = uri_fingerprint(p, stores) if isinstance(p, str) else tree_sha256(p)
             hashes.append(cache[p])
         out[name] = hashes
     return out
@@ -256,7 +258,8 @@ def _run_locked(
     expected = _upstream_expected(stage, ctx, store)
     previous = None if force else load_manifest(ctx.stage_dir)
     old_shards = (previous or {}).get("shards", {})
-    hash_cache: dict[Path, str] = {}
+    hash_cache: dict[Path | str, str] = {}
+    stores: dict[str, ObjectStore] = {}
     manifest: dict[str, Any] = {
         "stage": stage_cls.name,
         "kind": stage.kind,
@@ -276,7 +279,7 @@ def _run_locked(
     keys: dict[int, str] = {}
     task_hashes: dict[int, dict[str, list[str]]] = {}
     for task in tasks:
-        hashes = task_hashes[task.index] = _input_hashes(task, hash_cache)
+        hashes = task_hashes[task.index] = _input_hashes(task, hash_cache, stores)
         _verify_inputs(task, hashes, expected)
         key = keys[task.index] = task_key(cfg_hash, hashes, __version__)
         name = _entry_name(stage, task)

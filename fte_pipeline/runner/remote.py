@@ -14,12 +14,15 @@ from typing import Any, Iterable
 
 from fte_pipeline.runner.atomic import atomic_write_bytes, tree_sha256
 from fte_pipeline.runner.manifest import MANIFEST_NAME, UpstreamMismatchError, load_manifest
+from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.stage import ShardTask
-from fte_pipeline.runner.storage import ObjectStore
+from fte_pipeline.runner.storage import ObjectStore, is_uri, scratch_run_dir
 
 
-def _rel(path: Path, run_dir: Path) -> str | None:
-    """``path`` relative to ``run_dir`` as a store path, or None when it lies outside the run."""
+def _rel(path: Path | str, run_dir: Path) -> str | None:
+    """``path`` relative to ``run_dir`` as a store path, or None when it lies outside the run (or is a URI)."""
+    if is_uri(path):
+        return None
     try:
         return Path(path).relative_to(run_dir).as_posix()
     except ValueError:
@@ -75,11 +78,28 @@ def pull_outputs(store: ObjectStore, run_dir: Path, stage: str) -> None:
             _pull_tree(store, f"{stage}/{name}", run_dir / stage / name, sha if isinstance(sha, str) else None)
 
 
+def pull_run(uri: str, stages: Iterable[str], folders: Iterable[str] = ()) -> Path:
+    """This node's scratch copy of the run at ``uri`` for a command that reads it (``fte report``, ``serve-scorer``):
+    every stage's manifest, the done outputs of ``stages`` and every object below the run's ``folders``; returns the
+    copy's folder. Raises FileNotFoundError when the store holds no manifest of ``stages``."""
+    store = ObjectStore(uri)
+    run_dir = scratch_run_dir(store.uri)
+    stages = list(stages)
+    pull_manifests(store, run_dir, list(dict.fromkeys([*STAGES, *stages])))
+    if not any((run_dir / stage / MANIFEST_NAME).is_file() for stage in stages):
+        raise FileNotFoundError(f"{store.uri}: no run there (no manifest of {', '.join(stages)} in the store)")
+    for stage in stages:
+        pull_outputs(store, run_dir, stage)
+    for folder in folders:
+        store.mirror(folder, run_dir / folder)
+    return run_dir
+
+
 def pull_inputs(store: ObjectStore, run_dir: Path, task: ShardTask, hashes: dict[str, list[str]] | None) -> None:
     """Fetches the task's inputs that lie inside the run; raises UpstreamMismatchError if one hashes otherwise than planned."""
     for name, paths in sorted(task.inputs.items()):
         for i, path in enumerate(paths):
-            rel = _rel(Path(path), run_dir)
+            rel = _rel(path, run_dir)
             if rel is None:
                 continue  # a file outside the run (raw logs, a token list): read where it is
             want = hashes[name][i] if hashes else None
@@ -97,7 +117,7 @@ def relocate(task: ShardTask, old_run: Path, new_run: Path) -> ShardTask:
     """``task`` with its in-run input paths moved from ``old_run`` to ``new_run`` (another node's scratch)."""
     inputs = {}
     for name, paths in task.inputs.items():
-        inputs[name] = [new_run / rel if (rel := _rel(Path(p), old_run)) is not None else Path(p) for p in paths]
+        inputs[name] = [new_run / rel if (rel := _rel(p, old_run)) is not None else p for p in paths]
     return ShardTask(task.index, task.num_tasks, inputs, task.output)
 
 

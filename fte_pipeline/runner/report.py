@@ -2,7 +2,9 @@
 
 Writes ``runs/<run>/report/report.md`` (+ ``summary.json`` and PNG plots) and prints the table:
 scenes, challenging scenes, candidates, passing safety, after diversity, expansions per scene,
-SFT rows, RL rows.
+SFT rows, RL rows. A run on an object store (``--runs-root s3://bucket/runs``) is read through this
+node's scratch copy (manifests and the shards of :data:`READ_STAGES`, :func:`remote.pull_run`) and its
+report is uploaded to ``<run>/report/`` in the store.
 """
 
 from __future__ import annotations
@@ -16,9 +18,14 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
+from fte_pipeline.runner import remote
 from fte_pipeline.runner.atomic import atomic_write_json, atomic_write_text
 from fte_pipeline.runner.manifest import load_manifest
 from fte_pipeline.runner.registry import STAGES
+from fte_pipeline.runner.storage import ObjectStore, is_uri, join_uri
+
+#: the stages whose outputs the report reads (every stage's manifest is read too).
+READ_STAGES = ("ingest", "filter", "expand", "score", "select", "export")
 
 
 def _shards(stage_dir: Path, prefix: str) -> list[Path]:
@@ -179,14 +186,26 @@ def format_table(summary: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="fte report", description=__doc__.splitlines()[0])
     parser.add_argument("--run", default="demo")
-    parser.add_argument("--runs-root", default="runs")
+    parser.add_argument("--runs-root", default="runs", help="folder holding all runs, or an object-store URI (s3://bucket/runs)")
     args = parser.parse_args(argv)
-    run_dir = Path(args.runs_root) / args.run
-    if not run_dir.is_dir():
-        print(f"fte report: no run folder {run_dir}")
-        return 2
+    uri = join_uri(args.runs_root, args.run) if is_uri(args.runs_root) else ""
+    if uri:
+        try:
+            run_dir = remote.pull_run(uri, READ_STAGES)
+        except FileNotFoundError as exc:
+            print(f"fte report: {exc}")
+            return 2
+    else:
+        run_dir = Path(args.runs_root) / args.run
+        if not run_dir.is_dir():
+            print(f"fte report: no run folder {run_dir}")
+            return 2
     summary = write_report(run_dir)
+    if uri:
+        store = ObjectStore(uri)
+        for path in sorted(p for p in (run_dir / "report").iterdir() if p.is_file()):
+            store.put(path, f"report/{path.name}")
     print(format_table(summary))
-    print(f"report: {run_dir / 'report' / 'report.md'}")
+    print(f"report: {join_uri(uri, 'report', 'report.md') if uri else run_dir / 'report' / 'report.md'}")
     print(json.dumps(summary.get("scenes_per_source", {})))
     return 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import tempfile
 import uuid
 from pathlib import Path
@@ -23,6 +24,7 @@ from pathlib import Path
 import pyarrow.fs as pafs
 
 _BLOCK = 1 << 20
+_MD5 = re.compile(r"^[0-9a-f]{32}$")
 
 
 def is_uri(location: str | Path) -> bool:
@@ -34,6 +36,35 @@ def is_uri(location: str | Path) -> bool:
 def join_uri(root: str, *parts: str) -> str:
     """``root`` and ``parts`` joined with single slashes (``Path`` would fold ``s3://`` to ``s3:/``)."""
     return "/".join([root.rstrip("/"), *(p.strip("/") for p in parts if p)])
+
+
+def split_uri(uri: str) -> tuple[str, str]:
+    """``"s3://bucket/a/b"`` -> (``"s3://bucket"``, ``"a/b"``): the bucket's URI and the key below it."""
+    scheme, _, rest = uri.partition("://")
+    bucket, _, key = rest.partition("/")
+    return f"{scheme}://{bucket}", key.strip("/")
+
+
+def uri_fingerprint(uri: str, stores: dict[str, "ObjectStore"]) -> str:
+    """:meth:`ObjectStore.fingerprint` of the object or prefix ``uri`` (``stores``: one client per bucket, reused)."""
+    base, key = split_uri(uri)
+    if base not in stores:
+        stores[base] = ObjectStore(base)
+    return stores[base].fingerprint(key)
+
+
+def local_matches(local: Path, size: int, tag: str) -> bool:
+    """Whether the local file ``local`` holds the object listed with ``size`` and ``tag`` (:meth:`ObjectStore.listing`):
+    same size and, where the tag is an MD5 ETag (a single-part S3 upload), the same MD5."""
+    if not local.is_file() or local.stat().st_size != size:
+        return False
+    if not _MD5.match(tag):
+        return True
+    h = hashlib.md5()
+    with open(local, "rb") as fh:
+        while block := fh.read(_BLOCK):
+            h.update(block)
+    return h.hexdigest() == tag
 
 
 def _filesystem(uri: str) -> tuple[pafs.FileSystem, str]:
@@ -66,6 +97,19 @@ class ObjectStore:
     def __reduce__(self):  # Ray and process pools ship the URI, not a live connection
         return (ObjectStore, (self.uri,))
 
+    def _s3_client(self):
+        """A boto3 S3 client (endpoint and credentials from the environment), or None without boto3 / off S3."""
+        if self.scheme != "s3":
+            return None
+        if not hasattr(self, "_boto3"):
+            try:
+                import boto3
+            except ImportError:
+                self._boto3 = None
+            else:
+                self._boto3 = boto3.client("s3")
+        return self._boto3
+
     def key(self, rel: str) -> str:
         return f"{self.root.rstrip('/')}/{rel.strip('/')}"
 
@@ -85,6 +129,54 @@ class ObjectStore:
         selector = pafs.FileSelector(base, recursive=True, allow_not_found=True)
         prefix = self.root.rstrip("/") + "/"
         return sorted(i.path[len(prefix):] for i in self.fs.get_file_info(selector) if i.type == pafs.FileType.File)
+
+    def listing(self, rel: str = "", recursive: bool = True) -> tuple[dict[str, tuple[int, str]], list[str]]:
+        """The objects at or below ``rel`` and, when not ``recursive``, the sub-folders directly below it.
+
+        Returns ``({path relative to the store root: (size in bytes, version tag)}, [sub-folder paths])``. The tag is
+        the S3 ETag (the MD5 of the bytes for a single-part upload; through boto3) where available, else the
+        modification time in ns. One LIST request per 1,000 objects; nothing is downloaded; folder markers (empty
+        ``…/`` objects) are not files.
+        """
+        base = self.key(rel) if rel else self.root.rstrip("/")
+        prefix = self.root.rstrip("/") + "/"
+        files: dict[str, tuple[int, str]] = {}
+        dirs: list[str] = []
+        client = self._s3_client()
+        if client is not None:
+            bucket, _, key = base.partition("/")
+            args = {"Bucket": bucket, "Prefix": key + "/" if key else ""}
+            if not recursive:
+                args["Delimiter"] = "/"
+            if key:  # ``rel`` may name one object
+                try:
+                    head = client.head_object(Bucket=bucket, Key=key)
+                    files[base[len(prefix):]] = (int(head["ContentLength"]), str(head["ETag"]).strip('"'))
+                except client.exceptions.ClientError:
+                    pass
+            for page in client.get_paginator("list_objects_v2").paginate(**args):
+                for obj in page.get("Contents", []):
+                    if obj["Key"].endswith("/"):
+                        continue  # a folder marker (pyarrow writes them), no file
+                    files[f"{bucket}/{obj['Key']}"[len(prefix):]] = (int(obj["Size"]), str(obj["ETag"]).strip('"'))
+                dirs += [f"{bucket}/{p['Prefix'].rstrip('/')}"[len(prefix):] for p in page.get("CommonPrefixes", [])]
+            return dict(sorted(files.items())), sorted(dirs)
+        info = self.fs.get_file_info(base)
+        if info.type == pafs.FileType.File:
+            files[base[len(prefix):]] = (info.size, str(info.mtime_ns))
+        for i in self.fs.get_file_info(pafs.FileSelector(base, recursive=recursive, allow_not_found=True)):
+            if i.type == pafs.FileType.File:
+                files[i.path[len(prefix):]] = (i.size, str(i.mtime_ns))
+            elif i.type == pafs.FileType.Directory and not recursive:
+                dirs.append(i.path[len(prefix):])
+        return dict(sorted(files.items())), sorted(dirs)
+
+    def fingerprint(self, rel: str = "") -> str:
+        """sha256 of the listing at or below ``rel`` (paths, sizes, version tags): changes when an object does."""
+        files, _ = self.listing(rel)
+        if not files:
+            raise FileNotFoundError(f"{self.uri}/{rel}: no such object or prefix in the store")
+        return hashlib.sha256("".join(f"{k}\t{n}\t{t}\n" for k, (n, t) in files.items()).encode()).hexdigest()
 
     def read_bytes(self, rel: str) -> bytes | None:
         """The object's bytes, or None when it does not exist."""
@@ -117,6 +209,18 @@ class ObjectStore:
         finally:
             tmp.unlink(missing_ok=True)
         return local
+
+    def mirror(self, rel: str, local: Path) -> int:
+        """Makes the folder ``local`` hold every object below ``rel`` (downloading those it lacks or holds otherwise,
+        :func:`local_matches`); returns how many it downloaded. Local files the store lacks are left alone."""
+        files, _ = self.listing(rel)
+        fetched = 0
+        for key, (size, tag) in files.items():
+            target = local / key[len(rel):].lstrip("/") if rel else local / key
+            if not local_matches(target, size, tag):
+                self.get(key, target)
+                fetched += 1
+        return fetched
 
     def put_bytes(self, rel: str, data: bytes) -> None:
         """Uploads ``data`` to a temporary key beside ``rel``, then moves it to ``rel``."""
@@ -158,21 +262,16 @@ class ObjectStore:
         wins. Where that is unavailable (no boto3, another scheme) it is check-then-put: two creators that race
         within one round trip can both win (docs/scaling.md says so).
         """
-        if self.scheme == "s3":
+        client = self._s3_client()
+        if client is not None:
+            bucket, _, key = self.key(rel).partition("/")
             try:
-                import boto3
-                from botocore.exceptions import ClientError
-            except ImportError:
-                boto3 = None
-            if boto3 is not None:
-                bucket, _, key = self.key(rel).partition("/")
-                try:
-                    boto3.client("s3").put_object(Bucket=bucket, Key=key, Body=data, IfNoneMatch="*")
-                    return True
-                except ClientError as exc:
-                    if exc.response.get("Error", {}).get("Code") in ("PreconditionFailed", "ConditionalRequestConflict"):
-                        return False
-                    raise
+                client.put_object(Bucket=bucket, Key=key, Body=data, IfNoneMatch="*")
+                return True
+            except client.exceptions.ClientError as exc:
+                if exc.response.get("Error", {}).get("Code") in ("PreconditionFailed", "ConditionalRequestConflict"):
+                    return False
+                raise
         if self.is_file(rel):
             return False
         self.put_bytes(rel, data)

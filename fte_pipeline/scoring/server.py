@@ -56,7 +56,9 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 import pandas as pd
 
+from fte_pipeline.runner import remote
 from fte_pipeline.runner.manifest import completed_outputs
+from fte_pipeline.runner.storage import is_uri, join_uri, scratch_run_dir
 from fte_pipeline.scene.datatypes import NUM_FUTURE, Scene
 from fte_pipeline.scene.io import read_scene_tokens, read_scenes
 from fte_pipeline.scoring.reward import SDR_VARIANTS, released_pdms, spanning_driving_reward
@@ -450,11 +452,27 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def run_folder(runs_root: str, run: str, pull: bool = True, cache: bool = True) -> Path:
+    """The local folder of run ``run``: ``runs_root/run``, or for a run on an object store (``runs_root`` a URI) this
+    node's scratch copy, into which ``pull`` downloads the ingest shards and ``cache`` the score stage's scene cache
+    where the store holds one (:func:`fte_pipeline.runner.remote.pull_run`)."""
+    if not is_uri(runs_root):
+        return Path(runs_root) / run
+    from fte_pipeline.scoring.stage import CACHE_FOLDER
+
+    uri = join_uri(runs_root, run)
+    if not pull:
+        return scratch_run_dir(uri)
+    return remote.pull_run(uri, ["ingest"], [f"score/{CACHE_FOLDER}"] if cache else [])
+
+
 def main(argv: list[str] | None = None) -> int:
     """``fte serve-scorer``: serve the scenes of a run (or of --scenes shards) until interrupted."""
     parser = argparse.ArgumentParser(prog="fte serve-scorer", description="HTTP PDM scoring service (Curious-VLA server API)")
     parser.add_argument("--run", default="demo", help="run whose ingest shards hold the scenes (default: demo)")
-    parser.add_argument("--runs-root", default="runs", help="folder holding all runs (default: runs)")
+    parser.add_argument("--runs-root", default="runs",
+                        help="folder holding all runs, or an object-store URI (s3://bucket/runs: the run's scenes and "
+                             "scene cache are downloaded to this node's scratch folder first) (default: runs)")
     parser.add_argument("--scenes", nargs="+", default=[], help="scene shard files or folders (instead of --run)")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (the released server binds 0.0.0.0)")
     parser.add_argument("--port", type=int, default=int(os.environ.get("REWARD_SERVER_PORT", DEFAULT_PORT)),
@@ -475,15 +493,16 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f"fte serve-scorer: needs {' and '.join(missing)} (the serve extra): pip install 'fte_pipeline[serve]'")
         return 2
-    try:
-        shards = scene_shards(Path(args.runs_root) / args.run, args.scenes)
-    except (FileNotFoundError, RuntimeError) as exc:
-        print(f"fte serve-scorer: {exc}")
-        return 2
     from fte_pipeline.scoring.config import ScorerConfig
     from fte_pipeline.scoring.stage import CACHE_FOLDER
 
-    cache_dir = Path(args.scene_cache) if args.scene_cache else Path(args.runs_root) / args.run / "score" / CACHE_FOLDER
+    try:
+        run_dir = run_folder(args.runs_root, args.run, pull=not args.scenes, cache=not args.scene_cache)
+        shards = scene_shards(run_dir, args.scenes)
+    except (FileNotFoundError, RuntimeError) as exc:
+        print(f"fte serve-scorer: {exc}")
+        return 2
+    cache_dir = Path(args.scene_cache) if args.scene_cache else run_dir / "score" / CACHE_FOLDER
     if not cache_dir.is_dir():
         log.info("no scene cache at %s: scenes are built on their first request (run `fte score` to write it)", cache_dir)
         cache_dir = None

@@ -15,9 +15,12 @@ size of its class (``MF_DEFAULT_SIZES``).
 
 from __future__ import annotations
 
+import fnmatch
 import json
+import posixpath
 import re
-from pathlib import Path
+from pathlib import Path, PurePosixPath
+from typing import Callable
 
 import numpy as np
 import pyarrow as pa
@@ -209,6 +212,9 @@ class AV2SensorAdapter(SourceAdapter):
         """Every log folder below ``root``: a folder holding any of ``LOG_MARKERS`` (a log missing the others fails at load)."""
         return sorted({p.parent for name in LOG_MARKERS for p in Path(root).rglob(name)})
 
+    def discover_keys(self, keys: list[str], read: Callable[[str], bytes]) -> list[str]:
+        return sorted({posixpath.dirname(k) for k in keys if posixpath.basename(k) in LOG_MARKERS}, key=PurePosixPath)
+
     def load(self, item: Path) -> Recording:
         item = Path(item)
         ann_path = next((item / n for n in ("annotations.feather", "annotations_with_ego.feather") if (item / n).exists()), None)
@@ -319,6 +325,10 @@ class AV2MotionForecastingAdapter(SourceAdapter):
 
     def discover(self, root: Path) -> list[Path]:
         return sorted(p.parent for p in Path(root).rglob("scenario_*.parquet"))
+
+    def discover_keys(self, keys: list[str], read: Callable[[str], bytes]) -> list[str]:
+        return sorted((posixpath.dirname(k) for k in keys if fnmatch.fnmatchcase(posixpath.basename(k), "scenario_*.parquet")),
+                      key=PurePosixPath)
 
     def load(self, item: Path) -> Recording:
         item = Path(item)

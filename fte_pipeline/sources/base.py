@@ -12,11 +12,14 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
 from fte_pipeline.scene.datatypes import Camera, MapData
+
+if TYPE_CHECKING:
+    from fte_pipeline.sources.store_mirror import Listing, SourceMirror
 
 
 class SourceError(ValueError):
@@ -97,6 +100,19 @@ class SourceAdapter(ABC):
     @abstractmethod
     def load(self, item: Path) -> Recording:
         """Reads one raw item; raises :class:`SourceError` naming the file on bad input."""
+
+    def discover_keys(self, keys: list[str], read: Callable[[str], bytes]) -> list[str]:
+        """:meth:`discover` on an object store: the items among ``keys`` (every object below the root, relative to it).
+
+        ``read(key)`` gives an object's bytes (for index files); returns item keys relative to the root, in the order
+        :meth:`discover` gives the same tree. Sources that cannot be listed this way raise NotImplementedError.
+        """
+        raise NotImplementedError(f"source {self.name!r} cannot read its logs from an object store")
+
+    def item_objects(self, item: str, mirror: SourceMirror) -> Listing:
+        """The objects (bucket-relative keys) that :meth:`build_scenes` reads for item key ``item``: by default the
+        item's own object or every object below it. Listed through ``mirror``, not downloaded."""
+        return mirror.files_below(item)
 
     def configure(self, config: Any) -> None:
         """Receives the ingest stage's config before ``discover`` / ``build_scenes`` (no options by default)."""

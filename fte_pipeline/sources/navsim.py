@@ -24,9 +24,11 @@
 from __future__ import annotations
 
 import functools
+import os
+import posixpath
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import numpy as np
 from shapely.geometry import Polygon
@@ -50,10 +52,12 @@ from fte_pipeline.scene.datatypes import (
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.map_ops import crop_map, transform_map
 from fte_pipeline.sources.navsim_log import SceneFilter, ego_pose, load_scene_filter, read_log, resolve_filter_path, select_windows
-from fte_pipeline.sources.nuplan_map import NuPlanMap, load_map, maps_root
+from fte_pipeline.runner.storage import is_uri, split_uri
+from fte_pipeline.sources.nuplan_map import MAP_VERSION, NuPlanMap, load_map, map_file, maps_root
 from fte_pipeline.sources.nuplan_route import navsim_route
 from fte_pipeline.sources.nuscenes_camera import jpeg_size
 from fte_pipeline.sources.route import build_route
+from fte_pipeline.sources.store_mirror import Listing, SourceMirror, join_key
 from fte_pipeline.sources.windowing import part_range
 
 LICENSE = "CC BY-NC-SA 4.0 (nuPlan / OpenScene terms of use)"
@@ -316,11 +320,13 @@ def _budgets(log_dir: str, scene_filter: SceneFilter, limit: int) -> dict[str, i
 
 
 def _logs(root: Path, scene_filter: SceneFilter) -> list[Path]:
-    logs = sorted(p for p in root.glob("*.pkl") if p.is_file())
-    if scene_filter.log_names is not None:
-        names = set(scene_filter.log_names)
-        logs = [p for p in logs if p.stem in names]
-    return logs
+    return [root / name for name in _log_names((p.name for p in root.glob("*.pkl") if p.is_file()), scene_filter)]
+
+
+def _log_names(names: Iterable[str], scene_filter: SceneFilter) -> list[str]:
+    """The log pickles among file ``names`` (of one folder) that the scene filter keeps, sorted."""
+    keep = None if scene_filter.log_names is None else set(scene_filter.log_names)
+    return sorted(n for n in names if n.endswith(".pkl") and (keep is None or n[: -len(".pkl")] in keep))
 
 
 class NavsimAdapter(SourceAdapter):
@@ -357,11 +363,49 @@ class NavsimAdapter(SourceAdapter):
             logs = [p for p in logs if budgets.get(str(p), 0) > 0]
         return logs
 
+    def discover_keys(self, keys: list[str], read: Callable[[str], bytes]) -> list[str]:
+        if self._limit():
+            raise ValueError("navsim: max_scenes (or the scene filter's max_scenes) reads every log at plan time; "
+                             "with logs on an object store give a scene filter without it, or a local root")
+        return _log_names((k for k in keys if "/" not in k), self.scene_filter)
+
+    def _sensor_key(self, item: str) -> str:
+        """Bucket-relative key of the item's sensor folder (``<sensor root>/<log name>``; see :meth:`_sensor_root`)."""
+        log = posixpath.basename(item)[: -len(".pkl")]
+        if is_uri(self.options.sensor_root):
+            return join_key(split_uri(self.options.sensor_root)[1], log)
+        split = posixpath.dirname(item)
+        return join_key(split, "..", "..", "sensor_blobs", posixpath.basename(split), log)
+
+    def item_objects(self, item: str, mirror: SourceMirror) -> Listing:
+        """The log pickle and its ``CAM_F0`` images (below the sensor root's ``<log name>/``); the map of its
+        location is pulled when the log has been read (:meth:`_maps_root`)."""
+        objects = mirror.files_below(item)
+        sensors = self._sensor_key(item)
+        if (not self.options.sensor_root or is_uri(self.options.sensor_root)) and not sensors.startswith(".."):
+            objects.update(mirror.files_below(sensors))
+        return objects
+
     def _sensor_root(self, log: Path) -> Path | None:
+        if is_uri(self.options.sensor_root):
+            return SourceMirror(self.options.sensor_root).local(split_uri(self.options.sensor_root)[1])
         if self.options.sensor_root:
             return Path(self.options.sensor_root).expanduser()
         guess = log.parent.parent.parent / "sensor_blobs" / log.parent.name
         return guess if guess.is_dir() else None
+
+    def _maps_root(self, location: str) -> Path:
+        """The nuPlan maps folder; one on an object store is mirrored: its version index and ``location``'s map only."""
+        uri = self.options.maps_root or os.environ.get("NUPLAN_MAPS_ROOT", "")
+        if not is_uri(uri):
+            return maps_root(self.options.maps_root)
+        mirror = SourceMirror(uri)
+        key = split_uri(uri)[1]
+        index = join_key(key, f"{MAP_VERSION}.json")
+        mirror.pull(mirror.files_below(index))
+        gpkg = map_file(mirror.local(key), location)  # reads the version from the mirrored index
+        mirror.pull(mirror.files_below(join_key(key, gpkg.relative_to(mirror.local(key)).as_posix())))
+        return mirror.local(key)
 
     def load(self, item: Path) -> Recording:
         raise NotImplementedError("navsim logs are windowed by NAVSIM's rules: use build_scenes")
@@ -376,7 +420,7 @@ class NavsimAdapter(SourceAdapter):
         if not mine:
             return [], []
         location = str(frames[windows[0][0] + T0_FRAME]["map_location"])
-        nmap = load_map(maps_root(self.options.maps_root), location)
+        nmap = load_map(self._maps_root(location), location)
         used = np.array([ego_pose(frames[i + T0_FRAME], item)[:2] for i, _ in windows])
         centre = used.mean(axis=0)
         reach = float(np.max(np.linalg.norm(used - centre, axis=1))) + config.map_radius + LOG_MAP_MARGIN_M

@@ -52,8 +52,11 @@ module reads it with the restricted unpickler and builds the log's :class:`Recor
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
+import fnmatch
+import posixpath
+from collections import defaultdict
+from pathlib import Path, PurePosixPath
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -66,7 +69,10 @@ from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative
 from fte_pipeline.sources.licenses import license_text
 from fte_pipeline.sources.map_ops import CRACK_CLOSING_RADIUS, build_map, union_rings
-from fte_pipeline.sources.safe_pickle import load_pickle
+from fte_pipeline.sources.safe_pickle import load_pickle, loads_pickle
+
+if TYPE_CHECKING:
+    from fte_pipeline.sources.store_mirror import Listing, SourceMirror
 
 #: ScenarioNet (MetaDrive) object type -> NAVSIM object class.
 TRACK_TYPES = {
@@ -610,6 +616,31 @@ def _traffic_lights(states: Any, length: int, path: Path, scene: str) -> tuple[n
 # -------------------------------------------------------------------------------------------- adapter
 
 
+def _is_camera_jpeg(name: str) -> bool:
+    return fnmatch.fnmatchcase(name, f"*__{nuscenes_camera.CAMERA_NAME}__*.jpg")
+
+
+def scenario_keys(keys: Iterable[str], read: Callable[[str], bytes], origin: Callable[[str], str | Path]) -> list[str]:
+    """The scenario files among ``keys`` (file paths relative to a root, "/"-separated), by the rules of
+    :meth:`ScenarioNetAdapter.discover`; ``read(key)`` gives a ``dataset_mapping.pkl``'s bytes, ``origin(key)`` names
+    it in errors. Returns normalised relative keys sorted as paths."""
+    by_folder: dict[str, list[str]] = defaultdict(list)
+    for key in keys:
+        by_folder[posixpath.dirname(key)].append(posixpath.basename(key))
+    found: set[str] = set()
+    for folder in sorted({d for d, names in by_folder.items() if any(n.endswith(".pkl") for n in names)} | {""}):
+        names = by_folder.get(folder, [])
+        if DATASET_MAPPING_FILE in names:
+            mapping_key = posixpath.join(folder, DATASET_MAPPING_FILE)
+            mapping = loads_pickle(read(mapping_key), origin(mapping_key))
+            if not isinstance(mapping, dict):
+                raise _err(origin(mapping_key), f"top level is a {type(mapping).__name__}, expected a dict {{file name: folder}}")
+            found.update(posixpath.normpath(posixpath.join(folder, str(sub or ""), str(name))) for name, sub in mapping.items())
+        elif not any(_is_camera_jpeg(n) for n in names):
+            found.update(posixpath.join(folder, n) for n in names if n.endswith(".pkl") and n not in DATASET_INDEX_FILES)
+    return sorted(found, key=PurePosixPath)
+
+
 class ScenarioNetAdapter(SourceAdapter):
     """Reads ScenarioNet scenario pickles (any converted dataset, format v1.2 included) into recordings.
 
@@ -647,17 +678,28 @@ class ScenarioNetAdapter(SourceAdapter):
         root = Path(root)
         if root.is_file():
             return [root]
-        found: set[Path] = set()
-        for folder in sorted({p.parent for p in root.rglob("*.pkl")} | {root}):
-            mapping_file = folder / DATASET_MAPPING_FILE
-            if mapping_file.is_file():
-                mapping = load_pickle(mapping_file)
-                if not isinstance(mapping, dict):
-                    raise _err(mapping_file, f"top level is a {type(mapping).__name__}, expected a dict {{file name: folder}}")
-                found.update((folder / str(sub or "") / str(name)).resolve() for name, sub in mapping.items())
-            elif not next(folder.glob(f"*__{nuscenes_camera.CAMERA_NAME}__*.jpg"), None):
-                found.update(p.resolve() for p in folder.glob("*.pkl") if p.is_file() and p.name not in DATASET_INDEX_FILES)
-        return sorted(found)
+        keys = [p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()]
+        return sorted({(root / k).resolve() for k in scenario_keys(keys, lambda k: (root / k).read_bytes(), lambda k: root / k)})
+
+    def discover_keys(self, keys: list[str], read: Callable[[str], bytes]) -> list[str]:
+        """:meth:`discover` over an object store's listing (a root that is one object gives ``[""]``)."""
+        return [""] if keys == [""] else scenario_keys(keys, read, lambda k: k)
+
+    def item_objects(self, item: str, mirror: SourceMirror) -> Listing:
+        """The scenario file, and in its folder and the folder's siblings (:meth:`companion_dirs`) the nuScenes
+        drivable-area rasters and the camera folders' info pickles and JPEGs."""
+        objects = mirror.files_below(item)
+        folder = posixpath.dirname(item)
+        parent = posixpath.dirname(folder)
+        dirs = [folder] + ([d for d in mirror.children(parent)[1] if d != folder] if folder else [])
+        rasters = set(nuscenes_raster.MAP_RASTER_FILES.values())
+        for d in dirs:
+            files = mirror.children(d)[0]
+            names = {k: posixpath.basename(k) for k in files}
+            camera = any(_is_camera_jpeg(n) for n in names.values())
+            objects.update({k: v for k, v in files.items()
+                            if names[k] in rasters or (camera and names[k].endswith((".pkl", ".jpg")))})
+        return objects
 
     @staticmethod
     def companion_dirs(item: Path) -> list[Path]:

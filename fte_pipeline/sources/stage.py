@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +28,10 @@ from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTas
 from fte_pipeline.scene.datatypes import NUM_FUTURE, NUM_HISTORY, Agents, EgoState, MapData, Ragged, Route, Scene
 from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scene.validate import validate_scene
-from fte_pipeline.sources.base import SourceError
+from fte_pipeline.runner.storage import is_uri, split_uri
+from fte_pipeline.sources.base import SourceAdapter, SourceError
 from fte_pipeline.sources.registry import get_adapter
+from fte_pipeline.sources.store_mirror import SourceMirror, join_key, relative_keys
 from fte_pipeline.sources.windowing import WindowConfig
 
 REPO_ROOT = PACKAGE_ROOT.parent
@@ -143,6 +145,43 @@ def _empty_scene_table() -> pa.Table:
     return scenes_to_table([prototype]).slice(0, 0)
 
 
+def _discover(adapter: SourceAdapter, spec: SourceSpec) -> list[Path | str]:
+    """The source's raw items: local paths, or for a root on an object store the items' URIs (from one listing)."""
+    if is_uri(spec.root):
+        mirror = SourceMirror(spec.root)
+        root = split_uri(spec.root)[1]
+        keys = relative_keys(mirror.files_below(root), root)
+        if not keys:
+            raise FileNotFoundError(f"ingest source {spec.type!r}: root {spec.root!r} holds no objects")
+        return [mirror.uri(join_key(root, k)) for k in adapter.discover_keys(keys, lambda k: _read(mirror, join_key(root, k)))]
+    root = resolve_root(spec.root)
+    if not root.exists():
+        raise FileNotFoundError(f"ingest source {spec.type!r}: root {spec.root!r} ({root}) does not exist")
+    return list(adapter.discover(root))
+
+
+def _read(mirror: SourceMirror, key: str) -> bytes:
+    data = mirror.store.read_bytes(key)
+    if data is None:
+        raise SourceError(mirror.uri(key), "listed, but gone from the store when read")
+    return data
+
+
+def _pull_item(adapter: SourceAdapter, mirror: SourceMirror, uri: str) -> Path:
+    """Pulls the objects ``adapter`` reads for the item at ``uri`` into the node's mirror; returns the item's path there."""
+    key = mirror.key(uri)
+    objects = adapter.item_objects(key, mirror)
+    if not objects:
+        raise SourceError(uri, "no such object or prefix in the store")
+    mirror.pull(objects)
+    return mirror.local(key)
+
+
+def _on_store(failure: Failure, mirror: SourceMirror) -> Failure:
+    """``failure`` naming the store's URIs instead of the mirror's paths."""
+    return replace(failure, source=mirror.to_uri(failure.source), error=mirror.to_uri(failure.error))
+
+
 class IngestStage(Stage):
     name = "ingest"
     config_cls = IngestConfig
@@ -156,16 +195,13 @@ class IngestStage(Stage):
         if config.logs_per_shard > 1 and config.parts_per_log > 1:
             raise ValueError(f"ingest: logs_per_shard={config.logs_per_shard} groups logs into shards and "
                              f"parts_per_log={config.parts_per_log} splits them; set one of them to 1")
-        groups: list[tuple[str, list[Path]]] = []
+        groups: list[tuple[str, list[Path | str]]] = []
         for spec in parse_sources(config.sources):
             adapter = get_adapter(spec.type)
             adapter.configure(config)
-            root = resolve_root(spec.root)
-            if not root.exists():
-                raise FileNotFoundError(f"ingest source {spec.type!r}: root {spec.root!r} ({root}) does not exist")
-            items = adapter.discover(root)
+            items = _discover(adapter, spec)
             if not items:
-                raise FileNotFoundError(f"ingest source {spec.type!r}: no raw logs found below {root}")
+                raise FileNotFoundError(f"ingest source {spec.type!r}: no raw logs found below {spec.root}")
             for k in range(0, len(items), config.logs_per_shard):
                 groups += [(spec.type, list(items[k : k + config.logs_per_shard]))] * config.parts_per_log
         n = len(groups)
@@ -183,22 +219,26 @@ class IngestStage(Stage):
         scenes: list[Scene] = []
         failures: list[Failure] = []
         for item in ctx.progress(items, desc=f"ingest {kind} [{task.index + 1}/{task.num_tasks}]", unit="log"):
+            mirror = SourceMirror(str(item)) if is_uri(item) else None
+            found: list[Failure] = []
             try:
-                built, dropped = adapter.build_scenes(Path(item), wcfg)
+                local = Path(item) if mirror is None else _pull_item(adapter, mirror, str(item))
+                built, dropped = adapter.build_scenes(local, wcfg)
             except Exception as exc:  # a defect of this item's data: record it (once per item), go on with the rest
                 if part == 0:
-                    failures.append(Failure(exc.source, exc.detail, exc.scene, exc.field) if isinstance(exc, SourceError)
-                                    else Failure(str(item), f"{type(exc).__name__}: {exc}"))
+                    found.append(Failure(exc.source, exc.detail, exc.scene, exc.field) if isinstance(exc, SourceError)
+                                 else Failure(str(item), f"{type(exc).__name__}: {exc}"))
                 else:
                     ctx.logger().warning("ingest: %s part %d: %s (recorded by part 0)", item, part, exc)
-                continue
-            failures.extend(dropped)
+                built, dropped = [], []
+            found.extend(dropped)
             for scene in built:
                 problems = validate_scene(scene)
                 if problems:
-                    failures.extend(Failure(str(item), p.message, p.scene, p.field) for p in problems)
+                    found.extend(Failure(str(item), p.message, p.scene, p.field) for p in problems)
                 else:
                     scenes.append(scene)
+            failures += found if mirror is None else [_on_store(f, mirror) for f in found]
         table = scenes_to_table(scenes) if scenes else _empty_scene_table()
         return ShardResult(
             table=table,
