@@ -52,6 +52,35 @@ def test_a_live_writer_locks_the_stage(moto_s3, tmp_path, monkeypatch):
     assert read_store_lock(store, "ingest") is None
 
 
+@pytest.mark.parametrize("conditional_delete", [True, False], ids=["s3-if-match", "read-compare-delete"])
+def test_lock_release_is_fenced_by_the_lock_version(moto_s3, monkeypatch, caplog, conditional_delete):
+    """Of two runs taking over one stale lock only one wins, and a holder whose lock was taken over meanwhile never
+    deletes the new holder's lock (S3: deletes conditional on the ETag; without boto3: read, compare, delete)."""
+    import json
+    import socket
+    import time
+
+    if not conditional_delete:
+        monkeypatch.setattr(ObjectStore, "_s3_client", lambda self: None)
+    store = ObjectStore(moto_s3.uri(f"fenced-{conditional_delete}"))
+    rel = "score/_lock.json"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = {"pid": int(dead.stdout), "host": socket.gethostname(), "time": time.time(), "since": "-", "command": "dead"}
+    stale_tag = store.create_exclusive(rel, json.dumps(stale).encode())
+    assert stale_tag and store.create_exclusive(rel, b"{}") is None
+    with store_lock(store, "score", "the run that took over"):
+        mine = store.read_tagged(rel)
+        assert json.loads(mine[0])["pid"] == os.getpid() and mine[1] != stale_tag
+        # a second run that judged the same stale version removes nothing: the lock is now another version
+        assert not store.delete_if_match(rel, stale_tag) and store.read_tagged(rel) == mine
+        # this run is presumed dead and a third run takes its lock over while it still runs
+        assert store.delete_if_match(rel, mine[1])
+        third = store.create_exclusive(rel, json.dumps({**stale, "command": "third"}).encode())
+    assert read_store_lock(store, "score")["command"] == "third" and store.read_tagged(rel)[1] == third
+    assert "taken over by another run while this one held it" in caplog.text
+    assert store.delete_if_match(rel, third) and read_store_lock(store, "score") is None
+
+
 def test_killed_store_run_resumes_byte_identical_to_the_local_run(demo_run, moto_s3, tmp_path, monkeypatch):
     local_run, local_manifests = demo_run
     scratch = tmp_path / "scratch"

@@ -7,7 +7,8 @@ belongs to a process started after the lock), and it is taken over with a warnin
 cannot be checked from here; the message says which file to delete once that host's run is known to be gone.
 
 A run on an object store keeps the same record as the object ``<stage>/_lock.json`` (:func:`store_lock`), created
-with a conditional PUT where the store has one (S3 ``If-None-Match``); docs/scaling.md says what holds elsewhere.
+with a conditional PUT where the store has one (S3 ``If-None-Match``) and deleted only by deletes conditional on the
+version (ETag) the deleter owns or judged stale (S3 ``If-Match``); docs/scaling.md says what holds elsewhere.
 """
 
 from __future__ import annotations
@@ -98,40 +99,51 @@ def _record(command: str) -> dict[str, Any]:
     }
 
 
-def read_store_lock(store: ObjectStore, stage: str) -> dict[str, Any] | None:
-    """The holder record of ``stage``'s lock object, or None when unlocked (an unreadable record reads as {})."""
-    data = store.read_bytes(f"{stage}/{LOCK_NAME}")
-    if data is None:
-        return None
+def _parse_record(data: bytes) -> dict[str, Any]:
     try:
         return json.loads(data)
     except ValueError:
         return {}
 
 
+def read_store_lock(store: ObjectStore, stage: str) -> dict[str, Any] | None:
+    """The holder record of ``stage``'s lock object, or None when unlocked (an unreadable record reads as {})."""
+    data = store.read_bytes(f"{stage}/{LOCK_NAME}")
+    return None if data is None else _parse_record(data)
+
+
 @contextmanager
 def store_lock(store: ObjectStore, stage: str, command: str) -> Iterator[str]:
-    """:func:`stage_lock` for a run on an object store: the lock is the object ``<stage>/_lock.json``."""
+    """:func:`stage_lock` for a run on an object store: the lock is the object ``<stage>/_lock.json``.
+
+    Taken with a conditional create; a stale holder's lock is removed with a delete conditional on the version
+    that was judged stale (so of two runs taking over one stale lock, one wins and the other finds a live
+    holder), and released with a delete conditional on this run's own version: a run whose lock was taken over
+    while it was presumed dead never deletes the new holder's lock (:meth:`ObjectStore.delete_if_match`).
+    """
     rel = f"{stage}/{LOCK_NAME}"
-    record = _record(command)
-    data = (json.dumps(record, sort_keys=True) + "\n").encode()
-    if not store.create_exclusive(rel, data):
-        holder = read_store_lock(store, stage)
+    data = (json.dumps(_record(command), sort_keys=True) + "\n").encode()
+    tag = store.create_exclusive(rel, data)
+    if tag is None:
+        found = store.read_tagged(rel)
+        holder = None if found is None else _parse_record(found[0])
         if holder is not None and holder_alive(holder):
             raise StageLockedError(
                 f"{store.uri}/{stage} is being written by another run: {describe(holder, Path(rel))}; wait for it to "
                 f"finish, or delete the lock object {store.uri}/{rel} if that process is gone"
             )
-        if holder is not None:
-            log.warning("taking over the stale lock of %s", describe(holder, Path(f"{store.uri}/{rel}")))
-            store.delete(rel)
-        if not store.create_exclusive(rel, data):
+        if found is not None:
+            log.warning("taking over the stale lock of %s", describe(holder or {}, Path(f"{store.uri}/{rel}")))
+            store.delete_if_match(rel, found[1])
+        tag = store.create_exclusive(rel, data)
+        if tag is None:
             raise StageLockedError(f"{store.uri}/{rel}: another run took the lock at the same moment; try again")
     try:
         yield rel
     finally:
-        if read_store_lock(store, stage) == record:
-            store.delete(rel)
+        if not store.delete_if_match(rel, tag):
+            log.warning("%s/%s: the lock was taken over by another run while this one held it; left to that run",
+                        store.uri, rel)
 
 
 @contextmanager

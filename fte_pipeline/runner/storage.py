@@ -255,24 +255,66 @@ class ObjectStore:
         except FileNotFoundError:
             pass
 
-    def create_exclusive(self, rel: str, data: bytes) -> bool:
-        """Creates ``rel`` only if it does not exist; True when this call created it.
+    def create_exclusive(self, rel: str, data: bytes) -> str | None:
+        """Creates ``rel`` only if it does not exist; returns the new object's version tag, None when it existed.
 
         On S3 this is a conditional PUT (``If-None-Match: *``, through boto3): of two racing creators exactly one
-        wins. Where that is unavailable (no boto3, another scheme) it is check-then-put: two creators that race
-        within one round trip can both win (docs/scaling.md says so).
+        wins, and the tag is the object's ETag. Where that is unavailable (no boto3, another scheme) it is
+        check-then-put: two creators that race within one round trip can both win (docs/scaling.md says so), and
+        the tag is the content's sha256 (:meth:`read_tagged`).
         """
         client = self._s3_client()
         if client is not None:
             bucket, _, key = self.key(rel).partition("/")
             try:
-                client.put_object(Bucket=bucket, Key=key, Body=data, IfNoneMatch="*")
-                return True
+                return str(client.put_object(Bucket=bucket, Key=key, Body=data, IfNoneMatch="*")["ETag"]).strip('"')
             except client.exceptions.ClientError as exc:
                 if exc.response.get("Error", {}).get("Code") in ("PreconditionFailed", "ConditionalRequestConflict"):
-                    return False
+                    return None
                 raise
         if self.is_file(rel):
-            return False
+            return None
         self.put_bytes(rel, data)
-        return True
+        return _content_tag(data)
+
+    def read_tagged(self, rel: str) -> tuple[bytes, str] | None:
+        """The object's bytes and version tag (the ETag on S3 through boto3, else the content's sha256), or None."""
+        client = self._s3_client()
+        if client is None:
+            data = self.read_bytes(rel)
+            return None if data is None else (data, _content_tag(data))
+        bucket, _, key = self.key(rel).partition("/")
+        try:
+            reply = client.get_object(Bucket=bucket, Key=key)
+        except client.exceptions.NoSuchKey:
+            return None
+        return reply["Body"].read(), str(reply["ETag"]).strip('"')
+
+    def delete_if_match(self, rel: str, tag: str) -> bool:
+        """Deletes ``rel`` only while it is the version ``tag`` (:meth:`create_exclusive`, :meth:`read_tagged`);
+        True when this call deleted it.
+
+        On S3 (through boto3) one conditional DELETE (``If-Match: <ETag>``): atomic, so an object rewritten since
+        (another writer's) is never deleted. Elsewhere read, compare, delete: a rewrite between the read and the
+        delete is lost (docs/scaling.md, "Locks").
+        """
+        client = self._s3_client()
+        if client is None:
+            found = self.read_tagged(rel)
+            if found is None or found[1] != tag:
+                return False
+            self.delete(rel)
+            return True
+        bucket, _, key = self.key(rel).partition("/")
+        try:
+            client.delete_object(Bucket=bucket, Key=key, IfMatch=tag)
+            return True
+        except client.exceptions.ClientError as exc:
+            if exc.response.get("Error", {}).get("Code") in ("PreconditionFailed", "NoSuchKey", "404",
+                                                              "ConditionalRequestConflict"):
+                return False
+            raise
+
+
+def _content_tag(data: bytes) -> str:
+    return "sha256:" + hashlib.sha256(data).hexdigest()
