@@ -133,7 +133,7 @@ def test_teacher_retries_invalid_then_valid_and_records_errors(shards, monkeypat
     backend = ScriptedBackend(script)
     import fte_pipeline.vlm.base as vlm_base
 
-    monkeypatch.setattr(vlm_base, "get_backend", lambda name, **kw: backend)
+    monkeypatch.setattr(vlm_base, "shared_backend", lambda name, options: backend)
     result = _run(shards, CotConfig(backend="openai", backend_options={"model": "x"}))
     rows = {r["candidate_id"]: r for r in result.table.to_pylist()}
     human = rows[f"{scenes[0].token}:human"]

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from fte_pipeline.runner.executor import ActorOptions
+from fte_pipeline.runner.executor import ActorOptions, run_stage
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.storage import ObjectStore
 from pipeline_fixtures import DIE_DURING_UPLOAD, cli_flags, free_port, output_hashes, run_pipeline, store_manifest
@@ -33,6 +33,7 @@ pytestmark = pytest.mark.ray
 REPO = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).with_name("ray"))
 LOADED = re.compile(r"model loaded: planner .* in pid (\d+)")
+VLM_LOADED = re.compile(r"model loaded: VLM backend transformers in pid (\d+)")
 
 
 def _short_tmp(prefix: str) -> Path:
@@ -40,11 +41,12 @@ def _short_tmp(prefix: str) -> Path:
     return Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp" if os.path.isdir("/tmp") else None))
 
 
-def _planner_loads(*ray_temp_dirs: Path) -> list[tuple[str, str]]:
-    """(process id, log line) of every "model loaded: planner" line in the Ray worker logs below the folders."""
+def _model_loads(*ray_temp_dirs: Path, pattern: re.Pattern = LOADED) -> list[tuple[str, str]]:
+    """(process id, log line) of every "model loaded: planner" line (or ``pattern``) in the Ray worker logs below the
+    folders."""
     logs = sorted({log.resolve() for root in ray_temp_dirs for log in root.glob("session_*/logs/worker-*.err")})
     return [(m.group(1), line) for log in logs for line in log.read_text(errors="replace").splitlines()
-            if (m := LOADED.search(line))]  # session_latest links to the session: each file once
+            if (m := pattern.search(line))]  # session_latest links to the session: each file once
 
 
 @pytest.fixture(scope="module")
@@ -78,11 +80,27 @@ def test_local_ray_run_matches_the_local_run_and_loads_models_once_per_actor(dem
     assert all(m["status"] == "complete" for m in on_ray.values())
     assert on_ray["expand"]["actors"] == {"actors": 2, "cpus_per_actor": 0.5, "gpus_per_actor": 0.0}
     assert output_hashes(ray_run) == reference
-    loads = _planner_loads(local_ray)
+    loads = _model_loads(local_ray)
     pids = [pid for pid, _ in loads]
     # 4 expand shards on 2 actors: the planner loaded once in each actor's process, not once per shard
     assert len(manifests["expand"]["shards"]) == 4 and 1 <= len(pids) <= 2 and len(set(pids)) == len(pids), loads
     print("\n".join(line for _, line in loads))
+
+    # the CoT teacher on a VLM checkpoint (tiny random Qwen2.5-VL): 4 shards on 2 actors, loaded once per actor
+    from fte_pipeline.vlm.tiny import build_tiny_qwen2_5_vl
+
+    tiny = build_tiny_qwen2_5_vl(tmp_path / "tiny-vlm")
+    fte_log.setLevel(logging.INFO)
+    try:
+        cot = run_stage("cot", ray_run, {"backend": "transformers", "max_attempts": 1, "max_tokens": 4,
+                                         "backend_options": {"model": str(tiny), "device": "cpu", "batch_size": 16}},
+                        executor="ray", actors=ActorOptions(actors=2, cpus_per_actor=0.5), show_progress=False)
+    finally:
+        fte_log.setLevel(level)
+    assert cot["status"] == "complete" and len(cot["shards"]) == 4 and cot["num_rows"] > 0
+    vlm = _model_loads(local_ray, pattern=VLM_LOADED)
+    assert 1 <= len(vlm) <= 2 and len({pid for pid, _ in vlm}) == len(vlm), vlm
+    print("\n".join(line for _, line in vlm))
 
 
 @pytest.fixture
@@ -165,6 +183,6 @@ def test_two_node_cluster_on_s3_with_a_killed_driver(demo_run, moto_s3, two_node
     # both nodes ran shards, each in its own scratch folder (nothing went through a shared disk)
     for node in ("head", "worker"):
         assert list((base / node / "scratch").rglob("*.parquet")), node
-    loads = _planner_loads(base / "head", base / "worker")
+    loads = _model_loads(base / "head", base / "worker")
     assert 1 <= len(loads) <= 2 and len({pid for pid, _ in loads}) == len(loads), loads
     print("\n".join(line for _, line in loads))

@@ -159,21 +159,18 @@ class CotStage(Stage):
         stats: TrajectoryStats,
     ) -> tuple[list[dict[str, Any]], list[np.ndarray]]:
         """Teacher answers for ``work`` (base row, poses, rules result); failures appended to ``failures``."""
-        from fte_pipeline.vlm.base import get_backend
+        from fte_pipeline.vlm import base as vlm_base
 
         if not work:
             return [], []
-        backend = get_backend(config.backend, **config.options())
-        try:
-            teacher = Teacher(backend, config.max_attempts, config.max_tokens, config.temperature)
-            items = [
-                TeacherItem(scenes[base["token"]], poses, str(base["intent"]), str(base["candidate_id"]), d.facts, d.meta,
-                            seed=sample_seed(config.wording_seed, str(base["candidate_id"])) % 2**31)
-                for base, poses, d in work
-            ]
-            results = teacher.label(items)
-        finally:
-            backend.close()
+        backend = vlm_base.shared_backend(config.backend, config.options())  # once per process (Ray actor), not per shard
+        teacher = Teacher(backend, config.max_attempts, config.max_tokens, config.temperature)
+        items = [
+            TeacherItem(scenes[base["token"]], poses, str(base["intent"]), str(base["candidate_id"]), d.facts, d.meta,
+                        seed=sample_seed(config.wording_seed, str(base["candidate_id"])) % 2**31)
+            for base, poses, d in work
+        ]
+        results = teacher.label(items)
         rows, kept = [], []
         for (base, poses, derived), res in zip(work, results):
             answer = None

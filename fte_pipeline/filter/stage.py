@@ -15,9 +15,6 @@ Output rows (docs/architecture.md): token, challenging, intents (COMMANDS names)
 
 from __future__ import annotations
 
-import functools
-import logging
-import os
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,9 +31,8 @@ from fte_pipeline.filter.prompt import build_request
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scene.io import read_scenes
-from fte_pipeline.vlm.base import VLMBackend, VLMRequest, get_backend
+from fte_pipeline.vlm.base import VLMRequest, get_backend, shared_backend
 
-log = logging.getLogger("fte.filter")
 
 #: The paper's share of flagged scenes: 12k of the 103k navtrain scenes.
 PAPER_FLAGGED_FRACTION = 12_000 / 103_288
@@ -85,14 +81,6 @@ def _backend_label(config: FilterConfig) -> str:
         return "heuristic"
     model = Path(config.model).name if config.backend == "transformers" else config.model
     return f"{config.backend}:{model}"
-
-
-@functools.lru_cache(maxsize=2)
-def _model_backend(name: str, options: tuple[tuple[str, Any], ...]) -> VLMBackend:
-    """One model backend per process and option set (a checkpoint loads once for all shards)."""
-    backend = get_backend(name, **dict(options))
-    log.info("model loaded: VLM backend %s in pid %d", name, os.getpid())
-    return backend
 
 
 def _model_options(config: FilterConfig, ctx: RunContext) -> dict[str, Any]:
@@ -148,7 +136,7 @@ class FilterStage(Stage):
         if config.backend == "heuristic":
             backend = get_backend("heuristic", answer_fn=lambda req: heuristic_answer(by_token[req.key], params))
         else:
-            backend = _model_backend(config.backend, tuple(sorted(_model_options(config, ctx).items())))
+            backend = shared_backend(config.backend, _model_options(config, ctx))
         label = _backend_label(config)
         attempts = 1 if config.backend == "heuristic" else config.parse_retries + 1  # the rules are deterministic
 

@@ -14,7 +14,11 @@ Backends (see :func:`get_backend`):
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import json
+import logging
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -163,3 +167,20 @@ class HeuristicBackend(VLMBackend):
             except Exception as exc:  # one bad request must not sink the batch
                 out.append(VLMResponse(text="", error=f"request {req.key or '?'}: {type(exc).__name__}: {exc}", model=self._model))
         return out
+
+
+log = logging.getLogger("fte.vlm")
+
+
+def shared_backend(name: str, options: dict[str, Any]) -> VLMBackend:
+    """The process's backend for ``name`` and ``options`` (JSON-like values), built on first use and kept: a
+    checkpoint loads once for all the shards a process runs (a Ray actor's, or a local run's), not once per shard.
+    The two most recent option sets are kept; callers must not :meth:`~VLMBackend.close` it."""
+    return _shared_backend(name, json.dumps(options, sort_keys=True, default=str))
+
+
+@functools.lru_cache(maxsize=2)
+def _shared_backend(name: str, options_json: str) -> VLMBackend:
+    backend = get_backend(name, **json.loads(options_json))
+    log.info("model loaded: VLM backend %s in pid %d", name, os.getpid())
+    return backend
