@@ -24,7 +24,7 @@ from pipeline_fixtures import upload_tree
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 AV2_LOGS = ("3b3570b4-7b0b-3268-a571-b0889dbf40b6", "adcf7d18-0510-35b0-a2fa-b4cea13a6d76")
-SCENARIOS = ("sd_nuscenes_v1.0-mini_scene-0061.pkl", "sd_nuscenes_v1.0-mini_scene-0103.pkl")
+SCENARIOS = ("sd_nuscenes_v1.0-mini_scene-0061.pkl", "sd_nuscenes_v1.0-mini_scene-0757.pkl")  # 0061: with camera
 BAD_LOG = "00000000-bad-log"
 BAD_SCENARIO = "sd_nuscenes_v1.0-mini_scene-9999.pkl"
 
