@@ -10,6 +10,10 @@ loads each item into a :class:`~fte_pipeline.sources.base.Recording`, cuts its w
 an unreadable item, an unusable window or a scene failing validation is skipped and recorded as
 a ``Failure`` naming the file, scene and field; a bad agent is dropped and its scene kept. A failure
 of a whole item is recorded by its part 0 only (every part reads the item and fails alike).
+
+A source root may be an object-store URI (``av2:s3://bucket/av2/sensor/train``): planning lists the store
+(``SourceAdapter.discover_keys``) and a task's items are URIs, whose objects the task pulls into the node's
+mirror (:mod:`fte_pipeline.sources.store_mirror`) before building them as local files; failures name the URIs.
 """
 
 from __future__ import annotations
@@ -168,11 +172,14 @@ def _read(mirror: SourceMirror, key: str) -> bytes:
 
 
 def _pull_item(adapter: SourceAdapter, mirror: SourceMirror, uri: str) -> Path:
-    """Pulls the objects ``adapter`` reads for the item at ``uri`` into the node's mirror; returns the item's path there."""
+    """Pulls the objects ``adapter`` reads for the item at ``uri`` into the node's mirror; returns the item's path there.
+
+    Raises FileNotFoundError (the item vanished since planning), SourceError (an object changed) or the store's error.
+    """
     key = mirror.key(uri)
     objects = adapter.item_objects(key, mirror)
     if not objects:
-        raise SourceError(uri, "no such object or prefix in the store")
+        raise FileNotFoundError(f"{uri}: no such object or prefix in the store (deleted since planning?)")
     mirror.pull(objects)
     return mirror.local(key)
 
@@ -220,9 +227,10 @@ class IngestStage(Stage):
         failures: list[Failure] = []
         for item in ctx.progress(items, desc=f"ingest {kind} [{task.index + 1}/{task.num_tasks}]", unit="log"):
             mirror = SourceMirror(str(item)) if is_uri(item) else None
+            # a store error, or an object changed since planning, fails the task (redone on resume), never drops the log
+            local = Path(item) if mirror is None else _pull_item(adapter, mirror, str(item))
             found: list[Failure] = []
             try:
-                local = Path(item) if mirror is None else _pull_item(adapter, mirror, str(item))
                 built, dropped = adapter.build_scenes(local, wcfg)
             except Exception as exc:  # a defect of this item's data: record it (once per item), go on with the rest
                 if part == 0:
