@@ -25,7 +25,9 @@ import pytest
 from fte_pipeline.runner.executor import ActorOptions, run_stage
 from fte_pipeline.runner.registry import STAGES
 from fte_pipeline.runner.storage import ObjectStore
-from pipeline_fixtures import DIE_DURING_UPLOAD, cli_flags, free_port, output_hashes, run_pipeline, store_manifest
+from pipeline_fixtures import (
+    DIE_DURING_UPLOAD, MotoS3, cli_flags, free_port, output_hashes, run_pipeline, store_manifest, upload_tree,
+)
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed")
 pytestmark = pytest.mark.ray
@@ -155,10 +157,12 @@ def test_two_node_cluster_on_s3_with_a_killed_driver(demo_run, moto_s3, two_node
     runs_root = moto_s3.uri("cluster")
     run = f"{runs_root}/{local_run.name}"
     store = ObjectStore(run)
+    raw = upload_tree(REPO / "data" / "sample", moto_s3.uri("cluster-raw"))  # the raw logs come from the store too
 
     def fte(stage: str, *prefix: str) -> subprocess.CompletedProcess:
+        sources = ["--sources", f"av2:{raw}/av2", f"scenarionet:{raw}/nuscenes"] if stage == "ingest" else []
         cmd = [*prefix, stage, "--runs-root", runs_root, "--run", local_run.name, "--no-progress", "--executor", "ray",
-               "--actors", "2", *cli_flags(stage)]
+               "--actors", "2", *sources, *cli_flags(stage)]
         return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
 
     cli = [sys.executable, "-m", "fte_pipeline.cli"]
@@ -183,6 +187,11 @@ def test_two_node_cluster_on_s3_with_a_killed_driver(demo_run, moto_s3, two_node
     # both nodes ran shards, each in its own scratch folder (nothing went through a shared disk)
     for node in ("head", "worker"):
         assert list((base / node / "scratch").rglob("*.parquet")), node
+    # the nodes' ingest tasks pulled the raw logs from the store into their own mirrors, between them all of them
+    mirrored = {p.relative_to(base / node / "scratch" / "sources" / "s3" / MotoS3.BUCKET / "cluster-raw").as_posix()
+                for node in ("head", "worker") for p in (base / node / "scratch" / "sources").rglob("*") if p.is_file()}
+    assert {f"av2/{p.relative_to(REPO / 'data' / 'sample' / 'av2').as_posix()}"
+            for p in (REPO / "data" / "sample" / "av2" / "sensor").rglob("*") if p.is_file()} <= mirrored
     loads = _model_loads(base / "head", base / "worker")
     assert 1 <= len(loads) <= 2 and len({pid for pid, _ in loads}) == len(loads), loads
     print("\n".join(line for _, line in loads))
