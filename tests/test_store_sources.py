@@ -110,6 +110,13 @@ def test_store_sources_ingest_like_local(raw_tree, moto_s3, tmp_path, monkeypatc
     mirror.local(key).write_bytes(b"\0" * mirror.local(key).stat().st_size)
     mirror.pull(mirror.files_below(key))
     assert mirror.local(key).read_bytes() == (raw_tree / "nuscenes_mini_scenarionet" / SCENARIOS[0]).read_bytes()
+    # an object rewritten or deleted since it was listed is an error (it fails the task), never a silent part
+    size = mirror.local(key).stat().st_size
+    with pytest.raises(ValueError, match="rewritten while this run read it"):
+        mirror.store.fetch(key, tmp_path / "elsewhere.pkl", size, "0" * 32)
+    assert not (tmp_path / "elsewhere.pkl").exists()
+    with pytest.raises(FileNotFoundError, match="gone from the store"):
+        mirror.store.fetch("shared-data/deleted.pkl", tmp_path / "deleted.pkl", 1, "")
 
 
 def test_navsim_logs_and_maps_on_the_store(navsim_fixture, moto_s3, tmp_path, monkeypatch):

@@ -210,17 +210,31 @@ class ObjectStore:
             tmp.unlink(missing_ok=True)
         return local
 
+    def fetch(self, rel: str, local: Path, size: int, tag: str) -> bool:
+        """Makes ``local`` hold the object ``rel`` listed with ``size`` and ``tag`` (:meth:`listing`): downloads it
+        unless ``local`` already matches (:func:`local_matches`) and checks the download; True when it downloaded.
+
+        Raises FileNotFoundError when the object is gone, ValueError when the downloaded bytes do not match the
+        listing (the object was rewritten since it was listed).
+        """
+        if local_matches(local, size, tag):
+            return False
+        try:
+            self.get(rel, local)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{self.uri}/{rel}: listed, but gone from the store when read") from None
+        if not local_matches(local, size, tag):
+            local.unlink(missing_ok=True)
+            raise ValueError(f"{self.uri}/{rel}: downloaded bytes differ from the listing (size {size}, tag {tag}): "
+                             "rewritten while this run read it")
+        return True
+
     def mirror(self, rel: str, local: Path) -> int:
-        """Makes the folder ``local`` hold every object below ``rel`` (downloading those it lacks or holds otherwise,
-        :func:`local_matches`); returns how many it downloaded. Local files the store lacks are left alone."""
+        """Makes the folder ``local`` hold every object below ``rel`` (:meth:`fetch`); returns how many it downloaded.
+        Local files the store lacks are left alone."""
         files, _ = self.listing(rel)
-        fetched = 0
-        for key, (size, tag) in files.items():
-            target = local / key[len(rel):].lstrip("/") if rel else local / key
-            if not local_matches(target, size, tag):
-                self.get(key, target)
-                fetched += 1
-        return fetched
+        return sum(self.fetch(key, local / key[len(rel):].lstrip("/") if rel else local / key, size, tag)
+                   for key, (size, tag) in files.items())
 
     def put_bytes(self, rel: str, data: bytes) -> None:
         """Uploads ``data`` to a temporary key beside ``rel``, then moves it to ``rel``."""

@@ -174,7 +174,7 @@ def _read(mirror: SourceMirror, key: str) -> bytes:
 def _pull_item(adapter: SourceAdapter, mirror: SourceMirror, uri: str) -> Path:
     """Pulls the objects ``adapter`` reads for the item at ``uri`` into the node's mirror; returns the item's path there.
 
-    Raises FileNotFoundError (the item vanished since planning), SourceError (an object changed) or the store's error.
+    Raises FileNotFoundError (an object vanished since planning), ValueError (one changed) or the store's error.
     """
     key = mirror.key(uri)
     objects = adapter.item_objects(key, mirror)

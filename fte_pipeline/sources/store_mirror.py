@@ -1,6 +1,6 @@
 """Raw logs on an object store (``fte ingest --sources av2:s3://bucket/prefix``), read through a node-local mirror.
 
-Planning lists the store (:meth:`SourceMirror.listing`, no download) and hands each task the URIs of its logs.
+Planning lists the store (:meth:`SourceMirror.files_below`, no download) and hands each task the URIs of its logs.
 A task pulls only the objects its logs need (:meth:`SourceAdapter.item_objects`: the log's own objects plus
 the companions its adapter reads, e.g. a ScenarioNet file's raster and camera folders) into a mirror of the
 bucket below ``$FTE_SCRATCH/sources/<scheme>/<bucket>/``, keeping the store's key layout, so the adapters read
@@ -17,8 +17,7 @@ import posixpath
 import tempfile
 from pathlib import Path
 
-from fte_pipeline.runner.storage import ObjectStore, is_uri, local_matches, split_uri
-from fte_pipeline.sources.base import SourceError
+from fte_pipeline.runner.storage import ObjectStore, is_uri, split_uri
 
 #: object key (relative to the bucket) -> (size in bytes, version tag), as :meth:`ObjectStore.listing` gives them.
 Listing = dict[str, tuple[int, str]]
@@ -59,19 +58,10 @@ class SourceMirror:
         return self.store.listing(key, recursive=False)
 
     def pull(self, objects: Listing) -> None:
-        """Makes the mirror hold each object with the listed size (and MD5 ETag); raises SourceError naming a bad one."""
+        """Makes the mirror hold each object with its listed size (and MD5 ETag), downloading only what it lacks
+        (:meth:`ObjectStore.fetch`: FileNotFoundError / ValueError name an object gone or changed since listed)."""
         for key, (size, tag) in sorted(objects.items()):
-            local = self.local(key)
-            if local_matches(local, size, tag):
-                continue
-            try:
-                self.store.get(key, local)
-            except FileNotFoundError:
-                raise SourceError(self.uri(key), "listed, but gone from the store when read") from None
-            if not local_matches(local, size, tag):
-                local.unlink(missing_ok=True)
-                raise SourceError(self.uri(key), f"downloaded bytes differ from the listing (size {size}, tag {tag}): "
-                                  "rewritten while this run read it")
+            self.store.fetch(key, self.local(key), size, tag)
 
     def to_uri(self, text: str) -> str:
         """``text`` with mirror paths replaced by the URIs of their objects (for failure records)."""
