@@ -18,9 +18,18 @@ FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT, CENTER = range(5)
 
 @numba.njit(cache=True)
 def _ego_coords(poses: np.ndarray) -> np.ndarray:
+    cos_h, sin_h = np.empty(poses.shape[0]), np.empty(poses.shape[0])
+    for i in range(poses.shape[0]):
+        cos_h[i], sin_h[i] = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+    return _ego_coords_trig(poses, cos_h, sin_h)
+
+
+@numba.njit(cache=True)
+def _ego_coords_trig(poses: np.ndarray, cos_h: np.ndarray, sin_h: np.ndarray) -> np.ndarray:
+    """(Q, 5, 2) box points of (Q, 3) rear-axle poses given their headings' cosines / sines (Q,)."""
     out = np.empty((poses.shape[0], 5, 2))
     for i in range(poses.shape[0]):
-        c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+        c, s = cos_h[i], sin_h[i]
         x, y = poses[i, 0] + REAR_AXLE_TO_CENTER * c, poses[i, 1] + REAR_AXLE_TO_CENTER * s
         fx, fy, lx, ly = c * HALF_LENGTH, s * HALF_LENGTH, -s * HALF_WIDTH, c * HALF_WIDTH
         out[i, 0, 0], out[i, 0, 1] = x + fx + lx, y + fy + ly

@@ -29,7 +29,7 @@ from fte_pipeline.scoring.metrics import comfort
 from fte_pipeline.scoring.metrics.collision import nc_kernel, ttc_kernel, ttc_windows
 from fte_pipeline.scoring.observation import Observation
 from fte_pipeline.scoring.simulation import (
-    AX, AY, HEADING, KNOT_STRIDE, NUM_STATE, YAW_ACCEL, YAW_RATE, _curvature_fit, _track, _velocity_fit_operator, _wrap,
+    AX, AY, HEADING, KNOT_STRIDE, NUM_STATE, YAW_ACCEL, YAW_RATE, _curvature_fit, _track_trig, _velocity_fit_operator, _wrap,
 )
 
 #: Rows of the raw table (HEAD, then v1.1), as in ``metrics.evaluate.raw_metrics``.
@@ -94,12 +94,10 @@ def kernel_args(ctx: SceneContext, config: ScorerConfig) -> tuple:
 def _prepare(poses, start):
     """(K, 8, 3) poses at 0.5 s -> (K, 41, 3) reference poses (``simulation.interpolate_poses`` from the start
     pose) and the fit inputs of ``simulation.fit_profiles``: projected displacements and wrapped heading
-    differences, both (K, 40)."""
+    differences, both (K, 40); then the cosines and sines (K, 40) of the reference headings they use."""
     k, n_knots = poses.shape[0], poses.shape[1] + 1
     n = (n_knots - 1) * KNOT_STRIDE + 1
     ref = np.empty((k, n, 3))
-    proj = np.empty((k, n - 1))
-    dpsi = np.empty((k, n - 1))
     knots = np.empty((n_knots, 3))
     for r in range(k):
         for c in range(3):
@@ -130,35 +128,50 @@ def _prepare(poses, start):
             ref[r, n - 1, c] = knots[n_knots - 1, c]
         for t in range(n):
             ref[r, t, 2] = _wrap(ref[r, t, 2])
-        for t in range(n - 1):
-            psi = ref[r, t, 2]
-            proj[r, t] = np.cos(psi) * (ref[r, t + 1, 0] - ref[r, t, 0]) + np.sin(psi) * (ref[r, t + 1, 1] - ref[r, t, 1])
-            dpsi[r, t] = _wrap(ref[r, t + 1, 2] - ref[r, t, 2])
-    return ref, proj, dpsi
+    return (ref,) + _fit_inputs(ref)
 
 
 @numba.njit(cache=True)
 def _fit_inputs(ref):
-    """Projected displacements and wrapped heading differences (K, 40) of (K, 41, 3) reference poses."""
+    """Projected displacements and wrapped heading differences (K, 40) of (K, 41, 3) reference poses, and the
+    cosines / sines (K, 40) of the headings the projections use (the tracker reuses them)."""
     k, n = ref.shape[0], ref.shape[1]
     proj = np.empty((k, n - 1))
     dpsi = np.empty((k, n - 1))
+    cos_ref = np.empty((k, n - 1))
+    sin_ref = np.empty((k, n - 1))
     for r in range(k):
         for t in range(n - 1):
             psi = ref[r, t, 2]
-            proj[r, t] = np.cos(psi) * (ref[r, t + 1, 0] - ref[r, t, 0]) + np.sin(psi) * (ref[r, t + 1, 1] - ref[r, t, 1])
+            c, s = np.cos(psi), np.sin(psi)
+            cos_ref[r, t], sin_ref[r, t] = c, s
+            proj[r, t] = c * (ref[r, t + 1, 0] - ref[r, t, 0]) + s * (ref[r, t + 1, 1] - ref[r, t, 1])
             dpsi[r, t] = _wrap(ref[r, t + 1, 2] - ref[r, t, 2])
-    return proj, dpsi
+    return proj, dpsi, cos_ref, sin_ref
 
 
 # ---------------------------------------------------------------------------------------------- metrics
 @numba.njit(cache=True, inline="always")
 def _apply(band, x, out):
+    """out_i = sum_j coef[i, j] x[start_i + j], each sum in j order; four rows at a time (independent
+    accumulators, so the additions overlap instead of waiting on one another)."""
     coef, start = band
-    for i in range(coef.shape[0]):
+    n, w = coef.shape[0], coef.shape[1]
+    i = 0
+    while i + 4 <= n:
+        a0, a1, a2, a3 = 0.0, 0.0, 0.0, 0.0
+        s0, s1, s2, s3 = start[i], start[i + 1], start[i + 2], start[i + 3]
+        for j in range(w):
+            a0 += coef[i, j] * x[s0 + j]
+            a1 += coef[i + 1, j] * x[s1 + j]
+            a2 += coef[i + 2, j] * x[s2 + j]
+            a3 += coef[i + 3, j] * x[s3 + j]
+        out[i], out[i + 1], out[i + 2], out[i + 3] = a0, a1, a2, a3
+        i += 4
+    for i in range(i, n):
         acc = 0.0
         s = start[i]
-        for j in range(coef.shape[1]):
+        for j in range(w):
             acc += coef[i, j] * x[s + j]
         out[i] = acc
 
@@ -290,9 +303,10 @@ def _ddc(coords, oncoming, center_int, r, head, horizon, comply, violate, step, 
 
 
 @numba.njit(cache=True)
-def _rollout_raw(ref, velocity, dpsi, start, use_history, args, states, raw):
-    """Curvature fit and LQR rollouts of (K, 41, 3) reference poses into ``states`` (K, 41, 11), then every
-    raw metric of ``metrics.evaluate.raw_metrics`` into ``raw`` (RAW, K); ``args`` = :func:`kernel_args`."""
+def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args, states, raw):
+    """Curvature fit and LQR rollouts of (K, 41, 3) reference poses (their headings' cosines / sines (K, 40))
+    into ``states`` (K, 41, 11), then every raw metric of ``metrics.evaluate.raw_metrics`` into ``raw``
+    (RAW, K); ``args`` = :func:`kernel_args`."""
     (drivable, lanes, lane_on_route, intersections, centerline, obs2, obs1, red, history, bands_c, bands_hc,
      fconst, iconst, offsets) = args
     stopped_nc, behind, static_score, stopped_ttc, ahead, dt, comply, violate = (
@@ -300,13 +314,15 @@ def _rollout_raw(ref, velocity, dpsi, start, use_history, args, states, raw):
     horizon, lk_steps, last_v2, last_v1 = iconst[0], iconst[1], iconst[2], iconst[3]
     k, t_n = ref.shape[0], ref.shape[1]
     curvature = _curvature_fit(velocity, dpsi)
-    _track(ref, velocity, curvature, start, states)
+    cos_psi, sin_psi = np.empty((k, t_n)), np.empty((k, t_n))
+    _track_trig(ref, velocity, curvature, start, cos_ref, sin_ref, states, cos_psi, sin_psi)
     poses = np.empty((k * t_n, 3))
     for r in range(k):
         for t in range(t_n):
             for c in range(3):
                 poses[r * t_n + t, c] = states[r, t, c]
-    coords = ego_geometry._ego_coords(poses).reshape(k, t_n, 5, 2)
+    coords = ego_geometry._ego_coords_trig(poses, cos_psi.reshape(k * t_n), sin_psi.reshape(k * t_n)).reshape(
+        k, t_n, 5, 2)
     # map flags (area.ego_areas)
     corners = np.empty((k * t_n * 4, 2))
     center = np.empty((k * t_n, 2))
@@ -466,29 +482,30 @@ def _columns_kernel(raw, ec, ref, ref_v1, human, use_human, weights, threshold, 
 
 
 # ---------------------------------------------------------------------------------------------- entry points
-def rollout_raw(ctx: SceneContext, reference: np.ndarray, proj: np.ndarray, dpsi: np.ndarray, config: ScorerConfig,
+def rollout_raw(ctx: SceneContext, reference: np.ndarray, fit_inputs: tuple, config: ScorerConfig,
                 use_history: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(states (K, 41, 11), raw (RAW, K)) of (K, 41, 3) reference poses with their :func:`_prepare` /
-    :func:`_fit_inputs` fit inputs: the velocity fit in numpy, then :func:`_rollout_raw`."""
+    """(states (K, 41, 11), raw (RAW, K)) of (K, 41, 3) reference poses with their :func:`_fit_inputs`
+    (proj, dpsi, cos, sin): the velocity fit in numpy, then :func:`_rollout_raw`."""
+    proj, dpsi, cos_ref, sin_ref = fit_inputs
     velocity = proj @ _velocity_fit_operator(reference.shape[1] - 1).T
     k = len(reference)
     states = np.empty((k, reference.shape[1], NUM_STATE))
     raw = np.empty((len(RAW), k))
-    _rollout_raw(reference, velocity, dpsi, ctx.start, use_history, kernel_args(ctx, config), states, raw)
+    _rollout_raw(reference, velocity, dpsi, cos_ref, sin_ref, ctx.start, use_history, kernel_args(ctx, config), states,
+                 raw)
     return states, raw
 
 
 def raw_of_poses(ctx: SceneContext, poses: np.ndarray, config: ScorerConfig, use_history: bool = True):
     """(states, raw) of (K, 8, 3) candidate poses (see :func:`rollout_raw`)."""
-    reference, proj, dpsi = _prepare(np.ascontiguousarray(poses, dtype=np.float64), ctx.start)
-    return rollout_raw(ctx, reference, proj, dpsi, config, use_history)
+    reference, *fit_inputs = _prepare(np.ascontiguousarray(poses, dtype=np.float64), ctx.start)
+    return rollout_raw(ctx, reference, fit_inputs, config, use_history)
 
 
 def raw_of_references(ctx: SceneContext, reference: np.ndarray, config: ScorerConfig, use_history: bool = True):
     """(states, raw) of (K, 41, 3) reference poses at 0.1 s (PDM-Closed proposals, baselines)."""
     reference = np.ascontiguousarray(reference, dtype=np.float64)
-    proj, dpsi = _fit_inputs(reference)
-    return rollout_raw(ctx, reference, proj, dpsi, config, use_history)
+    return rollout_raw(ctx, reference, _fit_inputs(reference), config, use_history)
 
 
 def raw_dict(raw: np.ndarray, ec: np.ndarray | None = None) -> dict[str, np.ndarray]:

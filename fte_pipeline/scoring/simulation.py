@@ -158,6 +158,20 @@ def _wrap(a: float) -> float:
 def _track(reference, velocity, curvature, start, states):
     """LQR tracker + kinematic bicycle, in place into states (K, 41, 11); closed-form lateral LQR."""
     k, n_ref = reference.shape[0], reference.shape[1]
+    cos_ref, sin_ref = np.empty((k, n_ref - 1)), np.empty((k, n_ref - 1))
+    for r in range(k):
+        for c in range(n_ref - 1):
+            cos_ref[r, c], sin_ref[r, c] = np.cos(reference[r, c, 2]), np.sin(reference[r, c, 2])
+    _track_trig(reference, velocity, curvature, start, cos_ref, sin_ref, states, np.empty((k, n_ref)),
+                np.empty((k, n_ref)))
+
+
+@numba.njit(cache=True)
+def _track_trig(reference, velocity, curvature, start, cos_ref, sin_ref, states, cos_psi, sin_psi):
+    """:func:`_track` given the reference headings' cosines / sines (K, 40); also writes those of the simulated
+    headings, (K, 41) ``cos_psi`` / ``sin_psi`` (the same libm values the tracker steps with, reused by the ego
+    boxes). Each transcendental is evaluated once: tan(steering) carries from one step to the next."""
+    k, n_ref = reference.shape[0], reference.shape[1]
     m = n_ref - 1
     n = TRACKING_HORIZON
     inv_l = 1.0 / WHEEL_BASE
@@ -171,12 +185,15 @@ def _track(reference, velocity, curvature, start, states):
             states[r, 0, j] = start[j]
         x, y, psi = start[X], start[Y], start[HEADING]
         v, a, delta, omega = start[VX], start[AX], start[STEERING], start[YAW_RATE]
+        tan_delta = np.tan(delta)
         for c in range(m):
+            cp, sp = np.cos(psi), np.sin(psi)
+            cos_psi[r, c], sin_psi[r, c] = cp, sp
             ridx = min(c + n, m - 1)
             v_ref = velocity[r, ridx]
-            xr, yr, hr = reference[r, c, 0], reference[r, c, 1], reference[r, c, 2]
-            e_lat = -(x - xr) * np.sin(hr) + (y - yr) * np.cos(hr)
-            e_psi = _wrap(psi - hr)
+            xr, yr = reference[r, c, 0], reference[r, c, 1]
+            e_lat = -(x - xr) * sin_ref[r, c] + (y - yr) * cos_ref[r, c]
+            e_psi = _wrap(psi - reference[r, c, 2])
             if v_ref <= STOPPING_VELOCITY and v <= STOPPING_VELOCITY:
                 a_cmd = -STOPPING_GAIN * (v - v_ref)
                 u = 0.0
@@ -206,18 +223,20 @@ def _track(reference, velocity, curvature, start, states):
                 u = -(q0 * lat_b * e_lat_n + q1 * s_b * e_psi_n) / (q0 * lat_b * lat_b + q1 * s_b * s_b + R_LATERAL)
             a_new = a + accel_lag * (a_cmd - a)
             steer_rate = steer_lag * u
-            x_new = x + v * np.cos(psi) * DT
-            y_new = y + v * np.sin(psi) * DT
-            psi = _wrap(psi + v * np.tan(delta) * inv_l * DT)
+            x_new = x + v * cp * DT
+            y_new = y + v * sp * DT
+            psi = _wrap(psi + v * tan_delta * inv_l * DT)
             x, y = x_new, y_new
             v = v + a_new * DT
             delta = min(max(delta + steer_rate * DT, -MAX_STEERING), MAX_STEERING)
-            omega_new = v * np.tan(delta) * inv_l
+            tan_delta = np.tan(delta)
+            omega_new = v * tan_delta * inv_l
             st = states[r, c + 1]
             st[X], st[Y], st[HEADING], st[VX], st[VY] = x, y, psi, v, 0.0
             st[AX], st[AY], st[STEERING], st[STEERING_RATE] = a_new, 0.0, delta, steer_rate
             st[YAW_RATE], st[YAW_ACCEL] = omega_new, (omega_new - omega) / DT
             a, omega = a_new, omega_new
+        cos_psi[r, m], sin_psi[r, m] = np.cos(psi), np.sin(psi)
 
 
 def simulate(reference: np.ndarray, start: np.ndarray) -> np.ndarray:
