@@ -52,8 +52,23 @@ def _observation_args(obs: Observation, last_step: int, config: ScorerConfig) ->
             obs.bounds_hi, win, len(obs.ids))
 
 
+def _band_layout(coef: np.ndarray, start: np.ndarray) -> tuple:
+    """A :func:`comfort.savgol_bands` band as :func:`_apply` takes it: (coef.T (w, n), start (n,), segments
+    (G, 3) int64 [first row, end row, step]): maximal row runs whose window starts are equal (step 0: the
+    polynomial fits at either end) or advance by one row per row (step 1: the centred interior fits)."""
+    segments, i, n = [], 0, len(start)
+    while i < n:
+        step = 1 if i + 1 < n and start[i + 1] == start[i] + 1 else 0
+        j = i + 1
+        while j < n and start[j] == start[j - 1] + step:
+            j += 1
+        segments.append((i, j, step))
+        i = j
+    return np.ascontiguousarray(coef.T), start, np.array(segments, dtype=np.int64).reshape(-1, 3)
+
+
 def _bands(n: int, filters: tuple) -> tuple:
-    return tuple(comfort.savgol_bands(n, *f) for f in filters)
+    return tuple(_band_layout(*comfort.savgol_bands(n, *f)) for f in filters)
 
 
 def kernel_args(ctx: SceneContext, config: ScorerConfig) -> tuple:
@@ -153,27 +168,34 @@ def _fit_inputs(ref):
 # ---------------------------------------------------------------------------------------------- metrics
 @numba.njit(cache=True, inline="always")
 def _apply(band, x, out):
-    """out_i = sum_j coef[i, j] x[start_i + j], each sum in j order; four rows at a time (independent
-    accumulators, so the additions overlap instead of waiting on one another)."""
-    coef, start = band
-    n, w = coef.shape[0], coef.shape[1]
-    i = 0
-    while i + 4 <= n:
-        a0, a1, a2, a3 = 0.0, 0.0, 0.0, 0.0
-        s0, s1, s2, s3 = start[i], start[i + 1], start[i + 2], start[i + 3]
+    """out_i = sum_j coef[i, j] x[start_i + j] for a :func:`_band_layout` band, each sum from 0.0 in j order
+    (the bits of a plain loop per row); the loop runs j outer over contiguous row runs of ``coef.T`` so that
+    the rows of a run are summed side by side (vector lanes, no reordering within a row)."""
+    coef_t, start, segments = band
+    w, n = coef_t.shape[0], coef_t.shape[1]
+    for i in range(n):
+        out[i] = 0.0
+    if segments.shape[0] == 1 and segments[0, 2] == 0:  # one window for every row (the v1.1 comfort filters)
+        s = start[0]
         for j in range(w):
-            a0 += coef[i, j] * x[s0 + j]
-            a1 += coef[i + 1, j] * x[s1 + j]
-            a2 += coef[i + 2, j] * x[s2 + j]
-            a3 += coef[i + 3, j] * x[s3 + j]
-        out[i], out[i + 1], out[i + 2], out[i + 3] = a0, a1, a2, a3
-        i += 4
-    for i in range(i, n):
-        acc = 0.0
-        s = start[i]
-        for j in range(w):
-            acc += coef[i, j] * x[s + j]
-        out[i] = acc
+            xv = x[s + j]
+            for i in range(n):
+                out[i] += coef_t[j, i] * xv
+        return
+    for j in range(w):
+        for g in range(segments.shape[0]):
+            lo, hi, step = segments[g, 0], segments[g, 1], segments[g, 2]
+            o = out[lo:hi]
+            c = coef_t[j, lo:hi]
+            s = start[lo] + j
+            if step == 0:
+                xv = x[s]
+                for i in range(hi - lo):
+                    o[i] += c[i] * xv
+            else:
+                xs = x[s:s + hi - lo]
+                for i in range(hi - lo):
+                    o[i] += c[i] * xs[i]
 
 
 @numba.njit(cache=True, inline="always")
