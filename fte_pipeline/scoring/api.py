@@ -15,6 +15,7 @@ import threading
 from collections import OrderedDict
 from pathlib import Path
 
+import numba
 import numpy as np
 import pandas as pd
 
@@ -124,9 +125,24 @@ def _given_reference(ctx: SceneContext, config: ScorerConfig, reference: np.ndar
     return {k: float(v[0]) for k, v in fused.raw_dict(raw).items()}
 
 
+@numba.njit(cache=True)
+def _row_flags(candidates: np.ndarray, max_abs: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) all values finite, (K,) some |x| or |y| > max_abs, of (K, 8, 3) candidates (one pass)."""
+    k = candidates.shape[0]
+    finite, absurd = np.ones(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_)
+    for r in range(k):
+        for i in range(candidates.shape[1]):
+            for c in range(candidates.shape[2]):
+                v = candidates[r, i, c]
+                if not np.isfinite(v):
+                    finite[r] = False
+                elif c < 2 and abs(v) > max_abs:
+                    absurd[r] = True
+    return finite, absurd
+
+
 def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
-    finite = np.isfinite(candidates).all(axis=(1, 2))
-    absurd = (np.abs(candidates[..., :2]) > MAX_ABS_COORD).any(axis=(1, 2))  # decides only for finite rows
+    finite, absurd = _row_flags(candidates, MAX_ABS_COORD)  # absurd decides only for finite rows
     valid = finite & ~absurd
     if valid.all():
         return valid, [""] * len(valid)

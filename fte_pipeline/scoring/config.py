@@ -6,7 +6,7 @@ change them only for ablations.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 
 def _f(default, help_text: str):
@@ -72,3 +72,16 @@ class ScorerConfig:
     pdm_accel_max: float = _f(1.5, "IDM max acceleration, m/s^2")
     pdm_decel_max: float = _f(3.0, "IDM max deceleration, m/s^2")
     pdm_cache_size: int = _f(64, "scenes whose precomputed structures / references are kept (LRU, ~4.5 MB each)")
+
+    def __hash__(self) -> int:
+        """Hash of the field values, computed once per instance (the config keys the scorer's per-scene caches,
+        looked up several times per call)."""
+        cached = self.__dict__.get("_hash")
+        if cached is None:
+            cached = hash(tuple(getattr(self, f.name) for f in fields(self)))
+            object.__setattr__(self, "_hash", cached)
+        return cached
+
+    def __getstate__(self) -> dict:
+        """Pickled state without the cached hash (recomputed where it is unpickled)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_hash"}
