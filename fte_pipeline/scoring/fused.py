@@ -16,6 +16,7 @@ compiled sub-kernels where there are some), so the columns equal theirs bit for 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numba
@@ -64,10 +65,14 @@ def _band_layout(coef: np.ndarray, start: np.ndarray) -> tuple:
             j += 1
         segments.append((i, j, step))
         i = j
-    return np.ascontiguousarray(coef.T), start, np.array(segments, dtype=np.int64).reshape(-1, 3)
+    coef_t, runs = np.ascontiguousarray(coef.T), np.array(segments, dtype=np.int64).reshape(-1, 3)
+    coef_t.flags.writeable = runs.flags.writeable = False
+    return coef_t, start, runs
 
 
+@functools.lru_cache(maxsize=None)
 def _bands(n: int, filters: tuple) -> tuple:
+    """:func:`_band_layout` bands of length-``n`` filters ((window, poly, deriv), ...); shared, read-only."""
     return tuple(_band_layout(*comfort.savgol_bands(n, *f)) for f in filters)
 
 
