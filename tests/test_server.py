@@ -39,10 +39,10 @@ RELEASED_KEYS = {
 
 
 @contextlib.contextmanager
-def serving(app: ScoringApp):
+def serving(app: ScoringApp, **server_options):
     """``app`` served by uvicorn in a thread on an ephemeral loopback port; yields the base URL."""
     sock = listen_socket("127.0.0.1", 0)
-    server = uvicorn_server(app)
+    server = uvicorn_server(app, **server_options)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.time() + 30
@@ -213,6 +213,33 @@ def test_stalled_body_times_out_and_the_worker_keeps_serving(tmp_path):
             waited = time.perf_counter() - t0
         assert reply.startswith(b"HTTP/1.1 408") and b"no body bytes for 1 s" in reply
         assert 0.9 < waited < 5.0
+        assert _call(url, "/score", payload)[0] == 200
+
+
+
+def test_unfinished_headers_time_out_and_the_worker_keeps_serving(tmp_path):
+    """A client that connects and never finishes its headers (or sends nothing, or stalls in the headers of
+    its second request on a kept-alive connection) gets 408 after the header timeout and is disconnected;
+    the same worker answers other requests meanwhile."""
+    write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
+    with serving(ScoringApp(ScoringService(SceneStore(scene_shards(tmp_path / "r")))), header_timeout_s=1.0) as url:
+        payload = {"token": A, "poses": straight(5.0).tolist()}
+        body = json.dumps(payload).encode()
+        full = b"POST /score HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body)
+        for first, stall in ((b"", b""), (b"", b"POST /score HTTP/1.1\r\nHost: x\r\nContent-Le"), (full, b"POST /sc")):
+            with socket.create_connection(("127.0.0.1", _port(url)), timeout=10) as slow:
+                t0 = time.perf_counter()
+                slow.sendall(first + stall)
+                assert _call(url, "/score", payload)[0] == 200  # served while the other client stalls
+                reply = b""
+                while chunk := slow.recv(65536):
+                    reply += chunk
+                waited = time.perf_counter() - t0
+            answers = reply.split(b"HTTP/1.1 ")[1:]
+            assert len(answers) == (2 if first else 1) and answers[-1].startswith(b"408")
+            assert b"request headers not complete after 1 s" in answers[-1]
+            assert not first or answers[0].startswith(b"200")
+            assert 0.9 < waited < 5.0
         assert _call(url, "/score", payload)[0] == 200
 
 

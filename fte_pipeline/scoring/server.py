@@ -18,7 +18,8 @@ and ``pdms_scaled`` (SDR, the RL reward). ``verbose: true`` adds ``token`` and `
 computable (NaN) are JSON ``null``.
 
 Errors are JSON ``{"detail": message}``: 400 malformed body / wrong shape / non-finite poses (naming the
-field), 404 unknown token or path, 405 wrong method, 408 a body that stalls for ``READ_TIMEOUT_S``, 413 a body
+field), 404 unknown token or path, 405 wrong method, 408 a body that stalls or headers not complete within
+``READ_TIMEOUT_S``, 413 a body
 over ``MAX_BODY_BYTES`` (refused from its Content-Length before a byte is read, or once a chunked body passes
 the limit), 422 a scene that cannot be scored (no drivable area / route) or a trajectory the scorer rejects
 (absurd values).
@@ -40,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import importlib.util
 import json
 import logging
@@ -405,13 +407,64 @@ def listen_socket(host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> socket.s
     return sock
 
 
-def uvicorn_server(app: ScoringApp, log_level: str = "warning") -> Any:
-    """A ``uvicorn.Server`` for ``app`` (httptools parser, uvloop when installed, TCP_NODELAY, keep-alive
-    READ_TIMEOUT_S, no access log); run it with ``.run(sockets=[listen_socket(...)])``."""
+@functools.lru_cache(maxsize=None)
+def header_timeout_protocol(seconds: float) -> type:
+    """uvicorn's httptools protocol with a header deadline: a connection whose request line and headers are not
+    complete ``seconds`` after it opened (or after the first byte of its next request) gets 408 and is closed,
+    so a client that never finishes its headers cannot hold a connection (uvicorn itself times out only idle
+    keep-alive connections and, through :class:`ScoringApp`, stalled bodies)."""
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    body = json.dumps({"detail": f"request headers not complete after {seconds:g} s"}).encode()
+    reply = (b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\nconnection: close\r\n"
+             b"content-length: %d\r\n\r\n%s" % (len(body), body))
+
+    class HeaderTimeoutProtocol(HttpToolsProtocol):
+        _header_timer: Any = None
+
+        def _arm_header_timer(self) -> None:
+            if self._header_timer is None:
+                self._header_timer = self.loop.call_later(seconds, self._headers_timed_out)
+
+        def _cancel_header_timer(self) -> None:
+            if self._header_timer is not None:
+                self._header_timer.cancel()
+                self._header_timer = None
+
+        def _headers_timed_out(self) -> None:
+            self._header_timer = None
+            if not self.transport.is_closing():
+                self.transport.write(reply)
+                self.transport.close()
+
+        def connection_made(self, transport: Any) -> None:
+            super().connection_made(transport)
+            self._arm_header_timer()
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self._arm_header_timer()
+
+        def on_headers_complete(self) -> None:
+            self._cancel_header_timer()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel_header_timer()
+            super().connection_lost(exc)
+
+    return HeaderTimeoutProtocol
+
+
+def uvicorn_server(app: ScoringApp, log_level: str = "warning", header_timeout_s: float = READ_TIMEOUT_S) -> Any:
+    """A ``uvicorn.Server`` for ``app`` (httptools parser with a ``header_timeout_s`` header deadline, uvloop
+    when installed, TCP_NODELAY, keep-alive READ_TIMEOUT_S, no access log); run it with
+    ``.run(sockets=[listen_socket(...)])``."""
     import uvicorn
 
-    config = uvicorn.Config(app, http="httptools", lifespan="off", access_log=False, log_level=log_level,
-                            timeout_keep_alive=int(READ_TIMEOUT_S), backlog=LISTEN_BACKLOG)
+    config = uvicorn.Config(app, http=header_timeout_protocol(float(header_timeout_s)), lifespan="off",
+                            access_log=False, log_level=log_level, timeout_keep_alive=int(READ_TIMEOUT_S),
+                            backlog=LISTEN_BACKLOG)
     return uvicorn.Server(config)
 
 
