@@ -204,10 +204,15 @@ def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation
     obs = Observation(
         ids=np.asarray(agents.ids)[keep], corners=corners, centroids=centres,
         present=np.ones(centres.shape[:2], dtype=bool), radius=radius, is_agent=is_agent, speed=speed,
-        velocity=vel, bounds_lo=centres.min(axis=1) - radius[:, None], bounds_hi=centres.max(axis=1) + radius[:, None],
-    )
+        velocity=vel, bounds_lo=np.minimum(centres[:, 0], centres[:, -1]) - radius[:, None],
+        bounds_hi=np.maximum(centres[:, 0], centres[:, -1]) + radius[:, None],
+    )  # the centres move monotonically in t (t >= 0 non-decreasing, rounding monotone): extremes at the ends
     hit = np.zeros(len(keep), dtype=bool)
     if len(keep):
         ego0 = ego_geometry.ego_coords(np.zeros(3))
-        hit = convex_intersects(np.broadcast_to(ego0[:4], (len(keep), 4, 2)), corners[:, 0])
+        # exact SAT only for boxes whose circumcircle comes within the margin of the ego's (others cannot touch)
+        gap = np.hypot(*(centres[:, 0] - ego0[ego_geometry.CENTER]).T) - radius
+        idx = np.flatnonzero(gap <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN)
+        if len(idx):
+            hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), corners[idx, 0])
     return obs.select(~hit), pose[~hit, 2]

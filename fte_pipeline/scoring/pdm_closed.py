@@ -121,7 +121,10 @@ def _objects(ctx: SceneContext) -> tuple:
     vertices = np.concatenate([boxes.transpose(1, 0, 2, 3).reshape(n_u, -1, 2)]
                               + [np.broadcast_to(r, (n_u,) + r.shape) for r in light_rings], axis=1)
     offsets = np.r_[0, np.cumsum([4] * len(obs.ids) + [len(r) for r in light_rings])].astype(np.int64)
-    bounds = np.concatenate([np.concatenate([boxes.min(axis=(1, 2)), boxes.max(axis=(1, 2))], axis=1).reshape(-1, 4),
+    # per object: x and y of all its corners at every update step as contiguous rows (numpy's reduction over
+    # axes (1, 2) of (N, U, 4, 2) is ~20x slower); min / max select a value, whatever the order
+    xy = np.ascontiguousarray(boxes.reshape(len(boxes), n_u * 4, 2).transpose(0, 2, 1))
+    bounds = np.concatenate([np.concatenate([xy.min(axis=2), xy.max(axis=2)], axis=1).reshape(-1, 4),
                              np.array([p.bounds for p in lights]).reshape(-1, 4)])
     polys = np.concatenate([np.full((n_u, len(obs.ids)), None, dtype=object),
                             np.tile(np.array(lights, dtype=object), (n_u, 1))], axis=1)
