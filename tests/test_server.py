@@ -243,6 +243,49 @@ def test_unfinished_headers_time_out_and_the_worker_keeps_serving(tmp_path):
         assert _call(url, "/score", payload)[0] == 200
 
 
+
+def test_cache_miss_builds_off_the_event_loop(tmp_path, monkeypatch):
+    """While a token that is not cached builds its scene (here made to take ~4 s of GIL-holding Python), the
+    same single worker keeps answering a cached token; the slow token is answered afterwards, correctly."""
+    import fte_pipeline.scoring.api as api
+
+    write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A), road_scene(C)])})
+    real_build = api.build_context
+
+    def slow_build(scene, config):
+        if scene.token == C:
+            deadline = time.perf_counter() + 4.0
+            while time.perf_counter() < deadline:  # busy, holds the GIL like decoding and building do
+                pass
+        return real_build(scene, config)
+
+    monkeypatch.setattr(api, "build_context", slow_build)
+    service = ScoringService(SceneStore(scene_shards(tmp_path / "r")))
+    with serving(ScoringApp(service)) as url:
+        fast = {"token": A, "poses": straight(5.0).tolist()}
+        assert _call(url, "/score", fast)[0] == 200  # A is built and cached
+        slow_reply = []
+        t0 = time.perf_counter()
+        slow = threading.Thread(target=lambda: slow_reply.append(_call(url, "/score", {**fast, "token": C})))
+        slow.start()
+        time.sleep(0.3)  # C's build is under way
+        answered = []
+        while slow.is_alive() and len(answered) < 3:
+            ta = time.perf_counter()
+            assert _call(url, "/score", fast)[0] == 200
+            answered.append(time.perf_counter() - ta)
+        slow.join(30)
+        assert len(answered) == 3 and max(answered) < 1.0  # A answered while C built (not after it)
+        assert time.perf_counter() - t0 > 4.0
+        status, reply = slow_reply[0]
+        assert status == 200 and reply == service_score(ScoringService(SceneStore(scene_shards(tmp_path / "r"))), C)
+
+
+def service_score(service: ScoringService, token: str) -> dict:
+    """The /score reply for ``token`` computed in-process (the same scene, built without the server)."""
+    return json.loads(service.score(json.dumps({"token": token, "poses": straight(5.0).tolist()}).encode(), False))
+
+
 @pytest.fixture(scope="module")
 def prefork(tmp_path_factory):
     """``fte serve-scorer --run`` with 2 pre-forked workers on the score stage's scene cache (subprocess);

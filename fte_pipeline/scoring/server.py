@@ -29,7 +29,8 @@ minimal ASGI app, :class:`ScoringApp`: httptools parsing, keep-alive, a listen b
 and ``--workers`` processes forked on the one listening socket after the parent has loaded the scorer and
 the cached scenes (:meth:`ScoringService.warm_up`), so the workers share them and answer the first request
 at full speed. Each worker scores one request at a time on its event loop (the kernels hold the GIL) while
-other connections wait in the kernel's socket buffers, never in a thread.
+other connections wait in the kernel's socket buffers; only a token whose scene must be built first (a cache
+miss) is scored in a builder thread, so that build does not stall the cached tokens' requests.
 
 With ``--run``, scenes come from the persistent scene cache the ``score`` stage wrote
 (``runs/<run>/score/cache``, :mod:`fte_pipeline.scoring.scene_cache`): a request for a cached token is scored
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import concurrent.futures
 import functools
 import importlib.util
 import json
@@ -86,6 +88,10 @@ class RequestError(Exception):
     def __init__(self, status: HTTPStatus, message: str):
         super().__init__(message)
         self.status = status
+
+
+class SceneNotReady(Exception):
+    """The token's structures are neither in memory nor in the scene cache: the scene must be built first."""
 
 
 class SceneStore:
@@ -254,11 +260,13 @@ class ScoringService:
                 log.info("warm-up on scene %s: %s", token, exc)
         return loaded
 
-    def score(self, body: bytes, group: bool) -> bytes:
+    def score(self, body: bytes, group: bool, build: bool = True) -> bytes:
         """The JSON response body of a /score (``group=False``) or /score_group request body.
 
         Raises:
             RequestError: a 4xx with the reason (malformed body, unknown token, unscorable scene / trajectory).
+            SceneNotReady: ``build`` is False and the token's structures are not in memory nor in the scene
+                cache (call again with ``build=True``, off the event loop: decoding and building take ~10-40 ms).
         """
         from fte_pipeline.scoring.api import ScoringInputError, score_columns
 
@@ -269,6 +277,8 @@ class ScoringService:
             try:  # from memory or the persistent scene cache, without decoding the scene
                 table = score_columns(token, poses, config=self.config, cache_dir=self.cache_dir)
             except KeyError:  # not cached (or stale): decode the scene and build its structures
+                if not build:
+                    raise SceneNotReady(token) from None
                 table = score_columns(self.store.get(token), poses, config=self.config)
         except ScoringInputError as exc:
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"scene {token} cannot be scored: {exc}") from exc
@@ -299,11 +309,23 @@ class ScoringApp:
     The body is read as it streams in: refused with 413 from its ``Content-Length`` before a byte is read, or
     as soon as a chunked body passes ``max_body`` bytes; 408 when the client sends nothing for
     ``read_timeout_s`` mid-body. Both answers close the connection, so neither a stalled nor an oversized body
-    holds more than the server's read buffer (64 KB) or the event loop.
+    holds more than the server's read buffer (64 KB) or the event loop. A token whose scene is not built yet
+    (a cache miss) is built and scored in one builder thread, so the event loop keeps answering cached tokens
+    meanwhile (it gets the GIL back at least every ``sys.getswitchinterval()``, 5 ms by default).
     """
 
     def __init__(self, service: ScoringService, max_body: int = MAX_BODY_BYTES, read_timeout_s: float = READ_TIMEOUT_S):
         self.service, self.max_body, self.read_timeout_s = service, max_body, read_timeout_s
+        self._builder: concurrent.futures.ThreadPoolExecutor | None = None  # started on first use (after a fork)
+
+    async def _score(self, body: bytes, group: bool) -> bytes:
+        """:meth:`ScoringService.score` on the event loop for cached tokens, in the builder thread for the rest."""
+        try:
+            return self.service.score(body, group, build=False)
+        except SceneNotReady:
+            if self._builder is None:
+                self._builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="scene-builder")
+            return await asyncio.get_running_loop().run_in_executor(self._builder, self.service.score, body, group)
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":  # lifespan: nothing to set up (the service is built before the fork)
@@ -328,7 +350,7 @@ class ScoringApp:
         if body is None:  # the client hung up
             return
         try:
-            payload = self.service.score(body, group=path == "/score_group")
+            payload = await self._score(body, group=path == "/score_group")
         except RequestError as exc:
             return await _respond(send, exc.status, {"detail": str(exc)})
         except Exception as exc:  # a scorer bug must not kill the worker: report it as a 500
