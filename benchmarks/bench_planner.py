@@ -30,7 +30,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fte_pipeline.planner.interface import DiffusionPlanner, draw_noise, sample_seeds  # noqa: E402
+from fte_pipeline.planner.interface import DiffusionPlanner, sample_seeds  # noqa: E402
 from fte_pipeline.rl.diagnostics import behavioral_diagnostics  # noqa: E402
 from fte_pipeline.runner.executor import run_stage  # noqa: E402
 from fte_pipeline.scene.datatypes import COMMANDS, Scene  # noqa: E402

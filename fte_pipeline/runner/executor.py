@@ -12,8 +12,6 @@ pushes its outputs (:mod:`fte_pipeline.runner.remote`), and the manifest and loc
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import multiprocessing
 import time

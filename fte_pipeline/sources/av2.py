@@ -27,7 +27,7 @@ import pyarrow as pa
 import pyarrow.feather as feather
 import pyarrow.parquet as pq
 
-from fte_pipeline.geometry.se2 import vectors_to_local, wrap_angle
+from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_DT, MapData, MapLayer
 from fte_pipeline.sources.base import Recording, SourceAdapter, SourceError
 from fte_pipeline.sources.kinematics import ego_dynamics, masked_derivative

@@ -38,7 +38,6 @@ from fte_pipeline.runner.stage import Failure
 from fte_pipeline.scene.datatypes import (
     AGENT_TIMES,
     COMMANDS,
-    NUM_AGENT_STEPS,
     OBJECT_TYPES,
     STATIC_TYPES,
     Agents,

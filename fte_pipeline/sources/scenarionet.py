@@ -61,7 +61,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from fte_pipeline.geometry.se2 import rotate, wrap_angle
+from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_DT, EgoState, MapData, MapLayer
 from fte_pipeline.scene.provenance import LANE_UNION_PREFIX, RASTER_PREFIX
 from fte_pipeline.sources import nuscenes_camera, nuscenes_raster
