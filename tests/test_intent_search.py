@@ -9,11 +9,15 @@ import pytest
 import torch
 
 from fte_pipeline.geometry.intent import LATERAL_M, TURN_RAD, agrees, geometric_intent
-from fte_pipeline.planner.anchors import BRAKE_MAX, LATERAL_FULL_AT_M, _leads, build_anchors, pdm_closed_anchors, perturb
+from fte_pipeline.planner.anchors import (
+    BRAKE_MAX, LATERAL_FULL_AT_M, LATERAL_PEAK_ACC, _leads, arc_lengths, build_anchors, max_lateral_shift, pdm_closed_anchors, perturb,
+    retime,
+)
 from fte_pipeline.planner.interface import draw_noise, polynomial_projection, smooth_projection
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod, ddim_timesteps
 from fte_pipeline.planner.search import (
     Anchors, Group, GroupResult, SearchSettings, _parents, _round0_anchor_index, farthest_point_order, group_budget, round_plan,
+    search,
 )
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.sources.intent_route import intent_routes, reach_m, scene_with_route
@@ -195,6 +199,66 @@ def test_perturbation_retimes_and_shifts_along_the_path(scenes):
     assert moving.any() and (~moving).any()
     np.testing.assert_allclose(shifted[:, 0, :2], poses[:, 0, :2], atol=0.15)  # ramped in from the ego
     assert np.isfinite(shifted).all() and np.isfinite(perturb(np.zeros((2, 8, 3)), np.array([1.3, 0.7]), np.array([1.0, -1.0]))).all()
+
+
+def test_lateral_shift_has_bounded_lateral_acceleration():
+    """A shift of A m at 4 s on a straight 10 m/s drive: zero lateral speed and acceleration at t0, the peak
+    lateral acceleration LATERAL_PEAK_ACC A / 16 m/s^2 and never more, the full shift at 4 s."""
+    t = np.arange(1, 9) * 0.5
+    straight = np.stack([10.0 * t, np.zeros(8), np.zeros(8)], axis=-1)[None]
+    shifted = perturb(straight, np.ones(1), np.array([2.0]))[0]
+    y = np.concatenate([[0.0], shifted[:, 1]])
+    assert abs(y[-1] - 2.0) < 1e-9 and y[1] < 0.02 * 2.0  # eases in: a smoothstep would be 0.043 A at 0.5 s
+    fine = np.linspace(0, 1, 4001)
+    acc = np.gradient(np.gradient(2.0 * fine**3 * (10 - 15 * fine + 6 * fine**2), fine), fine) / 16.0
+    assert abs(np.abs(acc).max() - LATERAL_PEAK_ACC * 2.0 / 16.0) < 1e-3 and abs(acc[0]) < 1e-2 and abs(acc[-1]) < 1e-2
+    second = np.diff(y, n=2) / 0.25  # the 2 Hz lateral acceleration stays under the bound
+    assert np.abs(second).max() <= LATERAL_PEAK_ACC * 2.0 / 16.0
+    assert abs(max_lateral_shift(LATERAL_PEAK_ACC * 2.0 / 16.0) - 2.0) < 1e-12
+
+
+def test_retime_keeps_the_path_and_restores_the_speed_profile():
+    """retime(a, b): a's path, b's distance travelled by every waypoint."""
+    t = np.arange(1, 9) * 0.5
+    circle = lambda r, s: np.stack([r * np.sin(s / r), r * (1 - np.cos(s / r)), s / r], axis=-1)[None]
+    fast = circle(30.0, 10.0 * t + 0.5 * t**2)  # accelerating on a 30 m circle
+    other = circle(40.0, 12.5 * t)  # constant speed, on a wider circle
+    out = retime(other, fast)[0]
+    np.testing.assert_allclose(np.hypot(out[:, 0], out[:, 1] - 40.0), 40.0, atol=0.13)  # on its polyline (chord sagitta 0.12 m)
+    np.testing.assert_allclose(arc_lengths(out[None])[0], arc_lengths(fast)[0], rtol=5e-3)  # at the fast one's distances (chords)
+    np.testing.assert_allclose(40.0 * np.arctan2(out[:, 0], 40.0 - out[:, 1]), 10.0 * t + 0.5 * t**2, atol=0.5)
+    np.testing.assert_allclose(retime(fast, fast)[..., :2], fast[..., :2], atol=1e-9)
+    assert np.isfinite(retime(np.zeros((1, 8, 3)), fast)).all()
+
+
+class _SlowPlanner:
+    """A planner whose refine step returns its anchors 10 % slower along their own paths."""
+
+    def features(self, scenes, intents):
+        return {"command": torch.zeros(len(scenes))}
+
+    def refine_features(self, feats, anchors, start, noise_scale, seeds, smooth_basis=0):
+        flat = anchors.reshape(-1, 8, 3)
+        return perturb(flat, np.full(len(flat), 0.9), np.zeros(len(flat))).reshape(anchors.shape)
+
+
+def test_search_restores_the_anchor_speed_after_the_planner_step(scenes):
+    from fte_pipeline.scoring.config import ScorerConfig
+
+    scene = next(s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 30)
+    a = build_anchors(scene, scene.route, **OPTS)
+    moving = np.linalg.norm(a.poses[:, -1, :2] - a.poses[:, -2, :2], axis=1) > 1.0  # a stopped end has no direction to extend
+    a = Anchors(a.poses[moving], [n for n, m in zip(a.names, moving) if m])
+    g = Group(scene, "unknown", "intra", scene, a, human_pdms=0.9)
+    kept, slowed = (search(_SlowPlanner(), [g], SearchSettings(round_sizes=(len(a.names),), noise_scales=(1.0,), start_steps=(4,),
+                                                                project=False, keep_speed=keep), 0, ScorerConfig())[0]
+                    for keep in (True, False))
+    travelled = arc_lengths(a.poses)[:, -1]
+    np.testing.assert_allclose(arc_lengths(kept.poses)[:, -1], travelled, rtol=2e-3)  # up to the chords of curved paths
+    np.testing.assert_allclose(arc_lengths(slowed.poses)[:, -1], 0.9 * travelled, rtol=1e-2)
+    np.testing.assert_array_equal(kept.pdms, score_trajectories(scene, kept.poses)["pdms"].to_numpy())  # the scorer's PDMS
+    ep = lambda res: score_trajectories(scene, res.poses)["ep"].to_numpy()
+    assert (ep(kept) >= ep(slowed)).all() and ep(kept).mean() > ep(slowed).mean() + 0.02  # ego progress regained
 
 
 def test_widening_and_perturbed_parents_keep_the_intent(scenes):

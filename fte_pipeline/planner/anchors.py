@@ -169,35 +169,71 @@ def pdm_closed_anchors(scored: Scene, config: ScorerConfig) -> tuple[Anchors, fl
 
 #: a perturbation's lateral shift reaches its full size once the trajectory has travelled this far, m.
 LATERAL_FULL_AT_M = 20.0
+_TAU = np.linspace(0.0, 1.0, len(EGO_FUTURE_TIMES) + 1)  # 0 ... 4 s as fractions of the horizon
+#: the lateral shift profile: a quintic "smootherstep" of tau = t / 4 s, zero lateral speed and acceleration at
+#: t0 and at 4 s; its peak lateral acceleration is LATERAL_PEAK_ACC x shift / (4 s)^2 (at tau = (3 - sqrt 3) / 6).
+LATERAL_RAMP = _TAU**3 * (10.0 - 15.0 * _TAU + 6.0 * _TAU**2)
+LATERAL_PEAK_ACC = 10.0 / np.sqrt(3.0)
 
 
-def perturb(poses: np.ndarray, speed_scale: np.ndarray, lateral: np.ndarray) -> np.ndarray:
-    """(N, 8, 3) trajectories (ego frame, 0.5 ... 4.0 s) moved to a nearby mode along their own path.
+def max_lateral_shift(lateral_acc: float) -> float:
+    """Largest shift at 4 s, m, whose :data:`LATERAL_RAMP` profile stays within ``lateral_acc`` m/s^2 of lateral acceleration."""
+    return float(lateral_acc) * float(EGO_FUTURE_TIMES[-1]) ** 2 / LATERAL_PEAK_ACC
 
-    Each is retimed along its path (the arc length reached at every time x ``speed_scale`` (N,), linearly
-    extended past the end) and shifted ``lateral`` (N,) m to the left of its path, ramped in with a smoothstep
-    over the 4 s (0 at t0) and scaled down for short paths (full beyond :data:`LATERAL_FULL_AT_M` of travel,
-    so a standing ego is not pushed sideways); the heading is re-derived from the motion (the path's heading
-    where it moves less than 0.2 m/s). Vectorised over N.
-    """
+
+def _arc(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 9, 2) positions and (N, 9) unwrapped headings at 0 ... 4 s of (N, 8, 3) ego-frame poses (the ego at
+    the origin first), their (N, 8) segment lengths and (N, 9) arc lengths, m."""
+    n = len(poses)
+    xy = np.concatenate([np.zeros((n, 1, 2)), poses[:, :, :2]], axis=1)
+    heading = np.unwrap(np.concatenate([np.zeros((n, 1)), poses[:, :, 2]], axis=1), axis=1)
+    seg = np.linalg.norm(np.diff(xy, axis=1), axis=2)
+    return xy, heading, seg, np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
+
+
+def along_path(poses: np.ndarray, target: np.ndarray, lateral: np.ndarray | None = None) -> np.ndarray:
+    """(N, 8, 3) trajectories placed along the paths of (N, 8, 3) ``poses`` (ego frame, 0.5 ... 4.0 s) at the
+    arc lengths ``target`` (N, 9), m at 0 ... 4 s (linear past the path's end), optionally shifted ``lateral``
+    (N, 9) m to the left of the path; the heading is re-derived from the motion (the path's heading where it
+    moves less than 0.2 m/s). Vectorised over N."""
     poses = np.asarray(poses, dtype=np.float64)
     n = len(poses)
-    xy = np.concatenate([np.zeros((n, 1, 2)), poses[:, :, :2]], axis=1)  # (N, 9, 2) at 0 ... 4 s
-    heading = np.unwrap(np.concatenate([np.zeros((n, 1)), poses[:, :, 2]], axis=1), axis=1)
-    seg = np.linalg.norm(np.diff(xy, axis=1), axis=2)  # (N, 8)
-    arc = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)  # (N, 9)
-    target = arc * np.asarray(speed_scale, dtype=np.float64)[:, None]
+    xy, heading, seg, arc = _arc(poses)
+    target = np.asarray(target, dtype=np.float64)
     j = np.clip((arc[:, None, :] <= target[:, :, None]).sum(axis=2) - 1, 0, seg.shape[1] - 1)  # (N, 9) segment index
     rows = np.arange(n)[:, None]
     length = seg[rows, j]
     frac = np.where(length > 1e-6, (target - arc[rows, j]) / np.maximum(length, 1e-6), 0.0)  # > 1 extends the last one
     p = xy[rows, j] + frac[..., None] * (xy[rows, j + 1] - xy[rows, j])
     h = heading[rows, j] + np.clip(frac, 0.0, 1.0) * (heading[rows, j + 1] - heading[rows, j])
-    tau = np.linspace(0.0, 1.0, xy.shape[1])
-    ramp = tau * tau * (3.0 - 2.0 * tau)
-    shift = np.asarray(lateral, dtype=np.float64)[:, None] * np.clip(arc[:, -1:] / LATERAL_FULL_AT_M, 0.0, 1.0) * ramp[None]
-    p = p + shift[..., None] * np.stack([-np.sin(h), np.cos(h)], axis=-1)
+    if lateral is not None:
+        p = p + np.asarray(lateral, dtype=np.float64)[..., None] * np.stack([-np.sin(h), np.cos(h)], axis=-1)
     v = np.gradient(p, 0.5, axis=1)
     yaw = np.where(np.linalg.norm(v, axis=2) > 0.2, np.arctan2(v[..., 1], v[..., 0]), h)
     return np.concatenate([p[:, 1:], wrap_angle(yaw[:, 1:])[..., None]], axis=2)
 
+
+def arc_lengths(poses: np.ndarray) -> np.ndarray:
+    """(N, 9) distance travelled at 0 ... 4 s along (N, 8, 3) ego-frame poses, m."""
+    return _arc(np.asarray(poses, dtype=np.float64))[3]
+
+
+def retime(poses: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) ``poses`` moved along their own paths so that they travel the distance ``like`` (N, 8, 3)
+    travels by every waypoint (:func:`along_path`): the path of one, the speed profile of the other."""
+    return along_path(poses, arc_lengths(like))
+
+
+def perturb(poses: np.ndarray, speed_scale: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) trajectories (ego frame, 0.5 ... 4.0 s) moved to a nearby mode along their own path.
+
+    Each is retimed along its path (the arc length reached at every time x ``speed_scale`` (N,), linearly
+    extended past the end) and shifted ``lateral`` (N,) m to the left of its path along :data:`LATERAL_RAMP`
+    (0 at t0 with zero lateral speed and acceleration, peak lateral acceleration
+    ``LATERAL_PEAK_ACC |lateral| / 16`` m/s^2) and scaled down for short paths (full beyond
+    :data:`LATERAL_FULL_AT_M` of travel, so a standing ego is not pushed sideways) (:func:`along_path`).
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    arc = arc_lengths(poses)
+    shift = np.asarray(lateral, dtype=np.float64)[:, None] * np.clip(arc[:, -1:] / LATERAL_FULL_AT_M, 0.0, 1.0) * LATERAL_RAMP[None]
+    return along_path(poses, arc * np.asarray(speed_scale, dtype=np.float64)[:, None], shift)

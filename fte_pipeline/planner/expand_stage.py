@@ -72,6 +72,7 @@ class ExpandConfig:
     search_perturb_lateral: float = field(default=2.0, metadata={"help": "search: rounds > 0 shift each parent sideways by up to +- this at 4 s, m"})
     search_project: bool = field(default=True, metadata={"help": "search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it (kinematic projection)"})
     search_pass_bar: float = field(default=0.95, metadata={"help": "search: parents are samples with PDMS above this and >= the human's (the select bar); a group with none after a widening round stops"})
+    search_keep_speed: bool = field(default=True, metadata={"help": "search: move every denoised sample along its own path back to its anchor's / parent's distance travelled at each waypoint (before the projection)"})
     anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
     anchor_speed_fractions: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8, 1.0], metadata={"help": "search: anchor target speeds as fractions of the speed limit (fallback 15 m/s)"})
     anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
@@ -81,7 +82,8 @@ def _search_settings(config: ExpandConfig) -> SearchSettings:
     """The search sampler's settings from the stage options (raises ValueError on inconsistent ones)."""
     return SearchSettings(tuple(config.search_round_sizes), tuple(config.search_noise_scales), tuple(config.search_start_steps),
                           config.search_scene_budget, config.search_smooth_basis, tuple(config.search_speed_range),
-                          config.search_perturb_lateral, config.search_project, config.search_pass_bar)
+                          config.search_perturb_lateral, config.search_project, config.search_pass_bar,
+                          config.search_keep_speed)
 
 
 @functools.lru_cache(maxsize=4)

@@ -12,6 +12,10 @@ Per (scene, intent) group:
   and denoised by the planner over the remaining steps (DiffusionDrive's truncated diffusion); the noise is
   smooth in time (``smooth_basis`` polynomials, :func:`~fte_pipeline.planner.interface.smooth_projection`;
   0: white per waypoint);
+* speed kept (``keep_speed``): every denoised sample is moved along its own path so that it has travelled,
+  by every waypoint, what its anchor / perturbed parent travelled (:func:`~fte_pipeline.planner.anchors.retime`):
+  the planner step gives the path its detail but no longer slows the sample (it shortened the median child
+  by 2.7 %, and most failing children failed on ego progress);
 * kinematic projection (``project``): every denoised sample is replaced by the scorer's own LQR tracker +
   kinematic bicycle rollout of it from the ego's start state
   (:func:`~fte_pipeline.scoring.api.simulate_candidates`, NAVSIM's ``PDMSimulator``), taken at 0.5 ... 4.0 s,
@@ -23,7 +27,9 @@ Per (scene, intent) group:
   parents are the passing samples so far in farthest-point order (:func:`farthest_point_order`: the best
   PDMS first, then always the one farthest, by ADE, from those already taken; cycled when fewer pass than
   the round needs), each moved to a nearby mode by :func:`~fte_pipeline.planner.anchors.perturb` (speed
-  scale uniform in ``speed_range``, lateral shift uniform in +- ``perturb_lateral`` m at 4 s; a shift that
+  scale uniform in ``speed_range``, lateral shift uniform in +- ``perturb_lateral`` m at 4 s, eased in with
+  zero lateral speed and acceleration at t0 and a peak lateral acceleration of
+  :data:`~fte_pipeline.planner.anchors.LATERAL_PEAK_ACC` x shift / 16 m/s^2; a shift that
   would take the parent's end pose out of the group's intent, or within :data:`GEOMETRY_MARGIN_M` of leaving
   it, is dropped, keeping the speed change),
   re-noised to ``start_steps[r]`` with ``noise_scales[r]`` and denoised again. The default speed range
@@ -49,9 +55,9 @@ import numpy as np
 
 from fte_pipeline.geometry.distance import pairwise_distance
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS, agrees
-from fte_pipeline.planner.anchors import Anchors, build_anchors, pdm_closed_anchors, perturb
+from fte_pipeline.planner.anchors import Anchors, build_anchors, pdm_closed_anchors, perturb, retime
 from fte_pipeline.scene.datatypes import Scene
-from fte_pipeline.scoring.api import score_trajectories, simulate_candidates
+from fte_pipeline.scoring.api import score_columns, simulate_candidates
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.sources.intent_route import intent_routes, scene_with_route
 
@@ -60,8 +66,8 @@ from fte_pipeline.sources.intent_route import intent_routes, scene_with_route
 class SearchSettings:
     """Per-round sample counts, noise scales and DDIM start indices (equal lengths), the scorer budget per
     scene, the smooth-noise basis size, the perturbation ranges, whether samples are projected through the
-    scorer's tracker and the PDMS bar a sample must pass (above it
-    and >= the human's) to become a parent."""
+    scorer's tracker, the PDMS bar a sample must pass (above it and >= the human's) to become a parent and
+    whether denoised samples keep their anchor's / parent's distance travelled by every waypoint."""
 
     round_sizes: tuple[int, ...] = (32, 32, 48, 48, 48, 48)
     noise_scales: tuple[float, ...] = (1.2, 1.2, 1.0, 1.0, 1.0, 1.0)
@@ -72,6 +78,7 @@ class SearchSettings:
     perturb_lateral: float = 2.0
     project: bool = True
     pass_bar: float = 0.95
+    keep_speed: bool = True
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
@@ -261,10 +268,12 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             seeds[j, : len(x)] = [search_seed(run_seed, groups[b].scene.token, groups[b].intent, r, i) for i in range(len(x))]
             padded[j, : len(x)], padded[j, len(x) :] = x, x[:1]
         out = planner.refine_features(sub, padded, start, scale, seeds, settings.smooth_basis)
+        if settings.keep_speed:
+            out = retime(out.reshape(-1, 8, 3), padded.reshape(-1, 8, 3)).reshape(out.shape)
         for j, b in enumerate(active):
             g, res, k = groups[b], results[b], len(parents_x[j])
             poses = simulate_candidates(g.scored, out[j, :k], scorer_config)[:, 5::5, :3] if settings.project else out[j, :k]
-            pdms = score_trajectories(g.scored, poses, config=scorer_config)["pdms"].to_numpy(np.float64)
+            pdms = np.asarray(score_columns(g.scored, poses, config=scorer_config)["pdms"], dtype=np.float64)
             res.poses = np.concatenate([res.poses, poses])
             res.rounds = np.concatenate([res.rounds, np.full(k, r, np.int32)])
             res.indices = np.concatenate([res.indices, np.arange(k, dtype=np.int32)])
@@ -311,7 +320,7 @@ def build_groups(
         if not wanted:
             continue
         try:
-            human = float(score_trajectories(scene, np.asarray(scene.ego.future_poses)[None], config=scorer_config)["pdms"].iloc[0])
+            human = float(score_columns(scene, np.asarray(scene.ego.future_poses)[None], config=scorer_config)["pdms"][0])
             routes = intent_routes(scene)
         except Exception as exc:
             failed.append((scene.token, f"{type(exc).__name__}: {exc}"))
