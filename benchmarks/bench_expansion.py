@@ -212,7 +212,7 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=1, help="take every n-th held-out scene (1: all; a quicker look while tuning)")
     parser.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS), help="samplers to run (default both)")
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=JSON",
-                        help="search sampler options other than the stage defaults, e.g. search_perturb_speed=0.1 search_project=false")
+                        help="search sampler options other than the stage defaults, e.g. search_perturb_lateral=1.0 search_keep_speed=false")
     parser.add_argument("--pictures", default="", help="folder for the BEV pictures of the search sampler (empty: none)")
     args = parser.parse_args()
     if args.threads:

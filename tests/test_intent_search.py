@@ -10,14 +10,15 @@ import torch
 
 from fte_pipeline.geometry.intent import LATERAL_M, TURN_RAD, agrees, geometric_intent
 from fte_pipeline.planner.anchors import (
-    BRAKE_MAX, LATERAL_FULL_AT_M, LATERAL_PEAK_ACC, _leads, arc_lengths, build_anchors, max_lateral_shift, pdm_closed_anchors, perturb,
-    retime,
+    BRAKE_MAX, LATERAL_FULL_AT_M, LATERAL_PEAK_ACC, _leads, arc_lengths, build_anchors, comfortable_speed_scale, lateral_acceleration,
+    max_lateral_shift, pdm_closed_anchors, perturb,
+    reference_travel, retime,
 )
 from fte_pipeline.planner.interface import draw_noise, polynomial_projection, smooth_projection
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod, ddim_timesteps
 from fte_pipeline.planner.search import (
-    Anchors, Group, GroupResult, SearchSettings, _parents, _round0_anchor_index, farthest_point_order, group_budget, round_plan,
-    search,
+    AnchorSettings, Anchors, Group, GroupResult, SearchSettings, _anchor_capped, _parents, _perturbations, _round0_anchor_index, build_groups,
+    farthest_point_order, group_budget, round_plan, search,
 )
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.sources.intent_route import intent_routes, reach_m, scene_with_route
@@ -158,6 +159,8 @@ def test_scene_budget_is_never_exceeded():
         assert groups * sum(plan) <= settings.scene_budget and sum(plan) == budget and len(plan) == len(settings.round_sizes)
         assert all(k >= 0 for k in plan) and plan == sorted(plan, key=lambda k: k == 0)  # zeros only at the end
     assert round_plan(settings, 85) == [32, 32, 21, 0, 0, 0]
+    assert _anchor_capped([32, 32, 21], 20) == [20, 44, 21] and _anchor_capped([32, 32], 40) == [32, 32]  # each anchor once
+    assert _anchor_capped([8], 5) == [8]
     with pytest.raises(ValueError):
         SearchSettings(speed_range=(1.3, 1.0))
     with pytest.raises(ValueError):
@@ -251,7 +254,8 @@ def test_search_restores_the_anchor_speed_after_the_planner_step(scenes):
     a = Anchors(a.poses[moving], [n for n, m in zip(a.names, moving) if m])
     g = Group(scene, "unknown", "intra", scene, a, human_pdms=0.9)
     kept, slowed = (search(_SlowPlanner(), [g], SearchSettings(round_sizes=(len(a.names),), noise_scales=(1.0,), start_steps=(4,),
-                                                                project=False, keep_speed=keep), 0, ScorerConfig())[0]
+                                                                project=False, keep_speed=keep, smooth_residual=False), 0,
+                                   ScorerConfig())[0]
                     for keep in (True, False))
     travelled = arc_lengths(a.poses)[:, -1]
     np.testing.assert_allclose(arc_lengths(kept.poses)[:, -1], travelled, rtol=2e-3)  # up to the chords of curved paths
@@ -341,3 +345,70 @@ def test_export_rescore_uses_the_inter_intent_route(scenes):
         if differing >= 2:
             break
     assert differing >= 2
+
+
+class _JitterPlanner:
+    """A planner whose refine step adds white (per-waypoint) jitter to its anchors."""
+
+    def features(self, scenes, intents):
+        return {"command": torch.zeros(len(scenes))}
+
+    def refine_features(self, feats, anchors, start, noise_scale, seeds, smooth_basis=0):
+        return anchors + 0.3 * np.random.default_rng(int(seeds.ravel()[0])).standard_normal(anchors.shape)
+
+
+def test_search_keeps_only_the_smooth_part_of_the_planner_step(scenes):
+    from fte_pipeline.scoring.config import ScorerConfig
+
+    scene = next(s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 30)
+    a = build_anchors(scene, scene.route, **OPTS)
+    g = Group(scene, "unknown", "intra", scene, a, human_pdms=0.9)
+    settings = dict(round_sizes=(len(a.names),), noise_scales=(1.0,), start_steps=(4,), project=False, keep_speed=False)
+    smooth, white = (search(_JitterPlanner(), [g], SearchSettings(**settings, smooth_residual=on), 0, ScorerConfig())[0] for on in (True, False))
+    p = polynomial_projection(3)
+    change = smooth.poses - a.poses
+    np.testing.assert_allclose(np.einsum("ij,kjc->kic", p, change), change, atol=1e-9)  # a cubic in time, 0 at t0
+    assert np.abs(change).max() > 0.05 and np.abs(np.einsum("ij,kjc->kic", p, white.poses - a.poses) - (white.poses - a.poses)).max() > 0.05
+
+
+def test_perturbations_shrink_with_the_round():
+    settings = SearchSettings(speed_range=(1.0, 1.3), perturb_lateral=2.0, perturb_shrink=0.5)
+    for r, f in ((1, 1.0), (2, 0.5), (3, 0.25)):
+        speed, lateral = _perturbations(settings, 7, 400, False, r)
+        assert 1.0 <= speed.min() and speed.max() <= 1.0 + 0.3 * f and speed.max() > 1.0 + 0.25 * f
+        assert np.abs(lateral).max() <= 2.0 * f and np.abs(lateral).max() > 1.8 * f
+    with pytest.raises(ValueError):
+        SearchSettings(perturb_shrink=0.0)
+
+
+def test_anchors_that_cannot_reach_the_ep_bar_are_dropped(scenes):
+    """anchor_min_travel: every kept anchor travels at least that fraction of PDM-Closed's EP reference."""
+    from fte_pipeline.scoring.config import ScorerConfig
+
+    config = ScorerConfig(human_penalty_filter=True)
+    picked = [s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 20][:4]
+    every, _, _ = build_groups(picked, set(), True, [], AnchorSettings(), config)
+    far, _, _ = build_groups(picked, set(), True, [], AnchorSettings(min_travel=0.9), config)
+    assert [g.scene.token for g in every] == [g.scene.token for g in far]
+    fewer = 0
+    for g, f in zip(every, far):
+        ref = reference_travel(f.scored, config)
+        travel = arc_lengths(f.anchors.poses)[:, -1]
+        assert ref > 5.0 and (travel >= 0.9 * ref).all() and set(f.anchors.names) <= set(g.anchors.names)
+        assert set(f.anchors.names) == {n for n, t in zip(g.anchors.names, arc_lengths(g.anchors.poses)[:, -1]) if t >= 0.9 * ref}
+        assert f.anchors_first == sum(n.startswith("pdm") for n in f.anchors.names)
+        fewer += len(f.anchors.names) < len(g.anchors.names)
+    assert fewer >= 2  # the slow speed fractions go
+
+
+def test_speed_scales_are_capped_by_lateral_acceleration():
+    """v^2 / r on circles; a speed-up is capped where it would exceed the lateral acceleration bound."""
+    t = np.arange(1, 9) * 0.5
+    circle = lambda r, v: np.stack([r * np.sin(v * t / r), r * (1 - np.cos(v * t / r)), v * t / r], axis=-1)
+    wide, tight = circle(100.0, 10.0), circle(30.0, 10.0)  # 1.0 and 3.3 m/s^2
+    np.testing.assert_allclose(lateral_acceleration(np.stack([wide, tight])).mean(axis=1), [1.0, 10.0**2 / 30.0], rtol=0.02)
+    scale = comfortable_speed_scale(np.stack([wide, wide, tight, tight]), np.array([1.3, 1.6, 1.2, 0.9]), 2.0)
+    np.testing.assert_allclose(scale, [1.3, np.sqrt(2.0 / lateral_acceleration(wide[None]).max()), 1.0, 0.9])
+    faster = perturb(np.stack([wide]), scale[1:2], np.zeros(1))
+    assert lateral_acceleration(faster).max() <= 2.0 * 1.03  # headings re-derived from the motion: about the bound
+    assert np.array_equal(comfortable_speed_scale(np.stack([tight]), np.array([1.2]), 0.0), [1.2])  # 0: no cap

@@ -26,7 +26,7 @@ from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
 from fte_pipeline.scoring.api import scene_context
 from fte_pipeline.scoring.config import ScorerConfig
-from fte_pipeline.scoring.pdm_closed import pdm_closed_proposals
+from fte_pipeline.scoring.pdm_closed import pdm_closed_path, pdm_closed_proposals
 from fte_pipeline.sources.intent_route import lane_change_centerline
 
 DT = 0.1
@@ -167,6 +167,13 @@ def pdm_closed_anchors(scored: Scene, config: ScorerConfig) -> tuple[Anchors, fl
     return Anchors(np.ascontiguousarray(poses), names), float(ctx.speed_limit)
 
 
+def reference_travel(scored: Scene, config: ScorerConfig) -> float:
+    """Distance travelled in 4 s by PDM-Closed's v1.1 EP reference on ``scored``'s route (the proposal the
+    PDMS's ego progress is measured against), m."""
+    path = pdm_closed_path(scene_context(scored, config), config, "v1")
+    return float(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1).sum())
+
+
 #: a perturbation's lateral shift reaches its full size once the trajectory has travelled this far, m.
 LATERAL_FULL_AT_M = 20.0
 _TAU = np.linspace(0.0, 1.0, len(EGO_FUTURE_TIMES) + 1)  # 0 ... 4 s as fractions of the horizon
@@ -216,6 +223,25 @@ def along_path(poses: np.ndarray, target: np.ndarray, lateral: np.ndarray | None
 def arc_lengths(poses: np.ndarray) -> np.ndarray:
     """(N, 9) distance travelled at 0 ... 4 s along (N, 8, 3) ego-frame poses, m."""
     return _arc(np.asarray(poses, dtype=np.float64))[3]
+
+
+def lateral_acceleration(poses: np.ndarray) -> np.ndarray:
+    """(N, 8) |lateral acceleration| over each 0.5 s step from t0 of (N, 8, 3) ego-frame poses, m/s^2: step speed
+    x heading change / 0.5 s."""
+    xy, heading, seg, _ = _arc(np.asarray(poses, dtype=np.float64))
+    return np.abs(seg / 0.5 * np.diff(heading, axis=1) / 0.5)
+
+
+def comfortable_speed_scale(poses: np.ndarray, speed_scale: np.ndarray, lateral_acc: float) -> np.ndarray:
+    """(N,) ``speed_scale`` capped so that retiming (N, 8, 3) ``poses`` along their paths keeps their peak lateral
+    acceleration (:func:`lateral_acceleration`, which grows with the square of the scale) within ``lateral_acc``
+    m/s^2; a trajectory already above it keeps at most scale 1 (0: no cap)."""
+    scale = np.asarray(speed_scale, dtype=np.float64)
+    if lateral_acc <= 0:
+        return scale
+    peak = lateral_acceleration(poses).max(axis=1)
+    cap = np.sqrt(lateral_acc / np.maximum(peak, 1e-9))
+    return np.minimum(scale, np.maximum(cap, np.minimum(scale, 1.0)))
 
 
 def retime(poses: np.ndarray, like: np.ndarray) -> np.ndarray:

@@ -4,37 +4,50 @@ Per (scene, intent) group:
 
 * anchors: PDM-Closed's own 15 proposals on the intent's route
   (:func:`~fte_pipeline.planner.anchors.pdm_closed_anchors`) first, then the map anchors of
-  :func:`~fte_pipeline.planner.anchors.build_anchors` (speed targets from the route's speed limit);
+  :func:`~fte_pipeline.planner.anchors.build_anchors` (speed targets from the route's speed limit); only
+  those that can reach the ego-progress bar are kept (``AnchorSettings.min_travel``: an anchor travelling in
+  4 s less than that fraction of what PDM-Closed's EP reference travels,
+  :func:`~fte_pipeline.planner.anchors.reference_travel`, cannot pass; skipped where the reference is under
+  EP's 5 m floor or no anchor would remain) and, with ``AnchorSettings.max_lateral_acc``, only those within
+  that peak lateral acceleration (where any is);
 * budget: at most ``scene_budget`` scored samples per scene, split evenly over its groups
   (:func:`group_budget`); a group's rounds are ``round_sizes`` truncated to its share (:func:`round_plan`);
 * round 0: every PDM-Closed anchor once, the remaining slots spread evenly over the map anchors
-  (:func:`_round0_anchor_index`), each noised to DDIM step index ``start_steps[0]`` with ``noise_scales[0]``
+  (:func:`_round0_anchor_index`; a group with fewer anchors than round 0's size samples each once and
+  hands the rest of round 0 to round 1, :func:`_anchor_capped`), each noised to DDIM step index ``start_steps[0]`` with ``noise_scales[0]``
   and denoised by the planner over the remaining steps (DiffusionDrive's truncated diffusion); the noise is
   smooth in time (``smooth_basis`` polynomials, :func:`~fte_pipeline.planner.interface.smooth_projection`;
   0: white per waypoint);
-* speed kept (``keep_speed``): every denoised sample is moved along its own path so that it has travelled,
-  by every waypoint, what its anchor / perturbed parent travelled (:func:`~fte_pipeline.planner.anchors.retime`):
-  the planner step gives the path its detail but no longer slows the sample (it shortened the median child
-  by 2.7 %, and most failing children failed on ego progress);
-* kinematic projection (``project``): every denoised sample is replaced by the scorer's own LQR tracker +
+* smooth planner step (``smooth_residual``): of the planner's change to each anchor / parent only its
+  projection onto the same ``smooth_basis`` polynomials of time (zero at t0,
+  :func:`~fte_pipeline.planner.interface.polynomial_projection`) is kept, so the step cannot add
+  per-waypoint jitter;
+* speed kept (``keep_speed``): every denoised sample is then moved along its own path so that it has
+  travelled, by every waypoint, what its anchor / perturbed parent travelled
+  (:func:`~fte_pipeline.planner.anchors.retime`): the planner step shapes the path but no longer slows the
+  sample (it shortened the median child by 2.7 %, and three quarters of the failing children failed on ego
+  progress);
+* kinematic projection (``project``): every sample is replaced by the scorer's own LQR tracker +
   kinematic bicycle rollout of it from the ego's start state
   (:func:`~fte_pipeline.scoring.api.simulate_candidates`, NAVSIM's ``PDMSimulator``), taken at 0.5 ... 4.0 s,
-  so a sample is a trajectory the vehicle model can drive, without the planner step's per-waypoint jitter;
+  so a sample is a trajectory the vehicle model can drive;
 * every sample is scored in process (PDMS v1.1 under the intent's route, whose PDM-Closed is the EP
-  reference); a sample *passes* at the select stage's bar: PDMS > ``pass_bar`` and >= the human's PDMS, and
-  for a left / straight / right group its 4 s end pose shows the intent (:func:`~fte_pipeline.geometry.intent.agrees`);
+  reference; :func:`~fte_pipeline.scoring.api.score_columns`, no DataFrame); a sample *passes* at the select
+  stage's bar: PDMS > ``pass_bar`` and >= the human's PDMS, and for a left / straight / right group its 4 s
+  end pose shows the intent (:func:`~fte_pipeline.geometry.intent.agrees`);
 * round r > 0 of a group with passing samples (Diffusion-ES, feasibility- and diversity-preserving): its
   parents are the passing samples so far in farthest-point order (:func:`farthest_point_order`: the best
   PDMS first, then always the one farthest, by ADE, from those already taken; cycled when fewer pass than
-  the round needs), each moved to a nearby mode by :func:`~fte_pipeline.planner.anchors.perturb` (speed
-  scale uniform in ``speed_range``, lateral shift uniform in +- ``perturb_lateral`` m at 4 s, eased in with
-  zero lateral speed and acceleration at t0 and a peak lateral acceleration of
-  :data:`~fte_pipeline.planner.anchors.LATERAL_PEAK_ACC` x shift / 16 m/s^2; a shift that
-  would take the parent's end pose out of the group's intent, or within :data:`GEOMETRY_MARGIN_M` of leaving
-  it, is dropped, keeping the speed change),
-  re-noised to ``start_steps[r]`` with ``noise_scales[r]`` and denoised again. The default speed range
-  [1.0, 1.3] only speeds up: the planner step slows samples by about 3 % (median) and most failing children
-  fail on ego progress, so symmetric scales lose half of them (docs/benchmarks.md);
+  the round needs), each moved to a nearby mode by :func:`~fte_pipeline.planner.anchors.perturb`: a speed
+  scale uniform in ``speed_range``, capped where it would take the parent's peak lateral acceleration over
+  ``lateral_acc`` (:func:`~fte_pipeline.planner.anchors.comfortable_speed_scale`; 0: no cap), and a lateral
+  shift uniform in +- ``perturb_lateral`` m at 4 s, eased in with zero lateral speed and acceleration at t0
+  and a peak lateral acceleration of :data:`~fte_pipeline.planner.anchors.LATERAL_PEAK_ACC` x shift / 16
+  m/s^2 (a shift that would take the parent's end pose out of the group's intent, or within
+  :data:`GEOMETRY_MARGIN_M` of leaving it, is dropped, keeping the speed change); both ranges shrink with
+  the round (their distance from no change x ``perturb_shrink`` ** (r - 1), Diffusion-ES's shrinking
+  mutation scale: children of children drift less, so fewer fail on comfort, drivable area and TTC),
+  then re-noised to ``start_steps[r]`` with ``noise_scales[r]`` and denoised again;
 * a group with no passing sample after round 0 gets one *widening* round instead: the anchors round 0 did
   not sample first, then all, each perturbed with wider ranges (:func:`_perturbations`); if still nothing
   passes it stops (its
@@ -55,7 +68,11 @@ import numpy as np
 
 from fte_pipeline.geometry.distance import pairwise_distance
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS, agrees
-from fte_pipeline.planner.anchors import Anchors, build_anchors, pdm_closed_anchors, perturb, retime
+from fte_pipeline.planner.anchors import (
+    Anchors, arc_lengths, build_anchors, comfortable_speed_scale, lateral_acceleration, pdm_closed_anchors, perturb, reference_travel,
+    retime,
+)
+from fte_pipeline.planner.interface import polynomial_projection
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scoring.api import score_columns, simulate_candidates
 from fte_pipeline.scoring.config import ScorerConfig
@@ -65,9 +82,12 @@ from fte_pipeline.sources.intent_route import intent_routes, scene_with_route
 @dataclass(frozen=True)
 class SearchSettings:
     """Per-round sample counts, noise scales and DDIM start indices (equal lengths), the scorer budget per
-    scene, the smooth-noise basis size, the perturbation ranges, whether samples are projected through the
-    scorer's tracker, the PDMS bar a sample must pass (above it and >= the human's) to become a parent and
-    whether denoised samples keep their anchor's / parent's distance travelled by every waypoint."""
+    scene, the smooth-noise basis size, the perturbation ranges (speed scale, lateral shift m), whether samples
+    are projected through the scorer's tracker, the PDMS bar a sample must pass (above it and >= the human's)
+    to become a parent, whether denoised samples keep their anchor's / parent's distance travelled by every
+    waypoint, whether only the smooth part of the planner step is kept, the per-round shrink factor of the
+    perturbation ranges and the lateral acceleration (m/s^2, 0: none) that caps a parent's speed scale
+    (see the module docstring)."""
 
     round_sizes: tuple[int, ...] = (32, 32, 48, 48, 48, 48)
     noise_scales: tuple[float, ...] = (1.2, 1.2, 1.0, 1.0, 1.0, 1.0)
@@ -79,6 +99,9 @@ class SearchSettings:
     project: bool = True
     pass_bar: float = 0.95
     keep_speed: bool = True
+    smooth_residual: bool = True
+    perturb_shrink: float = 1.0
+    lateral_acc: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
@@ -89,6 +112,8 @@ class SearchSettings:
         lo, hi = self.speed_range
         if self.scene_budget < 1 or not 0 <= self.smooth_basis <= 8 or not 0.5 <= lo <= hi <= 2.0 or self.perturb_lateral < 0:
             raise ValueError("search: scene budget must be >= 1, smooth basis 0..8, speed range lo <= hi within [0.5, 2], lateral >= 0")
+        if not 0.0 < self.perturb_shrink <= 1.0 or self.lateral_acc < 0:
+            raise ValueError("search: perturb_shrink must be in (0, 1] and lateral_acc >= 0")
 
 
 def group_budget(settings: SearchSettings, groups_in_scene: int) -> int:
@@ -102,6 +127,15 @@ def round_plan(settings: SearchSettings, budget: int) -> list[int]:
     at most ``budget`` (trailing rounds may get 0)."""
     cum = np.minimum(np.cumsum(settings.round_sizes), budget)
     return np.diff(np.concatenate([[0], cum])).astype(int).tolist()
+
+
+def _anchor_capped(plan: list[int], num_anchors: int) -> list[int]:
+    """``plan`` with round 0 cut to ``num_anchors`` (each anchor once: a second copy would differ only by the
+    tiny truncated-diffusion noise) and the cut samples added to round 1 (where there is one)."""
+    surplus = max(plan[0] - num_anchors, 0)
+    if not surplus or len(plan) < 2:
+        return plan
+    return [plan[0] - surplus, plan[1] + surplus] + plan[2:]
 
 
 @dataclass
@@ -183,24 +217,28 @@ def passes(g: Group, res: GroupResult, settings: SearchSettings) -> np.ndarray:
     return ok
 
 
-def _perturbations(settings: SearchSettings, seed: int, k: int, widen: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(k,) speed scales and (k,) lateral shifts (m) of one group's round: uniform in ``speed_range`` and
-    +- ``perturb_lateral``; ``widen``: speed scales in [min(lo, 2 - hi), 2 hi - lo] and twice the lateral range."""
+def _perturbations(settings: SearchSettings, seed: int, k: int, widen: bool, r: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(k,) speed scales and (k,) lateral shifts (m) of one group's round r >= 1: uniform in ``speed_range`` and
+    +- ``perturb_lateral``, both ranges' distance from no change x ``perturb_shrink`` ** (r - 1); ``widen``:
+    speed scales in [min(lo, 2 - hi), 2 hi - lo] and twice the lateral range."""
     u = np.random.default_rng(seed).random((2, k))
     lo, hi = settings.speed_range
     if widen:
         lo, hi = min(lo, 2.0 - hi), 2.0 * hi - lo
-    return lo + (hi - lo) * u[0], (1.0 + widen) * settings.perturb_lateral * (2.0 * u[1] - 1.0)
+    f = settings.perturb_shrink ** max(r - 1, 0)
+    lo, hi = 1.0 + f * (lo - 1.0), 1.0 + f * (hi - 1.0)
+    return lo + (hi - lo) * u[0], f * (1.0 + widen) * settings.perturb_lateral * (2.0 * u[1] - 1.0)
 
 
 #: a lateral shift is kept only if its end pose shifted this much further still shows the group's intent, m.
 GEOMETRY_MARGIN_M = 0.75
 
 
-def _perturbed(g: Group, poses: np.ndarray, speed: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+def _perturbed(g: Group, settings: SearchSettings, poses: np.ndarray, speed: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     """:func:`~fte_pipeline.planner.anchors.perturb` of (k, 8, 3) ``poses``; where the end pose shifted
     :data:`GEOMETRY_MARGIN_M` beyond ``lateral`` would not show the group's (left / straight / right) intent,
     the shift is dropped and only the speed changes (the planner step and the tracker move samples a little)."""
+    speed = comfortable_speed_scale(poses, speed, settings.lateral_acc)
     out = perturb(poses, speed, lateral)
     if g.intent in GEOMETRIC_INTENTS:
         beyond = perturb(poses, speed, lateral + GEOMETRY_MARGIN_M * np.sign(lateral))
@@ -216,16 +254,16 @@ def _parents(g: Group, res: GroupResult, settings: SearchSettings, r: int, k: in
     seed = search_seed(run_seed, g.scene.token, g.intent, r, -2)
     if len(passing):
         idx = passing[farthest_point_order(res.poses[passing], res.pdms[passing])][np.arange(k) % len(passing)]
-        speed, lateral = _perturbations(settings, seed, k, False)
+        speed, lateral = _perturbations(settings, seed, k, False, r)
         names = [candidate_id(g.scene.token, g.intent, int(res.rounds[j]), int(res.indices[j])) for j in idx]
-        return _perturbed(g, res.poses[idx], speed, lateral), names, False
+        return _perturbed(g, settings, res.poses[idx], speed, lateral), names, False
     if r > 1 or res.widened:
         return None, [], False
     used = set(_round0_anchor_index(len(g.anchors.names), int((res.rounds == 0).sum()), g.anchors_first).tolist())
     pool = np.array([j for j in range(len(g.anchors.names)) if j not in used] + sorted(used), dtype=np.int64)
     idx = pool[np.arange(k) % len(pool)]
-    speed, lateral = _perturbations(settings, seed, k, True)
-    return _perturbed(g, g.anchors.poses[idx], speed, lateral), [f"anchor:{g.anchors.names[j]}" for j in idx], True
+    speed, lateral = _perturbations(settings, seed, k, True, r)
+    return _perturbed(g, settings, g.anchors.poses[idx], speed, lateral), [f"anchor:{g.anchors.names[j]}" for j in idx], True
 
 
 def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int, scorer_config: ScorerConfig) -> list[GroupResult]:
@@ -239,7 +277,7 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
     feats = planner.features([g.scene for g in groups], [g.intent for g in groups])
     results = [GroupResult(np.zeros((0, 8, 3)), np.zeros(0, np.int32), np.zeros(0, np.int32), [], np.zeros(0, np.int64),
                            np.zeros(0)) for _ in groups]
-    plans = [round_plan(settings, g.budget or sum(settings.round_sizes)) for g in groups]
+    plans = [_anchor_capped(round_plan(settings, g.budget or sum(settings.round_sizes)), len(g.anchors.names)) for g in groups]
     for r, (scale, start) in enumerate(zip(settings.noise_scales, settings.start_steps)):
         active, parents_x, parent_names = [], [], []
         for b, (g, res) in enumerate(zip(groups, results)):
@@ -268,6 +306,8 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             seeds[j, : len(x)] = [search_seed(run_seed, groups[b].scene.token, groups[b].intent, r, i) for i in range(len(x))]
             padded[j, : len(x)], padded[j, len(x) :] = x, x[:1]
         out = planner.refine_features(sub, padded, start, scale, seeds, settings.smooth_basis)
+        if settings.smooth_residual and settings.smooth_basis:
+            out = padded + np.einsum("ij,bkjc->bkic", polynomial_projection(settings.smooth_basis), out - padded)
         if settings.keep_speed:
             out = retime(out.reshape(-1, 8, 3), padded.reshape(-1, 8, 3)).reshape(out.shape)
         for j, b in enumerate(active):
@@ -286,11 +326,15 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
 
 @dataclass(frozen=True)
 class AnchorSettings:
-    """Anchor options (:func:`~fte_pipeline.planner.anchors.build_anchors`)."""
+    """Anchor options (:func:`~fte_pipeline.planner.anchors.build_anchors`), and the filters of
+    :func:`build_groups`: ``min_travel`` (fraction of PDM-Closed's EP reference travel, 0: off) and
+    ``max_lateral_acc`` (m/s^2, 0: off)."""
 
     offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     human_scales: tuple[float, ...] = (0.8, 1.0, 1.2)
+    min_travel: float = 0.0
+    max_lateral_acc: float = 0.0
 
 
 def build_groups(
@@ -302,8 +346,10 @@ def build_groups(
     (:func:`~fte_pipeline.sources.intent_route.intent_routes`; "unknown" keeps the scene's route).
 
     Every group of left / straight / right (intra and inter) keeps only the anchors whose 4 s geometry shows
-    its intent (:func:`~fte_pipeline.geometry.intent.agrees`), so its samples start where the label holds.
-    With ``settings``, each group's ``budget`` is its share of the scene budget (:func:`group_budget`) over
+    its intent (:func:`~fte_pipeline.geometry.intent.agrees`), so its samples start where the label holds;
+    of those, only the ones that travel ``anchors.min_travel`` x PDM-Closed's EP reference travel and stay
+    within ``anchors.max_lateral_acc`` (each where it is on, leaves some and, for the first, the reference
+    travels over EP's 5 m floor). With ``settings``, each group's ``budget`` is its share of the scene budget (:func:`group_budget`) over
     the scene's feasible groups.
 
     Returns:
@@ -340,11 +386,21 @@ def build_groups(
             own_anchors = build_anchors(scene, route, list(anchors.offsets), list(anchors.speed_fractions), list(anchors.human_scales), limit)
             a = Anchors(np.concatenate([pdm.poses, own_anchors.poses]), pdm.names + own_anchors.names)
             first = len(pdm.names)
+            ok = np.ones(len(a.names), dtype=bool)
             if intent in GEOMETRIC_INTENTS:
-                ok = agrees(np.full(len(a.names), intent, dtype=object), a.poses[:, -1])
-                first = int(ok[:first].sum())
-                keep = np.flatnonzero(ok)
-                a = Anchors(a.poses[keep], [a.names[j] for j in keep])
+                ok &= agrees(np.full(len(a.names), intent, dtype=object), a.poses[:, -1])
+            if anchors.min_travel > 0 and ok.any():
+                ref = reference_travel(scored, scorer_config)
+                far = arc_lengths(a.poses)[:, -1] >= anchors.min_travel * ref
+                if ref > scorer_config.progress_distance_threshold and (ok & far).any():
+                    ok &= far
+            if anchors.max_lateral_acc > 0:
+                calm = lateral_acceleration(a.poses).max(axis=1) <= anchors.max_lateral_acc
+                if (ok & calm).any():
+                    ok &= calm
+            first = int(ok[:first].sum())
+            keep = np.flatnonzero(ok)
+            a = Anchors(a.poses[keep], [a.names[j] for j in keep])
             if not a.names:
                 infeasible.append((scene.token, intent, f"no anchor along its route shows {intent} geometry at 4 s"))
                 continue
