@@ -387,7 +387,7 @@ def test_anchors_that_cannot_reach_the_ep_bar_are_dropped(scenes):
 
     config = ScorerConfig(human_penalty_filter=True)
     picked = [s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 20][:4]
-    every, _, _ = build_groups(picked, set(), True, [], AnchorSettings(), config)
+    every, _, _ = build_groups(picked, set(), True, [], AnchorSettings(min_travel=0.0), config)
     far, _, _ = build_groups(picked, set(), True, [], AnchorSettings(min_travel=0.9), config)
     assert [g.scene.token for g in every] == [g.scene.token for g in far]
     fewer = 0

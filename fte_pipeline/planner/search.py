@@ -94,14 +94,14 @@ class SearchSettings:
     start_steps: tuple[int, ...] = (4, 4, 4, 4, 4, 4)
     scene_budget: int = 256
     smooth_basis: int = 3
-    speed_range: tuple[float, float] = (1.0, 1.3)
-    perturb_lateral: float = 2.0
+    speed_range: tuple[float, float] = (0.9, 1.3)
+    perturb_lateral: float = 1.5
     project: bool = True
     pass_bar: float = 0.95
     keep_speed: bool = True
     smooth_residual: bool = True
-    perturb_shrink: float = 1.0
-    lateral_acc: float = 0.0
+    perturb_shrink: float = 0.7
+    lateral_acc: float = 2.5
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
@@ -333,7 +333,7 @@ class AnchorSettings:
     offsets: tuple[float, ...] = (-0.5, 0.0, 0.5)
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     human_scales: tuple[float, ...] = (0.8, 1.0, 1.2)
-    min_travel: float = 0.0
+    min_travel: float = 0.9
     max_lateral_acc: float = 0.0
 
 
