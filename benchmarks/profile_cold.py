@@ -87,8 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     items = [(s, perturbed_candidates(s, 64, 0)) for p in paths for s in read_scenes(p)]
 
     def run() -> tuple[float, float, int]:
-        api._CONTEXTS.clear()
-        api._BASELINES.clear()
+        api.forget_scenes()
         cold = warm = 0.0
         n = 0
         for scene, cands in items:

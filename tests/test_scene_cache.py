@@ -44,10 +44,7 @@ def _candidates(scene, k: int = 24, seed: int = 0) -> np.ndarray:
 
 def _forget(token: str) -> None:
     """Drops ``token``'s in-memory structures, as a fresh process would not have them."""
-    for lru in (api._CONTEXTS, api._BASELINES):
-        with lru._lock:
-            for key in [k for k in lru if k[0] == token]:
-                del lru[key]
+    api.forget_scenes([token])
 
 
 def _assert_same(a: dict, b: dict) -> None:

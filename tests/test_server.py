@@ -444,9 +444,7 @@ def test_warm_up_loads_the_cached_scenes_that_fit_the_memory_budget(tmp_path, mo
     assert scenes_in_budget(2.5 * entry_mb, tmp_path / "cache") == 2
     assert scenes_in_budget(0.1 * entry_mb, tmp_path / "cache") == 1
     assert scenes_in_budget(10 * BUILT_SCENE_MB, None) == 10
-    for lru in (api._CONTEXTS, api._BASELINES):  # as in a fresh process (other tests score these tokens too)
-        for key in [k for k in lru if k[0] in (A, B)]:
-            del lru[key]
+    api.forget_scenes([A, B])  # as in a fresh process (other tests score these tokens too)
     write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A), road_scene(B)])})
     store = SceneStore(scene_shards(tmp_path / "r"))
     service = ScoringService(store, scorer_config=config, cache_dir=tmp_path / "cache")

@@ -24,9 +24,9 @@ import numpy as np
 
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
-from fte_pipeline.scoring.api import scene_context
+from fte_pipeline.scoring.api import pdm_closed_references, scene_context
 from fte_pipeline.scoring.config import ScorerConfig
-from fte_pipeline.scoring.pdm_closed import pdm_closed_path, pdm_closed_proposals
+from fte_pipeline.scoring.pdm_closed import pdm_closed_proposals
 from fte_pipeline.sources.intent_route import lane_change_centerline
 
 DT = 0.1
@@ -170,7 +170,7 @@ def pdm_closed_anchors(scored: Scene, config: ScorerConfig) -> tuple[Anchors, fl
 def reference_travel(scored: Scene, config: ScorerConfig) -> float:
     """Distance travelled in 4 s by PDM-Closed's v1.1 EP reference on ``scored``'s route (the proposal the
     PDMS's ego progress is measured against), m."""
-    path = pdm_closed_path(scene_context(scored, config), config, "v1")
+    path = pdm_closed_references(scored, config)["v1"]  # cached: the scorer measures EP against the same path
     return float(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1).sum())
 
 

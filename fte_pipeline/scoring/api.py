@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from pathlib import Path
+from typing import Iterable
 
 import numba
 import numpy as np
@@ -27,7 +28,7 @@ from fte_pipeline.scoring.metrics.comfort import extended_comfort
 from fte_pipeline.scoring.simulation import interpolate_poses, simulate_poses
 
 __all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_columns", "score_human", "simulate_candidates",
-           "scene_context", "scene_entry", "SCORE_COLUMNS"]
+           "scene_context", "scene_entry", "pdm_closed_references", "forget_scenes", "SCORE_COLUMNS"]
 
 SCORE_COLUMNS = fused.COLUMNS
 #: Largest |x| or |y| (m) accepted in a 4 s trajectory; beyond it a row is invalid.
@@ -56,6 +57,17 @@ class _LRU(OrderedDict):
 
 _CONTEXTS: _LRU = _LRU()
 _BASELINES: _LRU = _LRU()
+_REFERENCES: _LRU = _LRU()
+
+
+def forget_scenes(tokens: Iterable[str] | None = None) -> None:
+    """Drops the in-memory per-scene structures (contexts, baselines, PDM-Closed references) of ``tokens``
+    (None: of every scene), as a fresh process would not have them."""
+    drop = None if tokens is None else set(tokens)
+    for lru in (_CONTEXTS, _BASELINES, _REFERENCES):
+        with lru._lock:
+            for key in [k for k in lru if drop is None or k[0] in drop]:
+                del lru[key]
 
 
 def scene_context(scene: Scene | str, config: ScorerConfig | None = None, cache_dir: str | Path | None = None) -> SceneContext:
@@ -107,9 +119,7 @@ def _baselines(scene: Scene | str, ctx: SceneContext, config: ScorerConfig, need
     if missing and isinstance(scene, str):
         raise KeyError(f"scene {scene}: baselines {missing} are not cached; score it with its Scene")
     if missing:
-        from fte_pipeline.scoring.pdm_closed import pdm_closed_paths
-
-        refs = pdm_closed_paths(ctx, config) if {"pdm_closed", "pdm_closed_v1"} & set(missing) else {}
+        refs = _reference_paths(ctx, config) if {"pdm_closed", "pdm_closed_v1"} & set(missing) else {}
         human = np.asarray(scene.ego.future_poses, dtype=np.float64)[None]
         paths = {"pdm_closed": lambda: refs["head"], "pdm_closed_v1": lambda: refs["v1"],
                  "human": lambda: interpolate_poses(human, ctx.start[:3])[0]}
@@ -118,6 +128,21 @@ def _baselines(scene: Scene | str, ctx: SceneContext, config: ScorerConfig, need
         for i, name in enumerate(missing):
             cached[name] = {k: float(v[i]) for k, v in m.items()}
     return cached
+
+
+def _reference_paths(ctx: SceneContext, config: ScorerConfig) -> dict[str, np.ndarray]:
+    """PDM-Closed's EP reference paths of the scene of ``ctx`` (:func:`~fte_pipeline.scoring.pdm_closed.pdm_closed_paths`),
+    planned once per (token, config) and cached; read-only."""
+    from fte_pipeline.scoring.pdm_closed import pdm_closed_paths
+
+    return _REFERENCES.get_or((ctx.token, config), config.pdm_cache_size, lambda: pdm_closed_paths(ctx, config))
+
+
+def pdm_closed_references(scene: Scene, config: ScorerConfig | None = None) -> dict[str, np.ndarray]:
+    """{"v1": (41, 3), "head": (41, 3)}: PDM-Closed's EP reference poses of ``scene`` for each NAVSIM version, the
+    same arrays the scorer measures ego progress against (planned once per scene and config; do not modify)."""
+    config = config or ScorerConfig()
+    return _reference_paths(scene_context(scene, config), config)
 
 
 def _given_reference(ctx: SceneContext, config: ScorerConfig, reference: np.ndarray) -> dict[str, float]:
