@@ -11,7 +11,7 @@ import torch
 from fte_pipeline.geometry.intent import LATERAL_M, TURN_RAD, agrees, geometric_intent
 from fte_pipeline.planner.anchors import (
     BRAKE_MAX, LATERAL_FULL_AT_M, LATERAL_PEAK_ACC, _leads, arc_lengths, build_anchors, comfortable_speed_scale, lateral_acceleration,
-    max_lateral_shift, pdm_closed_anchors, perturb,
+    pdm_closed_anchors, perturb,
     reference_travel, retime,
 )
 from fte_pipeline.planner.interface import draw_noise, polynomial_projection, smooth_projection
@@ -217,7 +217,6 @@ def test_lateral_shift_has_bounded_lateral_acceleration():
     assert abs(np.abs(acc).max() - LATERAL_PEAK_ACC * 2.0 / 16.0) < 1e-3 and abs(acc[0]) < 1e-2 and abs(acc[-1]) < 1e-2
     second = np.diff(y, n=2) / 0.25  # the 2 Hz lateral acceleration stays under the bound
     assert np.abs(second).max() <= LATERAL_PEAK_ACC * 2.0 / 16.0
-    assert abs(max_lateral_shift(LATERAL_PEAK_ACC * 2.0 / 16.0) - 2.0) < 1e-12
 
 
 def test_retime_keeps_the_path_and_restores_the_speed_profile():

@@ -183,11 +183,6 @@ LATERAL_RAMP = _TAU**3 * (10.0 - 15.0 * _TAU + 6.0 * _TAU**2)
 LATERAL_PEAK_ACC = 10.0 / np.sqrt(3.0)
 
 
-def max_lateral_shift(lateral_acc: float) -> float:
-    """Largest shift at 4 s, m, whose :data:`LATERAL_RAMP` profile stays within ``lateral_acc`` m/s^2 of lateral acceleration."""
-    return float(lateral_acc) * float(EGO_FUTURE_TIMES[-1]) ** 2 / LATERAL_PEAK_ACC
-
-
 def _arc(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(N, 9, 2) positions and (N, 9) unwrapped headings at 0 ... 4 s of (N, 8, 3) ego-frame poses (the ego at
     the origin first), their (N, 8) segment lengths and (N, 9) arc lengths, m."""
