@@ -185,3 +185,41 @@ def test_backend_validates_its_options():
         get_backend("openai", model="")
     with pytest.raises(ValueError, match="concurrency"):
         get_backend("openai", model="m", concurrency=0)
+
+
+def test_shared_backend_reuses_per_option_set_and_closes_the_evicted(monkeypatch):
+    """One backend per (name, options) per process; the least recently used beyond SHARED_BACKENDS is closed."""
+    from fte_pipeline.vlm import base as vlm_base
+
+    built: list[tuple[str, dict]] = []
+    closed: list[dict] = []
+
+    class Recorder(VLMBackend):
+        def __init__(self, options: dict):
+            self.options = options
+
+        @property
+        def model(self) -> str:
+            return str(self.options["model"])
+
+        def generate(self, requests):
+            return []
+
+        def close(self) -> None:
+            closed.append(self.options)
+
+    def fake_get_backend(name, **options):
+        built.append((name, options))
+        return Recorder(options)
+
+    monkeypatch.setattr(vlm_base, "get_backend", fake_get_backend)
+    monkeypatch.setattr(vlm_base, "_shared", type(vlm_base._shared)())
+    a = vlm_base.shared_backend("openai", {"model": "a", "base_url": "http://x/v1"})
+    assert vlm_base.shared_backend("openai", {"base_url": "http://x/v1", "model": "a"}) is a  # key order does not matter
+    b = vlm_base.shared_backend("openai", {"model": "b"})
+    assert vlm_base.shared_backend("openai", {"model": "a", "base_url": "http://x/v1"}) is a  # a is now the most recent
+    assert len(built) == 2 and closed == []
+    vlm_base.shared_backend("openai", {"model": "c"})  # evicts b, the least recently used
+    assert closed == [{"model": "b"}]
+    assert vlm_base.shared_backend("openai", {"model": "a", "base_url": "http://x/v1"}) is a
+    assert vlm_base.shared_backend("openai", {"model": "b"}) is not b and len(built) == 4

@@ -14,11 +14,12 @@ Backends (see :func:`get_backend`):
 
 from __future__ import annotations
 
-import functools
+import collections
 import hashlib
 import json
 import logging
 import os
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -172,15 +173,27 @@ class HeuristicBackend(VLMBackend):
 log = logging.getLogger("fte.vlm")
 
 
+#: The most backends (distinct option sets) a process keeps; the least recently used is closed on eviction.
+SHARED_BACKENDS = 2
+_shared: "collections.OrderedDict[tuple[str, str], VLMBackend]" = collections.OrderedDict()
+_shared_lock = threading.Lock()
+
+
 def shared_backend(name: str, options: dict[str, Any]) -> VLMBackend:
     """The process's backend for ``name`` and ``options`` (JSON-like values), built on first use and kept: a
     checkpoint loads once for all the shards a process runs (a Ray actor's, or a local run's), not once per shard.
-    The two most recent option sets are kept; callers must not :meth:`~VLMBackend.close` it."""
-    return _shared_backend(name, json.dumps(options, sort_keys=True, default=str))
-
-
-@functools.lru_cache(maxsize=2)
-def _shared_backend(name: str, options_json: str) -> VLMBackend:
-    backend = get_backend(name, **json.loads(options_json))
-    log.info("model loaded: VLM backend %s in pid %d", name, os.getpid())
-    return backend
+    The :data:`SHARED_BACKENDS` most recently used option sets are kept; an evicted one is closed (its model or
+    client released). Callers must not :meth:`~VLMBackend.close` it."""
+    key = (name, json.dumps(options, sort_keys=True, default=str))
+    with _shared_lock:
+        backend = _shared.get(key)
+        if backend is not None:
+            _shared.move_to_end(key)
+            return backend
+        backend = get_backend(name, **json.loads(key[1]))
+        log.info("model loaded: VLM backend %s in pid %d", name, os.getpid())
+        _shared[key] = backend
+        while len(_shared) > SHARED_BACKENDS:
+            _, evicted = _shared.popitem(last=False)
+            evicted.close()
+        return backend
