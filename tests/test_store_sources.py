@@ -136,3 +136,26 @@ def test_navsim_logs_and_maps_on_the_store(navsim_fixture, moto_s3, tmp_path, mo
     pulled = {p.relative_to(mirror.local("navsim")).parts[0] for p in mirror.local("navsim").rglob("*") if p.is_file()}
     assert pulled <= {"openscene", "maps"}
     assert any(mirror.local("navsim").rglob("CAM_F0/*.jpg")) == any(fixture.sensor_root.rglob("CAM_F0/*.jpg"))
+
+
+def test_a_task_opens_one_mirror_per_bucket(raw_tree, moto_s3, tmp_path, monkeypatch):
+    """Logs of one bucket share a task's mirror (one store client), whichever prefix they sit under."""
+    from fte_pipeline.sources.store_mirror import Mirrors
+
+    monkeypatch.setenv("FTE_SCRATCH", str(tmp_path / "scratch"))
+    raw = upload_tree(raw_tree, moto_s3.uri("shared-data"))
+    mirrors = Mirrors()
+    first = mirrors(f"{raw}/av2/sensor/val/{AV2_LOGS[0]}")
+    assert mirrors(f"{raw}/nuscenes_mini_scenarionet/{SCENARIOS[0]}") is first
+    other = mirrors("s3://another-bucket/logs")
+    assert other is not first and other.base == "s3://another-bucket" and mirrors("s3://another-bucket/x") is other
+    built = []
+    real = SourceMirror.__init__
+    monkeypatch.setattr(SourceMirror, "__init__", lambda self, uri: built.append(uri) or real(self, uri))
+    config = build_config(IngestConfig, "ingest", None, {"sources": _sources(raw), "logs_per_shard": 4})
+    stage = IngestStage()
+    tasks = stage.plan(config, RunContext(tmp_path / "plan", "ingest"))
+    assert max(len(next(iter(t.inputs.values()))) for t in tasks) == 3  # every log of a source in one task
+    built.clear()
+    rows = sum(stage.run_shard(task, config, RunContext(tmp_path / "run", "ingest")).table.num_rows for task in tasks)
+    assert rows > 0 and len(built) == len(tasks)

@@ -56,7 +56,7 @@ from fte_pipeline.sources.nuplan_map import MAP_VERSION, NuPlanMap, load_map, ma
 from fte_pipeline.sources.nuplan_route import navsim_route
 from fte_pipeline.sources.nuscenes_camera import jpeg_size
 from fte_pipeline.sources.route import build_route
-from fte_pipeline.sources.store_mirror import Listing, SourceMirror, join_key
+from fte_pipeline.sources.store_mirror import Listing, Mirrors, SourceMirror, join_key
 from fte_pipeline.sources.windowing import part_range
 
 LICENSE = "CC BY-NC-SA 4.0 (nuPlan / OpenScene terms of use)"
@@ -343,6 +343,7 @@ class NavsimAdapter(SourceAdapter):
             sensor_root=str(getattr(config, "navsim_sensor_root", "") or ""),
             max_scenes=int(getattr(config, "max_scenes", 0) or 0),
         )
+        self._mirrors = Mirrors()
 
     @functools.cached_property
     def scene_filter(self) -> SceneFilter:
@@ -387,7 +388,7 @@ class NavsimAdapter(SourceAdapter):
 
     def _sensor_root(self, log: Path) -> Path | None:
         if is_uri(self.options.sensor_root):
-            return SourceMirror(self.options.sensor_root).local(split_uri(self.options.sensor_root)[1])
+            return self._mirrors(self.options.sensor_root).local(split_uri(self.options.sensor_root)[1])
         if self.options.sensor_root:
             return Path(self.options.sensor_root).expanduser()
         guess = log.parent.parent.parent / "sensor_blobs" / log.parent.name
@@ -398,7 +399,7 @@ class NavsimAdapter(SourceAdapter):
         uri = self.options.maps_root or os.environ.get("NUPLAN_MAPS_ROOT", "")
         if not is_uri(uri):
             return maps_root(self.options.maps_root)
-        mirror = SourceMirror(uri)
+        mirror = self._mirrors(uri)
         key = split_uri(uri)[1]
         index = join_key(key, f"{MAP_VERSION}.json")
         mirror.pull(mirror.files_below(index))

@@ -35,7 +35,7 @@ from fte_pipeline.scene.validate import validate_scene
 from fte_pipeline.runner.storage import is_uri, split_uri
 from fte_pipeline.sources.base import SourceAdapter, SourceError
 from fte_pipeline.sources.registry import get_adapter
-from fte_pipeline.sources.store_mirror import SourceMirror, join_key, relative_keys
+from fte_pipeline.sources.store_mirror import Mirrors, SourceMirror, join_key, relative_keys
 from fte_pipeline.sources.windowing import WindowConfig
 
 REPO_ROOT = PACKAGE_ROOT.parent
@@ -225,8 +225,9 @@ class IngestStage(Stage):
         wcfg = window_config(config, part)
         scenes: list[Scene] = []
         failures: list[Failure] = []
+        mirrors = Mirrors()
         for item in ctx.progress(items, desc=f"ingest {kind} [{task.index + 1}/{task.num_tasks}]", unit="log"):
-            mirror = SourceMirror(str(item)) if is_uri(item) else None
+            mirror = mirrors(str(item)) if is_uri(item) else None
             # a store error, or an object changed since planning, fails the task (redone on resume), never drops the log
             local = Path(item) if mirror is None else _pull_item(adapter, mirror, str(item))
             found: list[Failure] = []

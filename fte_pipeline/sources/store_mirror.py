@@ -70,6 +70,21 @@ class SourceMirror:
         return text
 
 
+class Mirrors:
+    """One :class:`SourceMirror` (so one store client) per bucket, for as long as the holder lives (an ingest task,
+    an adapter): a task's logs in one bucket share its connection instead of opening one per log."""
+
+    def __init__(self) -> None:
+        self._by_base: dict[str, SourceMirror] = {}
+
+    def __call__(self, uri: str) -> SourceMirror:
+        """The mirror of ``uri``'s bucket."""
+        base = split_uri(uri)[0]
+        if base not in self._by_base:
+            self._by_base[base] = SourceMirror(uri)
+        return self._by_base[base]
+
+
 def relative_keys(listing: Listing, root_key: str) -> list[str]:
     """The listing's keys relative to the prefix ``root_key`` (``""`` for the root itself when it is one object)."""
     if not root_key:
