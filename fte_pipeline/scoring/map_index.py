@@ -20,18 +20,6 @@ import numpy as np
 _GRID_LIMIT = 120.0  # metres: the grid never extends beyond +-this around the ego (exact fallback outside)
 
 
-def _expand_ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For ragged ranges [starts_i, starts_i + counts_i): (owner index per element, element values)."""
-    counts = np.asarray(counts, dtype=np.int64)
-    total = int(counts.sum())
-    owner = np.repeat(np.arange(len(counts)), counts)
-    if total == 0:
-        return owner, np.zeros(0, dtype=np.int64)
-    first = np.cumsum(counts) - counts
-    values = np.arange(total) - np.repeat(first, counts) + np.repeat(np.asarray(starts, dtype=np.int64), counts)
-    return owner, values
-
-
 @dataclass
 class PolygonIndex:
     """Index over P polygons. ``rings`` are (n, 2) closed rings (first point not repeated).
@@ -483,16 +471,7 @@ class PolylineIndex:
         origin = np.floor((lo.min(axis=0) if len(lo) else np.zeros(2)) / cell) * cell - cell
         top = hi.max(axis=0) if len(hi) else np.ones(2)
         nx, ny = (np.ceil((top - origin) / cell).astype(np.int64) + 2).tolist()
-        i0 = np.floor((lo - origin) / cell).astype(np.int64)
-        i1 = np.floor((hi - origin) / cell).astype(np.int64)
-        seg, col = _expand_ranges(i0[:, 0], i1[:, 0] - i0[:, 0] + 1)
-        rows0, rows1 = i0[seg, 1], i1[seg, 1]
-        seg2, row = _expand_ranges(rows0, rows1 - rows0 + 1)
-        cells = row * nx + col[seg2]
-        segs = seg[seg2]
-        order = np.lexsort((segs, cells))
-        cells, segs = cells[order], segs[order]
-        start = np.searchsorted(cells, np.arange(nx * ny + 1)).astype(np.int64)
+        start, segs = _segment_cells(lo, hi, origin, float(cell), int(nx), int(ny))
         return cls(pts, progress, float(threshold), origin, float(cell), int(nx), int(ny), start, segs)
 
     def beyond(self, points: np.ndarray) -> np.ndarray:
@@ -505,6 +484,32 @@ class PolylineIndex:
         """(Q,) arc length of the nearest polyline point (first nearest segment on ties), metres."""
         points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
         return _project_kernel(points, self.points, self.progress)
+
+
+@numba.njit(cache=True)
+def _segment_cells(lo, hi, origin, cell, nx, ny):
+    """The segments whose threshold-padded bounding box (``lo`` / ``hi`` (S, 2)) overlaps each grid cell, by a
+    counting sort: (start (nx*ny + 1,) int64 offsets, segment ids (int64, ascending within a cell))."""
+    n = lo.shape[0]
+    box = np.empty((n, 4), np.int64)
+    start = np.zeros(nx * ny + 1, np.int64)
+    for g in range(n):
+        for c in range(2):
+            box[g, c] = int(np.floor((lo[g, c] - origin[c]) / cell))
+            box[g, 2 + c] = int(np.floor((hi[g, c] - origin[c]) / cell))
+        for row in range(box[g, 1], box[g, 3] + 1):
+            for col in range(box[g, 0], box[g, 2] + 1):
+                start[row * nx + col + 1] += 1
+    for k in range(nx * ny):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    segs = np.empty(start[-1], np.int64)
+    for g in range(n):
+        for row in range(box[g, 1], box[g, 3] + 1):
+            for col in range(box[g, 0], box[g, 2] + 1):
+                segs[fill[row * nx + col]] = g
+                fill[row * nx + col] += 1
+    return start, segs
 
 
 @numba.njit(cache=True, inline="always")
