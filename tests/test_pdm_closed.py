@@ -5,8 +5,10 @@ selection with each version's aggregate (v1.1 counts comfort)."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
+import pytest
 import shapely
 
 from fte_pipeline.scene.datatypes import Ragged, Route
@@ -124,6 +126,20 @@ def test_compiled_line_locate_equals_geos():
         np.testing.assert_array_equal(pdm_closed.line_locate(line, pts), want)
 
 
+def _classes(line, boxes):
+    """``_corridor_classes`` of (M, n, 2) rings at one update step, with their own bounds."""
+    vertices = np.ascontiguousarray(boxes.reshape(1, -1, 2))
+    offsets = np.arange(0, boxes.shape[1] * len(boxes) + 1, boxes.shape[1])
+    bounds = np.concatenate([boxes.min(axis=1), boxes.max(axis=1)], axis=1)
+    return pdm_closed._corridor_classes(np.ascontiguousarray(line, dtype=np.float64), vertices, offsets, bounds,
+                                        pdm_closed.CORRIDOR_INNER, pdm_closed.CORRIDOR_OUTER_SIDE,
+                                        pdm_closed.CORRIDOR_OUTER)[0]
+
+
+def _buffered(line):
+    return shapely.buffer(shapely.linestrings(line), ego_coords(np.zeros(3))[0, 1], cap_style="square")
+
+
 def test_corridor_classes_agree_with_geos_where_they_decide():
     """The compiled corridor pre-test: every object it classifies in (1) or out (0) is one GEOS finds intersecting
     (not intersecting) the buffered corridor; only a band around the corridor's edge is left to GEOS (2)."""
@@ -131,16 +147,77 @@ def test_corridor_classes_agree_with_geos_where_they_decide():
     decided = 0
     for it in range(30):
         line = np.cumsum(rng.normal([2.0, 0.0], [0.5, 1.0], (int(rng.integers(2, 40)), 2)), axis=0)
-        corridor = shapely.buffer(shapely.linestrings(line), ego_coords(np.zeros(3))[0, 1], cap_style="square")
         lo, hi = line.min(0) - 6, line.max(0) + 6
         boxes = ego_coords(rng.uniform([lo[0], lo[1], -3.2], [hi[0], hi[1], 3.2], (60, 3)))[:, :4]
         mid = boxes.mean(axis=1, keepdims=True)
         boxes = mid + (boxes - mid) * rng.uniform(0.2, 1.5, (60, 1, 1))  # pedestrians to trucks
-        vertices = np.ascontiguousarray(boxes.reshape(1, -1, 2))
-        offsets = np.arange(0, 4 * len(boxes) + 1, 4)
-        cls = pdm_closed._corridor_classes(line, vertices, offsets, np.arange(len(boxes)), pdm_closed.CORRIDOR_INNER,
-                                           pdm_closed.CORRIDOR_OUTER)[0]
-        truth = shapely.intersects(corridor, shapely.polygons(boxes))
+        cls = _classes(line, boxes)
+        truth = shapely.intersects(_buffered(line), shapely.polygons(boxes))
         assert (truth[cls == 1]).all() and not truth[cls == 0].any(), it
         decided += int((cls != 2).sum())
-    assert decided > 0.7 * 30 * 60
+    assert decided > 0.8 * 30 * 60
+
+
+def test_corridor_classes_edge_cases_agree_with_geos():
+    """Constructed edge cases around each margin: boxes touching the corridor's side (at exactly half width),
+    just inside / outside the side margin, around the square caps (their corners at half width x sqrt 2), on
+    the inner side of sharp bends, containing the whole line, degenerate (a point, a segment), and lines with
+    repeated vertices or two vertices; every decided class agrees with GEOS, and the side rule decides some
+    boxes nearer than CORRIDOR_OUTER that the cap rule alone would leave to GEOS."""
+    hw = ego_coords(np.zeros(3))[0, 1]
+    lines = [np.array([[0.0, 0.0], [20.0, 0.0]]),
+             np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 0.0]]),
+             np.array([[0.0, 0.0], [10.0, 0.0], [12.0, 6.0], [4.0, 1.5]]),  # hairpin: inner side of a sharp bend
+             np.array([[0.0, 0.0], [5.0, 0.2], [10.0, 0.0], [15.0, 0.3], [20.0, 0.0]]),
+             np.c_[np.linspace(0, 20, 41), 2.0 * np.sin(np.linspace(0, 3, 41))]]
+    side_decided = 0
+    for line in lines:
+        rings = []
+        for x in np.linspace(-3.0, 23.0, 53):
+            for gap in (0.0, 1e-9, 0.3 * hw, 0.95 * hw, hw - 1e-9, hw, hw + 1e-9, 1.05 * hw,
+                        pdm_closed.CORRIDOR_OUTER_SIDE - 1e-6, pdm_closed.CORRIDOR_OUTER_SIDE + 1e-6,
+                        np.sqrt(2) * hw, pdm_closed.CORRIDOR_OUTER + 1e-6):
+                for side in (1.0, -1.0):
+                    y0 = side * gap
+                    rings.append([[x, y0], [x + 0.8, y0], [x + 0.8, y0 + side * 1.2], [x, y0 + side * 1.2]])
+                    rings.append([[x, y0], [x, y0], [x, y0], [x, y0]])  # a point
+                    rings.append([[x, y0], [x + 0.5, y0], [x + 0.5, y0], [x, y0]])  # a segment
+        rings.append([[-5.0, -10.0], [30.0, -10.0], [30.0, 10.0], [-5.0, 10.0]])  # holds the whole line
+        rings = np.array(rings, dtype=np.float64)
+        cls = _classes(line, rings)
+        truth = shapely.intersects(_buffered(line), shapely.polygons(rings))
+        assert truth[cls == 1].all() and not truth[cls == 0].any()
+        assert cls[-1] == 1
+        d = shapely.distance(shapely.linestrings(line), shapely.polygons(rings))
+        side_decided += int(((cls == 0) & (d < pdm_closed.CORRIDOR_OUTER)).sum())
+    assert side_decided > 0
+
+
+def test_corridor_objects_equal_geos_on_real_scenes():
+    """On real AV2 sample scenes, each proposal path's corridor hits (compiled pre-test + GEOS in the band) equal
+    GEOS on every lead candidate at every update step, and their progress equals GEOS' ``line_locate_point``."""
+    from fte_pipeline.sources.registry import get_adapter
+    from fte_pipeline.sources.windowing import cut_windows
+
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
+    if not sample.exists():
+        pytest.skip("data/sample/av2 not present")
+    adapter = get_adapter("av2")
+    scenes = [w for item in adapter.discover(sample) for w in cut_windows(adapter.load(item))[0][::4]]
+    checked = 0
+    for scene in scenes:
+        ctx = scene_context(scene, CONFIG)
+        objects = pdm_closed._objects(ctx)
+        vertices, offsets, _, polys, centroids, _, _ = objects
+        for path in pdm_closed.proposal_paths(ctx, CONFIG):
+            start = float(pdm_closed.line_locate(path.points, np.zeros((1, 2)))[0])
+            hits, obj_s = pdm_closed._corridor_objects(path, start, 75.0, objects)
+            corridor = path.corridor(start, 75.0)
+            for u in range(len(vertices)):
+                rings = [shapely.polygons(vertices[u, offsets[o]:offsets[o + 1]]) if polys[u, o] is None else polys[u, o]
+                         for o in range(polys.shape[1])]
+                np.testing.assert_array_equal(hits[u], shapely.intersects(corridor, rings))
+                want = shapely.line_locate_point(path.line, shapely.points(centroids[u]))
+                np.testing.assert_array_equal(obj_s[u][hits[u]], want[hits[u]])
+                checked += int(hits[u].sum())
+    assert checked > 0

@@ -70,18 +70,22 @@ class _Path:
         y = np.interp(s, self.progress, self.points[:, 1])
         return np.stack([x, y, wrap_angle(np.interp(s, self.progress, self.heading))], axis=-1)
 
-    def corridor_line(self, start: float, length: float) -> shapely.LineString:
-        """The corridor's centre line: vertices with progress in [start, start + length] (NAVSIM's
-        ``substring`` fast path, else the exact substring)."""
+    def corridor_coords(self, start: float, length: float) -> tuple[np.ndarray, shapely.LineString | None]:
+        """The corridor's centre line: vertices with progress in [start, start + length] (NAVSIM's ``substring``
+        fast path: (coords (n, 2), None), the line built only when needed) else the exact substring (its
+        coordinates, the line)."""
         lo, hi = np.clip([start, start + length], 0.0, self.length)
         inside = (self.progress >= lo) & (self.progress <= hi)
         if inside.sum() > 1:
-            return shapely.linestrings(self.points[inside])
-        return shapely.ops.substring(self.line, lo, hi)
+            return self.points[inside], None
+        line = shapely.ops.substring(self.line, lo, hi)
+        return shapely.get_coordinates(line), line
 
     def corridor(self, start: float, length: float) -> shapely.Polygon:
-        """The driving corridor: :meth:`corridor_line` buffered by half the ego width with square caps."""
-        return self.corridor_line(start, length).buffer(ego_geometry.HALF_WIDTH, cap_style="square")
+        """The driving corridor: :meth:`corridor_coords`' line buffered by half the ego width with square caps."""
+        coords, line = self.corridor_coords(start, length)
+        line = shapely.linestrings(coords) if line is None else line
+        return line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
 
 
 def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
@@ -216,30 +220,55 @@ def polygon_distance(a, a_lo, a_hi, b, b_lo, b_hi) -> float:
     return best
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _locate(line, px, py) -> float:
+    """GEOS ``LengthIndexOfPoint::indexOf`` of (px, py) on the polyline ``line`` (C, 2) (see :func:`line_locate`)."""
+    best, measure, start = np.finfo(np.float64).max, -1.0, 0.0
+    for i in range(line.shape[0] - 1):
+        ax, ay, bx, by = line[i, 0], line[i, 1], line[i + 1, 0], line[i + 1, 1]
+        seg_len = math.sqrt((ax - bx) * (ax - bx) + (ay - by) * (ay - by))
+        d = _point_to_segment(px, py, ax, ay, bx, by)
+        if px == ax and py == ay:
+            f = 0.0
+        elif px == bx and py == by:
+            f = 1.0
+        else:
+            dx, dy = bx - ax, by - ay
+            f = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
+        at = start if f <= 0.0 else (start + f * seg_len if f <= 1.0 else start + seg_len)
+        if d < best and at > -1.0:
+            measure, best = at, d
+        start += seg_len
+    return measure
+
+
 @numba.njit(cache=True, error_model="numpy")
 def line_locate(line, points) -> np.ndarray:
     """(Q,) GEOS ``LengthIndexOfPoint::indexOf`` (shapely ``line_locate_point``) of points (Q, 2) on the polyline
     ``line`` (C, 2), operation by operation: the measure of the first segment at least distance."""
     out = np.empty(points.shape[0])
     for q in range(points.shape[0]):
-        px, py = points[q, 0], points[q, 1]
-        best, measure, start = np.finfo(np.float64).max, -1.0, 0.0
-        for i in range(line.shape[0] - 1):
-            ax, ay, bx, by = line[i, 0], line[i, 1], line[i + 1, 0], line[i + 1, 1]
-            seg_len = math.sqrt((ax - bx) * (ax - bx) + (ay - by) * (ay - by))
-            d = _point_to_segment(px, py, ax, ay, bx, by)
-            if px == ax and py == ay:
-                f = 0.0
-            elif px == bx and py == by:
-                f = 1.0
+        out[q] = _locate(line, points[q, 0], points[q, 1])
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _locate_hits(line, hits, centroids) -> np.ndarray:
+    """(U, N) :func:`line_locate` of the centroids (U, N, 2) where ``hits`` (U, N), NaN elsewhere; an object's
+    centroid equal to its previous hit's (static objects, red lights) reuses that measure."""
+    n_u, n_o = hits.shape
+    out = np.full((n_u, n_o), np.nan)
+    for o in range(n_o):
+        last = -1
+        for u in range(n_u):
+            if not hits[u, o]:
+                continue
+            px, py = centroids[u, o, 0], centroids[u, o, 1]
+            if last >= 0 and px == centroids[last, o, 0] and py == centroids[last, o, 1]:
+                out[u, o] = out[last, o]
             else:
-                dx, dy = bx - ax, by - ay
-                f = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
-            at = start if f <= 0.0 else (start + f * seg_len if f <= 1.0 else start + seg_len)
-            if d < best and at > -1.0:
-                measure, best = at, d
-            start += seg_len
-        out[q] = measure
+                out[u, o] = _locate(line, px, py)
+            last = u
     return out
 
 
@@ -327,26 +356,52 @@ def _step(t, s, v, lead, power, n_p, hits, obj_s, vertices, offsets, obj_heading
         v[p, t] = vp + DT * accel
 
 
-#: Corridor test margins (metres from the centre line): the buffered corridor holds every point nearer than
-#: CORRIDOR_INNER (its round joins are chords of the half-width circle, its input simplified by 1 % of the
-#: half width) and no point farther than CORRIDOR_OUTER (square caps reach half width x sqrt 2).
+#: Corridor test margins (metres from the centre line; GEOS buffers it by HALF_WIDTH with square caps, round
+#: joins of 8 segments per quadrant, its input simplified by 1 % of the half width): the buffered corridor holds
+#: every point nearer than CORRIDOR_INNER to the line (round joins are chords of the half-width circle), and no
+#: point farther than CORRIDOR_OUTER_SIDE from it unless within CORRIDOR_OUTER of an end (square caps reach half
+#: width x sqrt 2 from the end points). Each margin keeps more than 5 % of the half width to spare.
 CORRIDOR_INNER = 0.9 * ego_geometry.HALF_WIDTH
+CORRIDOR_OUTER_SIDE = 1.1 * ego_geometry.HALF_WIDTH + 0.05
 CORRIDOR_OUTER = 1.5 * ego_geometry.HALF_WIDTH + 0.05
 
 
+@numba.njit(cache=True, inline="always")
+def _ring_point_distance(px, py, ring, lo, hi) -> float:
+    """Least distance of (px, py) to the edges of the closed ring ring[lo:hi]."""
+    best = np.inf
+    for i in range(lo, hi):
+        i2 = i + 1 if i + 1 < hi else lo
+        best = min(best, _point_to_segment(px, py, ring[i, 0], ring[i, 1], ring[i2, 0], ring[i2, 1]))
+    return best
+
+
 @numba.njit(cache=True)
-def _corridor_classes(line, vertices, offsets, near, inner, outer):
-    """(U, K) int8 per update step and object near[k] (rings vertices[u, offsets[o]:offsets[o + 1]]): 1 when the
-    polygon lies nearer than ``inner`` to the polyline ``line`` (C, 2) (a vertex of it inside the polygon, or an
-    edge pair within ``inner``), 0 when farther than ``outer``, else 2 (left to GEOS)."""
-    n_u, n_k, n_c = vertices.shape[0], near.shape[0], line.shape[0]
-    out = np.full((n_u, n_k), 2, np.int8)
-    if n_c < 2:
+def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer):
+    """(U, N) int8 per update step and object (rings vertices[u, offsets[o]:offsets[o + 1]], bounds (N, 4) over
+    all steps): 1 when the polygon lies nearer than ``inner`` to the polyline ``line`` (C, 2) (its first vertex
+    inside the polygon, or an edge pair within ``inner``); 0 when its bounds are farther than ``outer`` from the
+    line's bounding box, or it lies farther than ``outer_side`` from the line and than ``outer`` from both line
+    ends; else 2 (left to GEOS)."""
+    n_u, n_o, n_c = vertices.shape[0], bounds.shape[0], line.shape[0]
+    out = np.zeros((n_u, n_o), np.int8)
+    if n_c == 0:
         return out
-    for u in range(n_u):
-        ring = vertices[u]
-        for k in range(n_k):
-            lo, hi = offsets[near[k]], offsets[near[k] + 1]
+    lx0, ly0, lx1, ly1 = line[0, 0], line[0, 1], line[0, 0], line[0, 1]
+    for c in range(1, n_c):
+        lx0, ly0 = min(lx0, line[c, 0]), min(ly0, line[c, 1])
+        lx1, ly1 = max(lx1, line[c, 0]), max(ly1, line[c, 1])
+    lx0, ly0, lx1, ly1 = lx0 - outer, ly0 - outer, lx1 + outer, ly1 + outer
+    ex0, ey0, ex1, ey1 = line[0, 0], line[0, 1], line[n_c - 1, 0], line[n_c - 1, 1]
+    for k in range(n_o):
+        if not (bounds[k, 0] <= lx1 and bounds[k, 2] >= lx0 and bounds[k, 1] <= ly1 and bounds[k, 3] >= ly0):
+            continue
+        lo, hi = offsets[k], offsets[k + 1]
+        for u in range(n_u):
+            if n_c < 2:
+                out[u, k] = 2
+                continue
+            ring = vertices[u]
             x0, y0 = ring[lo:hi, 0].min(), ring[lo:hi, 1].min()
             x1, y1 = ring[lo:hi, 0].max(), ring[lo:hi, 1].max()
             if _in_or_on_ring(line[0, 0], line[0, 1], ring, lo, hi):
@@ -364,7 +419,13 @@ def _corridor_classes(line, vertices, offsets, near, inner, outer):
                     best = min(best, d)
                 if best < inner:
                     break
-            out[u, k] = 1 if best < inner else (0 if best > outer else 2)
+            if best < inner:
+                out[u, k] = 1
+            elif best > outer or (best > outer_side and _ring_point_distance(ex0, ey0, ring, lo, hi) > outer
+                                  and _ring_point_distance(ex1, ey1, ring, lo, hi) > outer):
+                out[u, k] = 0
+            else:
+                out[u, k] = 2
     return out
 
 
@@ -375,29 +436,22 @@ def _corridor_objects(path: _Path, start: float, length: float, objects: tuple) 
     become shapely polygons and are tested against the buffered corridor."""
     vertices, offsets, bounds, polys, centroids, _, _ = objects
     n_u, n_obj = polys.shape
-    hits = np.zeros((n_u, n_obj), dtype=bool)
-    obj_s = np.full((n_u, n_obj), np.nan)
-    if n_obj:
-        line = path.corridor_line(start, length)
-        coords = shapely.get_coordinates(line)
-        (x0, y0), (x1, y1) = coords.min(axis=0) - CORRIDOR_OUTER, coords.max(axis=0) + CORRIDOR_OUTER
-        near = np.flatnonzero((bounds[:, 0] <= x1) & (bounds[:, 2] >= x0) & (bounds[:, 1] <= y1) & (bounds[:, 3] >= y0))
-        if len(near):
-            cls = _corridor_classes(coords, vertices, offsets, near, CORRIDOR_INNER, CORRIDOR_OUTER)
-            hits[:, near] = cls == 1
-            ui, ki = np.nonzero(cls == 2)
-            if len(ui):
-                oi = near[ki]
-                rings = polys[ui, oi]
-                box = np.equal(rings, None)  # forecast boxes (4 vertices each); red lights keep their polygons
-                starts = offsets[oi[box]]
-                rings[box] = shapely.polygons(vertices[ui[box][:, None], starts[:, None] + np.arange(4)])
-                corridor = line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
-                shapely.prepare(corridor)
-                hits[ui, oi] = shapely.intersects(corridor, rings)
-        ui, oi = np.nonzero(hits)
-        obj_s[ui, oi] = line_locate(path.points, np.ascontiguousarray(centroids[ui, oi]))
-    return hits, obj_s
+    if not n_obj:
+        return np.zeros((n_u, n_obj), dtype=bool), np.full((n_u, n_obj), np.nan)
+    coords, line = path.corridor_coords(start, length)
+    cls = _corridor_classes(coords, vertices, offsets, bounds, CORRIDOR_INNER, CORRIDOR_OUTER_SIDE, CORRIDOR_OUTER)
+    hits = cls == 1
+    ui, oi = np.nonzero(cls == 2)
+    if len(ui):
+        rings = polys[ui, oi]
+        box = np.equal(rings, None)  # forecast boxes (4 vertices each); red lights keep their polygons
+        starts = offsets[oi[box]]
+        rings[box] = shapely.polygons(vertices[ui[box][:, None], starts[:, None] + np.arange(4)])
+        line = shapely.linestrings(coords) if line is None else line
+        corridor = line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
+        shapely.prepare(corridor)
+        hits[ui, oi] = shapely.intersects(corridor, rings)
+    return hits, _locate_hits(path.points, hits, centroids)
 
 
 def _unroll(paths: list[_Path], ctx: SceneContext, targets: np.ndarray, objects: tuple,
