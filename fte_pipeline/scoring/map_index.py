@@ -69,34 +69,13 @@ class PolygonIndex:
                    cell: float = 0.5) -> "PolygonIndex":
         """Index over ``num`` polygons from rings stored back to back: ``pts`` (V, 2) float64, ring r has
         ``sizes[r]`` (>= 3) points and belongs to polygon ``owners[r]`` (non-decreasing)."""
-        edges, edge_poly, bbox = _ring_edges(pts, sizes, owners, num)
-        has = np.isfinite(bbox).all(axis=1)
-        if has.any():
-            lo = np.maximum(np.min(bbox[has, :2], axis=0), -_GRID_LIMIT)
-            hi = np.minimum(np.max(bbox[has, 2:], axis=0), _GRID_LIMIT)
-            hi = np.maximum(hi, lo + cell)
-        else:
-            lo, hi = np.zeros(2), np.full(2, cell)
-        origin = np.floor(lo / cell) * cell - cell
-        nx, ny = (np.ceil((hi - origin) / cell).astype(np.int64) + 2).tolist()
-        edge_start = np.searchsorted(edge_poly, np.arange(num + 1)).astype(np.int64)
-        bbox = np.where(np.isfinite(bbox), bbox, np.array([np.inf, np.inf, -np.inf, -np.inf]))
-        index = cls(num, edges, edge_poly, edge_start, bbox, origin, float(cell), int(nx), int(ny), *([None] * 6))
-        index._build_bands()
-        index._build_cells()
+        edges, edge_poly, edge_start, bbox, origin, nx, ny, band_start, band_edge = _index_arrays(
+            pts, sizes, owners, num, float(cell), _GRID_LIMIT)
+        index = cls(num, edges, edge_poly, edge_start, bbox, origin, float(cell), int(nx), int(ny), None, None, None,
+                    band_start, band_edge, None)
+        index.cell_start, index.pair_poly, index.pair_inside, index.union = _rasterize(
+            edges, edge_start, band_start, band_edge, bbox, origin, float(cell), int(nx), int(ny))
         return index
-
-    # ---------------------------------------------------------------------------------------------
-    def _build_bands(self) -> None:
-        self.band_start, self.band_edge = _bands(self.edges, self.edge_poly, self.num_polygons, self.origin, self.cell,
-                                                 self.ny)
-
-    def _build_cells(self) -> None:
-        self.cell_start, self.pair_poly, self.pair_inside, self.union = _rasterize(
-            self.edges, self.edge_start, self.band_start, self.band_edge, self.bbox, self.origin, self.cell, self.nx,
-            self.ny,
-        )
-
 
     # ---------------------------------------------------------------------------------------------
     def arrays(self) -> tuple:
@@ -150,6 +129,46 @@ def _ring_edges(pts, sizes, owners, num_polygons):
                     bbox[p, 2 + c] = v
         start += sizes[r]
     return edges, edge_poly, bbox
+
+
+@numba.njit(cache=True)
+def _index_arrays(pts, sizes, owners, num_polygons, cell, limit):
+    """Everything of a :class:`PolygonIndex` but its cells, from rings stored back to back (``from_rings``):
+    edges, edge_poly, edge_start (P + 1,), bbox (P, 4) (+-inf where not finite), the grid over the polygons'
+    bounding boxes clipped to +-``limit`` (origin (2,), nx, ny) and the row bands (``_bands``)."""
+    edges, edge_poly, bbox = _ring_edges(pts, sizes, owners, num_polygons)
+    lo = np.array([np.inf, np.inf])
+    hi = np.array([-np.inf, -np.inf])
+    found = False
+    for p in range(num_polygons):
+        if np.isfinite(bbox[p, 0]) and np.isfinite(bbox[p, 1]) and np.isfinite(bbox[p, 2]) and np.isfinite(bbox[p, 3]):
+            found = True
+            for c in range(2):
+                lo[c] = min(lo[c], bbox[p, c])
+                hi[c] = max(hi[c], bbox[p, 2 + c])
+    if found:
+        for c in range(2):
+            lo[c] = max(lo[c], -limit)
+            hi[c] = min(hi[c], limit)
+            hi[c] = max(hi[c], lo[c] + cell)
+    else:
+        lo[:], hi[:] = 0.0, cell
+    origin = np.empty(2)
+    size = np.empty(2, np.int64)
+    for c in range(2):
+        origin[c] = np.floor(lo[c] / cell) * cell - cell
+        size[c] = int(np.ceil((hi[c] - origin[c]) / cell)) + 2
+    edge_start = np.zeros(num_polygons + 1, np.int64)
+    for e in range(edge_poly.shape[0]):
+        edge_start[edge_poly[e] + 1] += 1
+    for p in range(num_polygons):
+        edge_start[p + 1] += edge_start[p]
+    for p in range(num_polygons):
+        for c in range(4):
+            if not np.isfinite(bbox[p, c]):
+                bbox[p, c] = np.inf if c < 2 else -np.inf
+    band_start, band_edge = _bands(edges, edge_poly, num_polygons, origin, cell, size[1])
+    return edges, edge_poly, edge_start, bbox, origin, size[0], size[1], band_start, band_edge
 
 
 @numba.njit(cache=True)
