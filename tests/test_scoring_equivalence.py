@@ -107,6 +107,62 @@ def test_map_index_matches_shapely_on_many_points():
     np.testing.assert_array_equal(index.contains_any(pts), want.any(axis=1))
 
 
+def test_map_index_window_changes_nothing_but_speed():
+    """An index whose grid covers only a window answers every query like the full-grid index (points inside,
+    across and outside the window, corners of boxes straddling its edge): outside the window the exact fallback."""
+    rng = np.random.default_rng(4)
+    polys = []
+    for _ in range(30):
+        c, n = rng.uniform(-60, 60, 2), int(rng.integers(3, 25))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        polys.append([c + rng.uniform(2, 15, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)])
+    full = PolygonIndex.build(polys, cell=1.0)
+    small = PolygonIndex.build(polys, cell=1.0, window=np.array([-10.0, -25.0, 30.0, 25.0]))
+    assert small.nx * small.ny < full.nx * full.ny / 4
+    pts = np.concatenate([rng.uniform(-80, 80, (20000, 2)), np.concatenate([p[0] for p in polys])])
+    for a, b in zip(full.contains_pairs(pts), small.contains_pairs(pts)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(full.contains_any(pts), small.contains_any(pts))
+    subset = rng.random(len(polys)) < 0.5
+    np.testing.assert_array_equal(full.contains_any(pts, subset), small.contains_any(pts, subset))
+    corners = pts[:4000, None, :] + rng.uniform(-3, 3, (4000, 4, 2))
+    for a, b in zip(full.corner_membership(corners), small.corner_membership(corners)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_scene_grid_window_keeps_metrics():
+    """On real scenes, the raw metrics of candidates within and far beyond the scene's grid window
+    (``context.grid_window``) are those of the same context with full-window map indices."""
+    import dataclasses
+
+    from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, MapLayer
+    from fte_pipeline.scoring import context, fused
+
+    scenes = sample_av2_windows(3, 3, 2)
+    if not scenes:
+        pytest.skip("data/sample/av2 not present")
+    rng = np.random.default_rng(6)
+    config = ScorerConfig()
+    outside = 0
+    for scene in scenes:
+        ctx = context.build_context(scene, config)
+        m = scene.map
+        drivable = [i for i in m.areas_of(*DRIVABLE_LAYERS) if len(m.area_polygons[int(i)]) >= 3]
+        lanes = [[np.asarray(m.lane_polygons[i], dtype=np.float64)] for i in range(m.num_lanes)
+                 if len(m.lane_polygons[i]) >= 3]
+        wide = dataclasses.replace(
+            ctx, drivable=PolygonIndex.build(context._area_polygons(scene, np.array(drivable)), cell=config.map_cell_size),
+            lanes=PolygonIndex.build(lanes, cell=config.map_cell_size),
+            intersections=PolygonIndex.build(context._area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)),
+                                             cell=config.map_cell_size))
+        cands = _random_candidates(scene, 40, rng)
+        cands[20:, :, :2] *= rng.uniform(2.0, 6.0, (20, 1, 1))  # far beyond the window
+        window = context.grid_window(scene, ctx.start)
+        outside += int(((cands[..., 0] > window[2]) | (np.abs(cands[..., 1]) > window[3])).any(axis=1).sum())
+        np.testing.assert_array_equal(fused.raw_of_poses(ctx, cands, config)[1], fused.raw_of_poses(wide, cands, config)[1])
+    assert outside > 0
+
+
 @pytest.mark.parametrize("which", ["busy", "real"])
 def test_metrics_match_reference(which):
     rng = np.random.default_rng(2)

@@ -164,6 +164,28 @@ def starting_lane_speed_limit(scene: Scene) -> float:
     return float(limits[min(dists)[1]]) if dists else float("nan")
 
 
+#: Map-index grid window (ego t0 frame, :func:`grid_window`): a trajectory braking or accelerating at up to
+#: GRID_ACCEL over 4 s from the t0 speed, or GRID_LOG_FACTOR x the logged future's reach if farther, plus
+#: GRID_MARGIN (box corners and slack), ahead and to both sides, at most GRID_MAX; GRID_BEHIND behind the ego.
+GRID_ACCEL = 4.0  # m/s^2
+GRID_LOG_FACTOR = 1.5
+GRID_MARGIN = 15.0  # m
+GRID_MAX = 120.0  # m
+GRID_BEHIND = 20.0  # m
+
+
+def grid_window(scene: Scene, start: np.ndarray) -> np.ndarray:
+    """(xmin, ymin, xmax, ymax), m, ego t0 frame: where the map indices rasterise their grid. Where candidates can
+    reach; a query outside takes the indices' exact fallback (slower, the same answer), so this sets speed only."""
+    horizon = 4.0
+    speed = float(np.hypot(start[VX], start[VY]))
+    future = np.asarray(scene.ego.future_poses, dtype=np.float64)[:, :2]
+    logged = float(np.abs(future[np.isfinite(future).all(axis=1)]).max(initial=0.0))
+    reach = max(speed * horizon + 0.5 * GRID_ACCEL * horizon**2, GRID_LOG_FACTOR * logged) + GRID_MARGIN
+    reach = min(reach, GRID_MAX) if np.isfinite(reach) else GRID_MAX
+    return np.array([-min(GRID_BEHIND, reach), -reach, reach, reach])
+
+
 def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     """Validates the scene's map/route and precomputes the per-scene scorer structures."""
     m = scene.map
@@ -185,14 +207,17 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     lane_on_route = np.array([str(m.lane_ids[i]) in on_route for i in lane_keep], dtype=bool)
     cell = config.map_cell_size
     forecast, forecast_heading = build_forecast(scene, STEPS_V1)
+    start = initial_state(scene)
+    window = grid_window(scene, start)
     return SceneContext(
         token=scene.token,
-        start=initial_state(scene),
-        drivable=PolygonIndex.build(_area_polygons(scene, np.array(drivable_idx)), cell=cell),
+        start=start,
+        drivable=PolygonIndex.build(_area_polygons(scene, np.array(drivable_idx)), cell=cell, window=window),
         lanes=PolygonIndex.from_rings(lane_points, lane_sizes[lane_keep], np.arange(len(lane_keep)), len(lane_keep),
-                                      cell=cell),
+                                      cell=cell, window=window),
         lane_on_route=lane_on_route,
-        intersections=PolygonIndex.build(_area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)), cell=cell),
+        intersections=PolygonIndex.build(_area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)), cell=cell,
+                                         window=window),
         centerline=PolylineIndex.build(centerline[:, :2], config.lane_keeping_deviation),
         obs_v1=build_observation(scene, STEPS_V1, log_replay=False),
         obs_v2=build_observation(scene, STEPS_V2, log_replay=True),

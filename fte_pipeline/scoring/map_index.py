@@ -18,6 +18,8 @@ import numba
 import numpy as np
 
 _GRID_LIMIT = 120.0  # metres: the grid never extends beyond +-this around the ego (exact fallback outside)
+#: Default grid window (xmin, ymin, xmax, ymax), m, ego frame: +-_GRID_LIMIT.
+GRID_WINDOW = np.array([-_GRID_LIMIT, -_GRID_LIMIT, _GRID_LIMIT, _GRID_LIMIT])
 
 
 @dataclass
@@ -53,24 +55,28 @@ class PolygonIndex:
     union: np.ndarray
 
     @classmethod
-    def build(cls, polygons: list[list[np.ndarray]], cell: float = 0.5) -> "PolygonIndex":
-        """``polygons[p]`` = [shell ring, hole rings...], each (n, 2) with n >= 3 (shorter rings are dropped)."""
+    def build(cls, polygons: list[list[np.ndarray]], cell: float = 0.5,
+              window: np.ndarray = GRID_WINDOW) -> "PolygonIndex":
+        """``polygons[p]`` = [shell ring, hole rings...], each (n, 2) with n >= 3 (shorter rings are dropped);
+        ``window`` (xmin, ymin, xmax, ymax) bounds the grid (queries outside it take the exact fallback)."""
         rings = [(p, np.asarray(r, dtype=np.float64).reshape(-1, 2)) for p, group in enumerate(polygons) for r in group]
         rings = [(p, r) for p, r in rings if len(r) >= 3]
         if not rings:
-            return cls.from_rings(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), len(polygons), cell)
+            return cls.from_rings(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), len(polygons), cell,
+                                  window)
         pts = np.concatenate([r for _, r in rings])
         sizes = np.array([len(r) for _, r in rings], dtype=np.int64)
         owners = np.array([p for p, _ in rings], dtype=np.int64)
-        return cls.from_rings(pts, sizes, owners, len(polygons), cell)
+        return cls.from_rings(pts, sizes, owners, len(polygons), cell, window)
 
     @classmethod
     def from_rings(cls, pts: np.ndarray, sizes: np.ndarray, owners: np.ndarray, num: int,
-                   cell: float = 0.5) -> "PolygonIndex":
+                   cell: float = 0.5, window: np.ndarray = GRID_WINDOW) -> "PolygonIndex":
         """Index over ``num`` polygons from rings stored back to back: ``pts`` (V, 2) float64, ring r has
-        ``sizes[r]`` (>= 3) points and belongs to polygon ``owners[r]`` (non-decreasing)."""
+        ``sizes[r]`` (>= 3) points and belongs to polygon ``owners[r]`` (non-decreasing); the grid covers the
+        polygons' bounding boxes within ``window`` (xmin, ymin, xmax, ymax), m (see :meth:`build`)."""
         edges, edge_poly, edge_start, bbox, origin, nx, ny, band_start, band_edge = _index_arrays(
-            pts, sizes, owners, num, float(cell), _GRID_LIMIT)
+            pts, sizes, owners, num, float(cell), np.asarray(window, dtype=np.float64))
         index = cls(num, edges, edge_poly, edge_start, bbox, origin, float(cell), int(nx), int(ny), None, None, None,
                     band_start, band_edge, None)
         index.cell_start, index.pair_poly, index.pair_inside, index.union = _rasterize(
@@ -132,10 +138,10 @@ def _ring_edges(pts, sizes, owners, num_polygons):
 
 
 @numba.njit(cache=True)
-def _index_arrays(pts, sizes, owners, num_polygons, cell, limit):
+def _index_arrays(pts, sizes, owners, num_polygons, cell, window):
     """Everything of a :class:`PolygonIndex` but its cells, from rings stored back to back (``from_rings``):
     edges, edge_poly, edge_start (P + 1,), bbox (P, 4) (+-inf where not finite), the grid over the polygons'
-    bounding boxes clipped to +-``limit`` (origin (2,), nx, ny) and the row bands (``_bands``)."""
+    bounding boxes clipped to ``window`` (xmin, ymin, xmax, ymax) (origin (2,), nx, ny) and the row bands (``_bands``)."""
     edges, edge_poly, bbox = _ring_edges(pts, sizes, owners, num_polygons)
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
@@ -148,8 +154,8 @@ def _index_arrays(pts, sizes, owners, num_polygons, cell, limit):
                 hi[c] = max(hi[c], bbox[p, 2 + c])
     if found:
         for c in range(2):
-            lo[c] = max(lo[c], -limit)
-            hi[c] = min(hi[c], limit)
+            lo[c] = max(lo[c], window[c])
+            hi[c] = min(hi[c], window[2 + c])
             hi[c] = max(hi[c], lo[c] + cell)
     else:
         lo[:], hi[:] = 0.0, cell
