@@ -137,12 +137,13 @@ def route_lane_set(scene: Scene) -> set[str]:
     return {str(x) for x in scene.route.lane_ids} | {str(m.lane_ids[i]) for i in seen}
 
 
-def starting_lane_speed_limit(scene: Scene) -> float:
+def starting_lane_speed_limit(scene: Scene, on_route: set[str] | None = None) -> float:
     """Speed limit (m/s, NaN if unknown) of PDM's starting lane: the on-route lane under the rear axle with the
-    least heading error at its nearest centerline vertex, else the on-route lane nearest to the rear axle."""
+    least heading error at its nearest centerline vertex, else the on-route lane nearest to the rear axle
+    (``on_route``: the scene's :func:`route_lane_set`, computed when None)."""
     m = scene.map
     limits = np.asarray(m.lane_speed_limits, dtype=np.float64)
-    on_route = route_lane_set(scene)
+    on_route = route_lane_set(scene) if on_route is None else on_route
     lanes = [i for i, lane_id in enumerate(m.lane_ids) if str(lane_id) in on_route]
     if not lanes or not np.isfinite(limits[lanes]).any():
         return float("nan")
@@ -225,5 +226,5 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
         history=history_states(scene, config.dt),
         forecast=forecast,
         forecast_heading=forecast_heading,
-        speed_limit=starting_lane_speed_limit(scene),
+        speed_limit=starting_lane_speed_limit(scene, on_route),
     )

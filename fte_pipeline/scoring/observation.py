@@ -151,7 +151,7 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
         if len(idx):
             hit = np.zeros(len(obs.ids), dtype=bool)
             hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), obs.corners[idx, 0])
-            obs = obs.select(~hit)
+            obs = obs.select(~hit) if hit.any() else obs
     return obs
 
 
@@ -215,4 +215,6 @@ def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation
         idx = np.flatnonzero(gap <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN)
         if len(idx):
             hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), corners[idx, 0])
+    if not hit.any():  # nothing collided (the usual case): no copy
+        return obs, pose[:, 2].copy()
     return obs.select(~hit), pose[~hit, 2]

@@ -393,10 +393,20 @@ def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer)
         lx1, ly1 = max(lx1, line[c, 0]), max(ly1, line[c, 1])
     lx0, ly0, lx1, ly1 = lx0 - outer, ly0 - outer, lx1 + outer, ly1 + outer
     ex0, ey0, ex1, ey1 = line[0, 0], line[0, 1], line[n_c - 1, 0], line[n_c - 1, 1]
+    segs = np.empty(max(n_c - 1, 0), np.int64)
     for k in range(n_o):
         if not (bounds[k, 0] <= lx1 and bounds[k, 2] >= lx0 and bounds[k, 1] <= ly1 and bounds[k, 3] >= ly0):
             continue
         lo, hi = offsets[k], offsets[k + 1]
+        # the segments within ``outer`` of the object's bounds over all steps: the per-step test below skips
+        # every other one anyway (each step's ring lies within those bounds)
+        n_s = 0
+        for c in range(n_c - 1):
+            ax, ay, bx, by = line[c, 0], line[c, 1], line[c + 1, 0], line[c + 1, 1]
+            if not (min(ax, bx) - bounds[k, 2] > outer or bounds[k, 0] - max(ax, bx) > outer
+                    or min(ay, by) - bounds[k, 3] > outer or bounds[k, 1] - max(ay, by) > outer):
+                segs[n_s] = c
+                n_s += 1
         for u in range(n_u):
             if n_c < 2:
                 out[u, k] = 2
@@ -408,7 +418,8 @@ def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer)
                 out[u, k] = 1
                 continue
             best = np.inf
-            for c in range(n_c - 1):
+            for j in range(n_s):
+                c = segs[j]
                 ax, ay, bx, by = line[c, 0], line[c, 1], line[c + 1, 0], line[c + 1, 1]
                 if (min(ax, bx) - x1 > outer or x0 - max(ax, bx) > outer or min(ay, by) - y1 > outer
                         or y0 - max(ay, by) > outer):
