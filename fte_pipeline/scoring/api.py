@@ -16,7 +16,6 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable
 
-import numba
 import numpy as np
 import pandas as pd
 
@@ -58,13 +57,16 @@ class _LRU(OrderedDict):
 _CONTEXTS: _LRU = _LRU()
 _BASELINES: _LRU = _LRU()
 _REFERENCES: _LRU = _LRU()
+_VECTORS: _LRU = _LRU()
+_EC_ROW = SCORE_COLUMNS.index("ec")
 
 
 def forget_scenes(tokens: Iterable[str] | None = None) -> None:
-    """Drops the in-memory per-scene structures (contexts, baselines, PDM-Closed references) of ``tokens``
+    """Drops the in-memory per-scene structures (contexts, baselines, PDM-Closed references and their raw vectors)
+    of ``tokens``
     (None: of every scene), as a fresh process would not have them."""
     drop = None if tokens is None else set(tokens)
-    for lru in (_CONTEXTS, _BASELINES, _REFERENCES):
+    for lru in (_CONTEXTS, _BASELINES, _REFERENCES, _VECTORS):
         with lru._lock:
             for key in [k for k in lru if drop is None or k[0] in drop]:
                 del lru[key]
@@ -150,27 +152,11 @@ def _given_reference(ctx: SceneContext, config: ScorerConfig, reference: np.ndar
     return {k: float(v[0]) for k, v in fused.raw_dict(raw).items()}
 
 
-@numba.njit(cache=True)
-def _row_flags(candidates: np.ndarray, max_abs: float) -> tuple[np.ndarray, np.ndarray]:
-    """(K,) all values finite, (K,) some |x| or |y| > max_abs, of (K, 8, 3) candidates (one pass)."""
-    k = candidates.shape[0]
-    finite, absurd = np.ones(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_)
-    for r in range(k):
-        for i in range(candidates.shape[1]):
-            for c in range(candidates.shape[2]):
-                v = candidates[r, i, c]
-                if not np.isfinite(v):
-                    finite[r] = False
-                elif c < 2 and abs(v) > max_abs:
-                    absurd[r] = True
-    return finite, absurd
-
-
-def _validate_rows(candidates: np.ndarray) -> tuple[np.ndarray, list[str]]:
-    finite, absurd = _row_flags(candidates, MAX_ABS_COORD)  # absurd decides only for finite rows
+def _row_errors(finite: np.ndarray, absurd: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """(K,) valid and the per-row error strings of :func:`fused.row_flags` (absurd decides only for finite rows)."""
     valid = finite & ~absurd
     if valid.all():
-        return valid, [""] * len(valid)
+        return valid, []
     errors = [
         "" if f and not a else ("non-finite pose value (NaN/inf)" if not f else f"pose beyond {MAX_ABS_COORD:g} m")
         for f, a in zip(finite, absurd)
@@ -224,32 +210,53 @@ def score_columns(
             f"scene {token}: previous_states must be ({len(cand)}, 41, 11), got {np.shape(previous_states)}"
         )
     ctx = scene_context(scene, config, cache_dir)
-    valid, errors = _validate_rows(cand)
+    finite, absurd, ref_poses, fit_inputs = fused.checked_prepare(cand, ctx.start, MAX_ABS_COORD)
+    valid, errors = _row_errors(finite, absurd)
     k = len(cand)
-    good = np.flatnonzero(valid)
+    all_valid = len(errors) == 0
+    good = np.arange(k) if all_valid else np.flatnonzero(valid)
+    if len(good) and not all_valid:  # prepare the valid rows alone (the velocity fit's BLAS call is per shape)
+        ref_poses, fit_inputs = ref_poses[good], [np.ascontiguousarray(a[good]) for a in fit_inputs]
     cols = np.zeros((len(SCORE_COLUMNS), k))
     if len(good):
-        base = _baselines(scene, ctx, config, need_pdm_closed=reference is None)
-        ref = base["pdm_closed"] if reference is None else _given_reference(ctx, config, reference)
-        ref_v1 = base["pdm_closed_v1"] if reference is None else ref
-        human = fused.raw_vector(base["human"]) if config.human_penalty_filter else None
-        states, raw = fused.raw_of_poses(ctx, cand if len(good) == k else cand[good], config)
+        refs = _reference_vectors(scene, ctx, config, reference)
         if previous_states is None:
-            ec = np.full(len(good), np.nan)
+            _, _, scored = fused.score_prepared(ctx, ref_poses, fit_inputs, config, refs,
+                                                config.human_penalty_filter)
         else:
+            states, raw = fused.rollout_raw(ctx, ref_poses, fit_inputs, config)
             ec = extended_comfort(states, np.asarray(previous_states, dtype=np.float64)[good], previous_dt, config)
-        scored = fused.columns(raw, ec, fused.raw_vector(ref), fused.raw_vector(ref_v1), human, config)
-        if len(good) == k:
+            scored = fused.columns(raw, ec, refs[0], refs[1], refs[2] if config.human_penalty_filter else None, config)
+        if all_valid:
             cols = scored
         else:
             cols[:, good] = scored
     if previous_states is None:
-        cols[SCORE_COLUMNS.index("ec")] = np.nan
+        cols[_EC_ROW] = np.nan
     data = dict(zip(SCORE_COLUMNS, cols))
     data["valid"] = valid
-    data["error"] = np.array(errors, dtype=object)
-    data["ep_reference"] = np.array(["pdm_closed" if reference is None else "given"] * k, dtype=object)
+    data["error"] = np.full(k, "", dtype=object) if all_valid else np.array(errors, dtype=object)
+    data["ep_reference"] = np.full(k, "pdm_closed" if reference is None else "given", dtype=object)
     return data
+
+
+def _reference_vectors(scene: Scene | str, ctx: SceneContext, config: ScorerConfig,
+                       reference: np.ndarray | None) -> np.ndarray:
+    """(3, RAW + 1) :func:`fused.raw_vector` of the HEAD EP reference, the v1.1 one and the human (a copy of the
+    HEAD reference's when the penalty filter is off): cached per (token, config) for PDM-Closed references."""
+    if reference is not None:
+        given = fused.raw_vector(_given_reference(ctx, config, reference))
+        human = fused.raw_vector(_baselines(scene, ctx, config, False)["human"]) if config.human_penalty_filter else given
+        return np.stack([given, given, human])
+
+    def make() -> np.ndarray:
+        base = _baselines(scene, ctx, config, need_pdm_closed=True)
+        head, v1 = fused.raw_vector(base["pdm_closed"]), fused.raw_vector(base["pdm_closed_v1"])
+        vectors = np.stack([head, v1, fused.raw_vector(base["human"]) if config.human_penalty_filter else head])
+        vectors.flags.writeable = False
+        return vectors
+
+    return _VECTORS.get_or((ctx.token, config), config.pdm_cache_size, make)
 
 
 def score_human(scene: Scene, config: ScorerConfig | None = None) -> pd.DataFrame:

@@ -203,9 +203,19 @@ def _apply(band, x, out):
                     o[i] += c[i] * xs[i]
 
 
+#: Rounding to 8 decimals moves a value of magnitude < 1e6 by at most 5e-9 (+ a few ulp): a value farther than
+#: this from both bounds compares the same rounded or not.
+_ROUND_MARGIN = 1e-7
+
+
 @numba.njit(cache=True, inline="always")
 def _within(x, lo, hi, absolute) -> bool:
+    """All of round(x, 8) (absolute: |round(x, 8)|) strictly inside (lo, hi), as ``comfort`` tests them; the
+    rounding is skipped for values clearly inside (same answer)."""
     for i in range(x.shape[0]):
+        v = abs(x[i]) if absolute else x[i]
+        if v > lo + _ROUND_MARGIN and v < hi - _ROUND_MARGIN and abs(v) < 1e6:
+            continue
         v = np.round(x[i], 8)
         if absolute:
             v = abs(v)
@@ -380,6 +390,10 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
             non_drivable[r, t] = not all_in
             oncoming[r, t] = not in_route[q]
     memo = np.full((k, t_n), -1, dtype=np.int8)
+    ego_speed = np.empty((k, t_n))
+    for r in range(k):
+        for t in range(t_n):
+            ego_speed[r, t] = math.hypot(states[r, t, 3], states[r, t, 4])
     # NC / TTC, HEAD then v1.1 observation (shared lazily evaluated multiple-lanes flags)
     for obs, nc_row, ttc_row, last in ((obs2, NC, TTC, last_v2), (obs1, NC_V1, TTC_V1, last_v1)):
         corners_o, cent, present, radius, is_agent, speed, alo, ahi, win, n_obj = obs
@@ -389,9 +403,9 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
             continue
         raw[nc_row, :] = nc_kernel(states, coords, non_drivable, memo, lanes, corners_o, cent, present, radius, is_agent,
                                    speed, alo, ahi, stopped_nc, behind, static_score, ego_geometry.CIRCUMRADIUS)
-        raw[ttc_row, :] = ttc_kernel(states, coords, non_drivable, rear_int, memo, lanes, corners_o, cent, present,
-                                     radius, alo, ahi, win, last, offsets, dt, stopped_ttc, ahead, behind,
-                                     ego_geometry.CIRCUMRADIUS)
+        raw[ttc_row, :] = ttc_kernel(states, ego_speed, cos_psi, sin_psi, coords, non_drivable, rear_int, memo, lanes,
+                                     corners_o, cent, present, radius, alo, ahi, win, last, offsets, dt, stopped_ttc,
+                                     ahead, behind, ego_geometry.CIRCUMRADIUS)
     # DAC, DDC, LK, progress, TLC, comfort per rollout
     step = np.empty(t_n)
     csum = np.empty(t_n + 1)
@@ -508,7 +522,65 @@ def _columns_kernel(raw, ec, ref, ref_v1, human, use_human, weights, threshold, 
         out[16, r], out[17, r] = ttc_v1, c
 
 
+@numba.njit(cache=True)
+def _score_kernel(ref, velocity, dpsi, cos_ref, sin_ref, start, args, states, raw, ec, refs, use_human, weights,
+                  threshold, out):
+    """:func:`_rollout_raw` (with history) then :func:`_columns_kernel` in one compiled call; ``refs`` (3, RAW + 1) =
+    the HEAD reference's, the v1.1 reference's and the human's :func:`raw_vector`."""
+    _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, True, args, states, raw)
+    _columns_kernel(raw, ec, refs[0], refs[1], refs[2], use_human, weights, threshold, out)
+
+
+@numba.njit(cache=True)
+def row_flags(candidates: np.ndarray, max_abs: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) all values finite, (K,) some |x| or |y| > max_abs, of (K, 8, 3) candidates (one pass)."""
+    k = candidates.shape[0]
+    finite, absurd = np.ones(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_)
+    for r in range(k):
+        for i in range(candidates.shape[1]):
+            for c in range(candidates.shape[2]):
+                v = candidates[r, i, c]
+                if not np.isfinite(v):
+                    finite[r] = False
+                elif c < 2 and abs(v) > max_abs:
+                    absurd[r] = True
+    return finite, absurd
+
+
+@numba.njit(cache=True)
+def _checked_prepare(poses, start, max_abs):
+    """:func:`row_flags` and :func:`_prepare` of (K, 8, 3) poses in one compiled call (the rows are independent:
+    a valid row's outputs are those of preparing the valid rows alone)."""
+    finite, absurd = row_flags(poses, max_abs)
+    ref, proj, dpsi, cos_ref, sin_ref = _prepare(poses, start)
+    return finite, absurd, ref, proj, dpsi, cos_ref, sin_ref
+
+
 # ---------------------------------------------------------------------------------------------- entry points
+def checked_prepare(poses: np.ndarray, start: np.ndarray, max_abs: float) -> tuple:
+    """(finite (K,), absurd (K,), reference (K, 41, 3), fit inputs (proj, dpsi, cos, sin)) of (K, 8, 3) poses:
+    :func:`row_flags` and the reference poses / fit inputs of :func:`raw_of_poses` in one call."""
+    finite, absurd, ref, *fit_inputs = _checked_prepare(np.ascontiguousarray(poses, dtype=np.float64), start, max_abs)
+    return finite, absurd, ref, fit_inputs
+
+
+def score_prepared(ctx: SceneContext, reference: np.ndarray, fit_inputs: tuple, config: ScorerConfig,
+                   refs: np.ndarray, use_human: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(states, raw, columns (18, K)) of prepared candidates (:func:`checked_prepare`), EC NaN: the same as
+    :func:`rollout_raw` then :func:`columns` (``refs`` = :func:`raw_vector` of the HEAD reference, the v1.1
+    reference and the human; the human row is ignored unless ``use_human``), in one compiled call."""
+    proj, dpsi, cos_ref, sin_ref = fit_inputs
+    velocity = proj @ _velocity_fit_operator(reference.shape[1] - 1).T
+    k = len(reference)
+    states = np.empty((k, reference.shape[1], NUM_STATE))
+    raw = np.empty((len(RAW), k))
+    out = np.empty((len(COLUMNS), k))
+    weights, threshold = _column_constants(config)
+    _score_kernel(reference, velocity, dpsi, cos_ref, sin_ref, ctx.start, kernel_args(ctx, config), states, raw,
+                  np.full(k, np.nan), refs, use_human, weights, threshold, out)
+    return states, raw, out
+
+
 def rollout_raw(ctx: SceneContext, reference: np.ndarray, fit_inputs: tuple, config: ScorerConfig,
                 use_history: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(states (K, 41, 11), raw (RAW, K)) of (K, 41, 3) reference poses with their :func:`_fit_inputs`
@@ -552,8 +624,15 @@ def columns(raw: np.ndarray, ec: np.ndarray, ref: np.ndarray, ref_v1: np.ndarray
     """(18, K) score columns (``COLUMNS``) from the candidates' raw table and the references' / human's
     :func:`raw_vector`."""
     out = np.empty((len(COLUMNS), raw.shape[1]))
+    weights, threshold = _column_constants(config)
+    _columns_kernel(raw, ec, ref, ref_v1, ref if human is None else human, human is not None, weights, threshold, out)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _column_constants(config: ScorerConfig) -> tuple[np.ndarray, float]:
+    """(weights ep, ttc, c, lk, hc, ec (6,), EP distance threshold) of :func:`_columns_kernel`; read-only."""
     weights = np.array([config.weight_ep, config.weight_ttc, config.weight_c, config.weight_lk, config.weight_hc,
                         config.weight_ec])
-    _columns_kernel(raw, ec, ref, ref_v1, ref if human is None else human, human is not None, weights,
-                    config.progress_distance_threshold, out)
-    return out
+    weights.flags.writeable = False
+    return weights, float(config.progress_distance_threshold)

@@ -146,10 +146,11 @@ def nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present,
 
 @numba.njit(cache=True)
 def ttc_windows(cent, present, radius, last_step, f_max):
-    """(N, last_step + 1, 4) per object and step t: the bounding box (x0, y0, x1, y1) of its boxes' circumcircles
-    over steps t .. t + f_max (TTC's conservative prefilter; per scene, independent of the candidates)."""
+    """(last_step + 1, N, 4) per step t and object: the bounding box (x0, y0, x1, y1) of its boxes' circumcircles
+    over steps t .. t + f_max (TTC's conservative prefilter; per scene, independent of the candidates; step-major,
+    as the TTC loop reads it)."""
     n_obj, n_steps = cent.shape[0], cent.shape[1]
-    win = np.empty((n_obj, last_step + 1, 4))
+    win = np.empty((last_step + 1, n_obj, 4))
     for n in range(n_obj):
         for t in range(last_step + 1):
             x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
@@ -157,14 +158,28 @@ def ttc_windows(cent, present, radius, last_step, f_max):
                 if present[n, s]:
                     x0, y0 = min(x0, cent[n, s, 0] - radius[n]), min(y0, cent[n, s, 1] - radius[n])
                     x1, y1 = max(x1, cent[n, s, 0] + radius[n]), max(y1, cent[n, s, 1] + radius[n])
-            win[n, t, 0], win[n, t, 1], win[n, t, 2], win[n, t, 3] = x0, y0, x1, y1
+            win[t, n, 0], win[t, n, 1], win[t, n, 2], win[t, n, 3] = x0, y0, x1, y1
     return win
 
 
 @numba.njit(cache=True)
-def ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes, corners, cent, present, radius, alo,
-               ahi, win, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
-    """(K,) TTC; ``win`` = :func:`ttc_windows` (..., last_step, max(offsets))."""
+def ego_motion(states):
+    """(speed, cos heading, sin heading), each (K, T), of (K, T, 11) states: what :func:`ttc_kernel` steps with
+    (the scorer's fused pass passes the tracker's own values, the same bits)."""
+    k, t_n = states.shape[0], states.shape[1]
+    speed, cos_h, sin_h = np.empty((k, t_n)), np.empty((k, t_n)), np.empty((k, t_n))
+    for r in range(k):
+        for t in range(t_n):
+            speed[r, t] = math.hypot(states[r, t, 3], states[r, t, 4])
+            cos_h[r, t], sin_h[r, t] = math.cos(states[r, t, 2]), math.sin(states[r, t, 2])
+    return speed, cos_h, sin_h
+
+
+@numba.njit(cache=True)
+def ttc_kernel(states, speed, cos_h, sin_h, coords, non_drivable, rear_in_intersection, memo, lanes, corners, cent,
+               present, radius, alo, ahi, win, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
+    """(K,) TTC; ``speed``, ``cos_h``, ``sin_h`` = :func:`ego_motion` of ``states``; ``win`` = :func:`ttc_windows`
+    (..., last_step, max(offsets))."""
     k = states.shape[0]
     n_obj, n_steps = corners.shape[0], corners.shape[1]
     out = np.ones(k)
@@ -181,15 +196,15 @@ def ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes, 
         ignore[:] = False
         v_max = 0.0
         for t in range(last_step + 1):
-            v_max = max(v_max, math.hypot(states[r, t, 3], states[r, t, 4]))
+            v_max = max(v_max, speed[r, t])
         n_near = _near_objects(coords, r, last_step + 1, reach + v_max * dt * f_max, alo, ahi, near)
         done = False
         for t in range(last_step + 1):
             x, y, h = states[r, t, 0], states[r, t, 1], states[r, t, 2]
-            v = math.hypot(states[r, t, 3], states[r, t, 4])
+            v = speed[r, t]
             if v < stopped:
                 continue
-            ch, sh = math.cos(h), math.sin(h)
+            ch, sh = cos_h[r, t], sin_h[r, t]
             # objects whose window box meets the box swept by the projected ego centre (+ reach) at this t
             cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
             ex1, ey1 = cx + v * f_max * dt * ch, cy + v * f_max * dt * sh
@@ -198,7 +213,7 @@ def ttc_kernel(states, coords, non_drivable, rear_in_intersection, memo, lanes, 
             n_cand = 0
             for i in range(n_near):
                 n = near[i]
-                if sx0 <= win[n, t, 2] and sx1 >= win[n, t, 0] and sy0 <= win[n, t, 3] and sy1 >= win[n, t, 1]:
+                if sx0 <= win[t, n, 2] and sx1 >= win[t, n, 0] and sy0 <= win[t, n, 3] and sy1 >= win[t, n, 1]:
                     cand[n_cand] = n
                     n_cand += 1
             if n_cand == 0:
@@ -262,7 +277,7 @@ def time_to_collision(
     offsets = np.asarray(config.ttc_future_steps, dtype=np.int64)
     win = ttc_windows(obs.centroids, obs.present, obs.radius, last_step, int(offsets.max()))
     return ttc_kernel(
-        states, coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(),
+        states, *ego_motion(states), coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(),
         obs.corners, obs.centroids, obs.present, obs.radius,
         obs.bounds_lo, obs.bounds_hi, win, last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
