@@ -162,6 +162,37 @@ def ttc_windows(cent, present, radius, last_step, f_max):
     return win
 
 
+#: Steps per TTC chunk: an object is tried at the steps of a chunk only if its windows over the chunk meet the
+#: boxes the ego's projections sweep over it (a conservative prefilter of the per-step test).
+TTC_CHUNK = 8
+
+
+@numba.njit(cache=True)
+def chunk_windows(win):
+    """(C, N, 4) per chunk of :data:`TTC_CHUNK` steps and object: the bounding box of its :func:`ttc_windows` boxes
+    ``win`` (T, N, 4) over the chunk's steps (inf / -inf where it has none)."""
+    n_t, n_obj = win.shape[0], win.shape[1]
+    n_chunks = (n_t + TTC_CHUNK - 1) // TTC_CHUNK
+    out = np.empty((n_chunks, n_obj, 4))
+    for c in range(n_chunks):
+        for n in range(n_obj):
+            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+            for t in range(c * TTC_CHUNK, min((c + 1) * TTC_CHUNK, n_t)):
+                x0, y0 = min(x0, win[t, n, 0]), min(y0, win[t, n, 1])
+                x1, y1 = max(x1, win[t, n, 2]), max(y1, win[t, n, 3])
+            out[c, n, 0], out[c, n, 1], out[c, n, 2], out[c, n, 3] = x0, y0, x1, y1
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _swept_box(coords, r, t, v, ch, sh, f_max, dt, reach):
+    """(x0, y0, x1, y1): the box swept by proposal r's centre at step t projected ``f_max`` steps of ``dt`` s ahead
+    at speed v along (ch, sh), grown by ``reach``."""
+    cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
+    ex1, ey1 = cx + v * f_max * dt * ch, cy + v * f_max * dt * sh
+    return min(cx, ex1) - reach, min(cy, ey1) - reach, max(cx, ex1) + reach, max(cy, ey1) + reach
+
+
 @numba.njit(cache=True)
 def ego_motion(states):
     """(speed, cos heading, sin heading), each (K, T), of (K, T, 11) states: what :func:`ttc_kernel` steps with
@@ -177,9 +208,9 @@ def ego_motion(states):
 
 @numba.njit(cache=True)
 def ttc_kernel(states, speed, cos_h, sin_h, coords, non_drivable, rear_in_intersection, memo, lanes, corners, cent,
-               present, radius, alo, ahi, win, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
+               present, radius, alo, ahi, win, win_chunk, last_step, offsets, dt, stopped, ahead_deg, behind_deg, reach):
     """(K,) TTC; ``speed``, ``cos_h``, ``sin_h`` = :func:`ego_motion` of ``states``; ``win`` = :func:`ttc_windows`
-    (..., last_step, max(offsets))."""
+    (..., last_step, max(offsets)), ``win_chunk`` = :func:`chunk_windows` of it."""
     k = states.shape[0]
     n_obj, n_steps = corners.shape[0], corners.shape[1]
     out = np.ones(k)
@@ -192,6 +223,7 @@ def ttc_kernel(states, speed, cos_h, sin_h, coords, non_drivable, rear_in_inters
     for f in offsets:
         f_max = max(f_max, f)
     cand = np.empty(n_obj, dtype=np.int64)
+    chunk_near = np.empty(n_obj, dtype=np.int64)
     for r in range(k):
         ignore[:] = False
         v_max = 0.0
@@ -199,20 +231,35 @@ def ttc_kernel(states, speed, cos_h, sin_h, coords, non_drivable, rear_in_inters
             v_max = max(v_max, speed[r, t])
         n_near = _near_objects(coords, r, last_step + 1, reach + v_max * dt * f_max, alo, ahi, near)
         done = False
+        n_chunk = 0
         for t in range(last_step + 1):
+            if t % TTC_CHUNK == 0:  # the near objects whose chunk windows meet the chunk's swept boxes, in order
+                bx0, by0, bx1, by1 = np.inf, np.inf, -np.inf, -np.inf
+                for u in range(t, min(t + TTC_CHUNK, last_step + 1)):
+                    if speed[r, u] < stopped:
+                        continue
+                    ux0, uy0, ux1, uy1 = _swept_box(coords, r, u, speed[r, u], cos_h[r, u], sin_h[r, u], f_max, dt,
+                                                    reach)
+                    bx0, by0, bx1, by1 = min(bx0, ux0), min(by0, uy0), max(bx1, ux1), max(by1, uy1)
+                c = t // TTC_CHUNK
+                n_chunk = 0
+                for i in range(n_near):
+                    n = near[i]
+                    if (bx0 <= win_chunk[c, n, 2] and bx1 >= win_chunk[c, n, 0] and by0 <= win_chunk[c, n, 3]
+                            and by1 >= win_chunk[c, n, 1]):
+                        chunk_near[n_chunk] = n
+                        n_chunk += 1
             x, y, h = states[r, t, 0], states[r, t, 1], states[r, t, 2]
             v = speed[r, t]
-            if v < stopped:
+            if v < stopped or n_chunk == 0:
                 continue
             ch, sh = cos_h[r, t], sin_h[r, t]
             # objects whose window box meets the box swept by the projected ego centre (+ reach) at this t
             cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
-            ex1, ey1 = cx + v * f_max * dt * ch, cy + v * f_max * dt * sh
-            sx0, sy0 = min(cx, ex1) - reach, min(cy, ey1) - reach
-            sx1, sy1 = max(cx, ex1) + reach, max(cy, ey1) + reach
+            sx0, sy0, sx1, sy1 = _swept_box(coords, r, t, v, ch, sh, f_max, dt, reach)
             n_cand = 0
-            for i in range(n_near):
-                n = near[i]
+            for i in range(n_chunk):
+                n = chunk_near[i]
                 if sx0 <= win[t, n, 2] and sx1 >= win[t, n, 0] and sy0 <= win[t, n, 3] and sy1 >= win[t, n, 1]:
                     cand[n_cand] = n
                     n_cand += 1
@@ -279,7 +326,7 @@ def time_to_collision(
     return ttc_kernel(
         states, *ego_motion(states), coords, areas.non_drivable, areas.rear_in_intersection, areas.multi_memo, lanes.arrays(),
         obs.corners, obs.centroids, obs.present, obs.radius,
-        obs.bounds_lo, obs.bounds_hi, win, last_step, offsets, config.dt,
+        obs.bounds_lo, obs.bounds_hi, win, chunk_windows(win), last_step, offsets, config.dt,
         config.stopped_speed_threshold, config.ahead_angle_deg, config.behind_angle_deg, _EGO_REACH,
     )
 
