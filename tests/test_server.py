@@ -24,8 +24,9 @@ from fte_pipeline.scene.trajectory_text import navtrain_stats, trajectory_to_tex
 from fte_pipeline.scene.io import scenes_to_table
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.scoring.reward import http_group_scorer, released_pdms, spanning_driving_reward, text_rewards
+from fte_pipeline.scoring import server as server_module
 from fte_pipeline.scoring.server import (
-    SceneStore, ScoringApp, ScoringService, listen_socket, main, scene_shards, uvicorn_server,
+    SceneStore, ScoringApp, ScoringService, listen_socket, main, response_body, scene_shards, uvicorn_server,
 )
 from score_stage_fixtures import road_scene, unscoreable_scene
 from scoring_fixtures import LANE_WIDTH, straight
@@ -279,6 +280,50 @@ def test_cache_miss_builds_off_the_event_loop(tmp_path, monkeypatch):
         assert time.perf_counter() - t0 > 4.0
         status, reply = slow_reply[0]
         assert status == 200 and reply == service_score(ScoringService(SceneStore(scene_shards(tmp_path / "r"))), C)
+
+
+def test_a_cache_miss_parses_its_body_once(tmp_path, monkeypatch):
+    """The event loop parses a request body once; a cache miss hands the parsed request to the builder thread."""
+    write_upstream(tmp_path / "r", "ingest", {"scenes-00000-of-00001.parquet": scenes_to_table([road_scene(A)])})
+    parsed = []
+    real_parse = server_module.parse_request
+    monkeypatch.setattr(server_module, "parse_request", lambda body, group: parsed.append(body) or real_parse(body, group))
+    with serving(ScoringApp(ScoringService(SceneStore(scene_shards(tmp_path / "r"))))) as url:
+        status, row = _call(url, "/score", {"token": A, "poses": straight(5.0).tolist()})  # first sight: a miss
+        assert status == 200 and set(row) == RELEASED_KEYS and len(parsed) == 1
+        assert _call(url, "/score_group", {"token": A, "poses": [straight(5.0).tolist()] * 2})[0] == 200
+        assert len(parsed) == 2
+
+
+def test_response_body_is_the_json_of_the_released_dicts():
+    """The formatted response equals ``json.dumps`` of the released dicts built one by one (NaN -> null, -0.0,
+    tiny and huge floats, verbose keys, a token that needs escaping); an infinite value is refused."""
+    rng = np.random.default_rng(5)
+    names = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms", "sdr")
+    table = {c: rng.choice([0.0, 0.5, 1.0, -0.0, 1e-300, 1.2345e15, np.nan, rng.random()], size=6) for c in names}
+    weights = [5.0, 5.0, 2.0, 2.0, 2.0]
+    pdms = released_pdms(table)
+    value = lambda x: None if np.isnan(x) else float(x)  # noqa: E731
+    for token in (A, 'tok"%s\u00e9'):
+        for verbose in (False, True):
+            rows = []
+            for i in range(6):
+                r = {c: table[c][i] for c in names}
+                row = {"no_at_fault_collisions": value(r["nc"]), "drivable_area_compliance": value(r["dac"]),
+                       "driving_direction_compliance": value(r["ddc"]), "traffic_light_compliance": value(r["tlc"]),
+                       "ego_progress": value(r["ep"]), "time_to_collision_within_bound": value(r["ttc"]),
+                       "lane_keeping": value(r["lk"]), "history_comfort": value(r["hc"]),
+                       "multiplicative_metrics_prod": value(r["nc"] * r["dac"] * r["ddc"] * r["tlc"]),
+                       "weighted_metrics": [value(r[c]) for c in ("ep", "ttc", "lk", "hc", "ec")],
+                       "weighted_metrics_array": weights, "pdm_score": value(r["epdms"]), "pdms": value(pdms[i]),
+                       "pdms_scaled": value(r["sdr"])}
+                rows.append({**row, "token": token, "visual": ""} if verbose else row)
+            for group in (True, False):
+                want = json.dumps(rows if group else rows[0], allow_nan=False, separators=(",", ":")).encode()
+                assert response_body(table, weights, token, verbose, group) == want
+    table["ep"][2] = np.inf
+    with pytest.raises(ValueError):
+        response_body(table, weights, A, False, True)
 
 
 def service_score(service: ScoringService, token: str) -> dict:

@@ -47,7 +47,6 @@ import functools
 import importlib.util
 import json
 import logging
-import math
 import os
 import signal
 import socket
@@ -152,41 +151,49 @@ def scene_shards(run_dir: str | Path | None = None, scenes: Iterable[str | Path]
     return paths
 
 
-def _json_value(x: Any) -> Any:
-    x = float(x)
-    return None if math.isnan(x) else x
+#: Keys of the released score dict, in order, that hold one value each before ``weighted_metrics``.
+_LEADING_KEYS = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+                 "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
+                 "history_comfort", "multiplicative_metrics_prod")
 
 
-def response_rows(
-    table: pd.DataFrame | Mapping[str, np.ndarray], weights: list[float], token: str, verbose: bool
-) -> list[dict[str, Any]]:
-    """The released flat score dicts for scored columns (a DataFrame or column -> (K,) arrays; one per row)."""
-    rows = []
-    col = {c: np.asarray(table[c], dtype=np.float64).tolist()
-           for c in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms", "sdr")}
-    for i, pdms in enumerate(released_pdms(table).tolist()):
-        r = {c: v[i] for c, v in col.items()}
-        row = {
-            "no_at_fault_collisions": _json_value(r["nc"]),
-            "drivable_area_compliance": _json_value(r["dac"]),
-            "driving_direction_compliance": _json_value(r["ddc"]),
-            "traffic_light_compliance": _json_value(r["tlc"]),
-            "ego_progress": _json_value(r["ep"]),
-            "time_to_collision_within_bound": _json_value(r["ttc"]),
-            "lane_keeping": _json_value(r["lk"]),
-            "history_comfort": _json_value(r["hc"]),
-            "multiplicative_metrics_prod": _json_value(r["nc"] * r["dac"] * r["ddc"] * r["tlc"]),
-            "weighted_metrics": [_json_value(r[c]) for c in ("ep", "ttc", "lk", "hc", "ec")],
-            "weighted_metrics_array": list(weights),
-            "pdm_score": _json_value(r["epdms"]),
-            "pdms": _json_value(pdms),
-            "pdms_scaled": _json_value(r["sdr"]),
-        }
-        if verbose:
-            row["token"] = token
-            row["visual"] = ""
-        rows.append(row)
-    return rows
+@functools.lru_cache(maxsize=16)
+def _row_template(weights: tuple[float, ...]) -> str:
+    """The compact JSON text of one released score dict with a ``%s`` per value (17: the leading keys, the 5
+    weighted metrics, pdm_score, pdms, pdms_scaled), ``weighted_metrics_array`` filled in."""
+    fields = [f'"{k}":%s' for k in _LEADING_KEYS]
+    fields.append('"weighted_metrics":[%s,%s,%s,%s,%s]')
+    fields.append('"weighted_metrics_array":' + json.dumps(list(weights), separators=(",", ":")))
+    fields += ['"pdm_score":%s', '"pdms":%s', '"pdms_scaled":%s']
+    return "{" + ",".join(fields) + "}"
+
+
+def response_body(table: pd.DataFrame | Mapping[str, np.ndarray], weights: list[float], token: str, verbose: bool,
+                  group: bool) -> bytes:
+    """The JSON response of scored columns (a DataFrame or column -> (K,) arrays): the list of the released flat
+    score dicts (``group``) or the first one, as ``json.dumps(..., separators=(",", ":"))`` writes them (floats by
+    ``repr``, NaN as null), formatted from one (K, 17) array instead of K dicts.
+
+    Raises:
+        ValueError: an infinite value (not JSON; ``json.dumps(allow_nan=False)`` refuses it too).
+    """
+    c = {name: np.asarray(table[name], dtype=np.float64)
+         for name in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms", "sdr")}
+    values = np.stack([c["nc"], c["dac"], c["ddc"], c["tlc"], c["ep"], c["ttc"], c["lk"], c["hc"],
+                       c["nc"] * c["dac"] * c["ddc"] * c["tlc"], c["ep"], c["ttc"], c["lk"], c["hc"], c["ec"],
+                       c["epdms"], released_pdms(table), c["sdr"]], axis=1)
+    flat = values.ravel()
+    if np.isinf(flat).any():
+        raise ValueError("Out of range float values are not JSON compliant")
+    text = list(map(repr, flat.tolist()))
+    for i in np.flatnonzero(np.isnan(flat)).tolist():
+        text[i] = "null"
+    template, n = _row_template(tuple(weights)), values.shape[1]
+    rows = [template % tuple(text[i * n:(i + 1) * n]) for i in range(len(values))]
+    if verbose:
+        extra = ',"token":' + json.dumps(token) + ',"visual":""}'
+        rows = [row[:-1] + extra for row in rows]
+    return ("[" + ",".join(rows) + "]" if group else rows[0]).encode()
 
 
 def parse_request(body: bytes, group: bool) -> tuple[str, np.ndarray, bool]:
@@ -261,16 +268,21 @@ class ScoringService:
         return loaded
 
     def score(self, body: bytes, group: bool, build: bool = True) -> bytes:
-        """The JSON response body of a /score (``group=False``) or /score_group request body.
+        """The JSON response body of a /score (``group=False``) or /score_group request body: :func:`parse_request`
+        then :meth:`score_request` (which raises what it raises)."""
+        return self.score_request(parse_request(body, group), group, build)
+
+    def score_request(self, request: tuple[str, np.ndarray, bool], group: bool, build: bool = True) -> bytes:
+        """The JSON response body of a parsed request (token, (B, 8, 3) poses, verbose) of :func:`parse_request`.
 
         Raises:
-            RequestError: a 4xx with the reason (malformed body, unknown token, unscorable scene / trajectory).
+            RequestError: a 4xx with the reason (unknown token, unscorable scene / trajectory).
             SceneNotReady: ``build`` is False and the token's structures are not in memory nor in the scene
                 cache (call again with ``build=True``, off the event loop: decoding and building take ~10-40 ms).
         """
         from fte_pipeline.scoring.api import ScoringInputError, score_columns
 
-        token, poses, verbose = parse_request(body, group)
+        token, poses, verbose = request
         if token not in self.store:
             raise RequestError(HTTPStatus.NOT_FOUND, f"unknown token {token!r} ({len(self.store)} scenes served)")
         try:
@@ -287,8 +299,7 @@ class ScoringService:
             i = int(invalid[0])
             raise RequestError(HTTPStatus.UNPROCESSABLE_ENTITY, f"trajectory {i} rejected by the scorer: {table['error'][i]}")
         table["sdr"] = spanning_driving_reward(table, self.variant)
-        rows = response_rows(table, self.weights, token, verbose)
-        return json.dumps(rows if group else rows[0], allow_nan=False, separators=(",", ":")).encode()
+        return response_body(table, self.weights, token, verbose, group)
 
 
 def scenes_in_budget(budget_mb: float, cache_dir: Path | None) -> int:
@@ -319,13 +330,16 @@ class ScoringApp:
         self._builder: concurrent.futures.ThreadPoolExecutor | None = None  # started on first use (after a fork)
 
     async def _score(self, body: bytes, group: bool) -> bytes:
-        """:meth:`ScoringService.score` on the event loop for cached tokens, in the builder thread for the rest."""
+        """The body parsed once on the event loop, then :meth:`ScoringService.score_request` there for cached
+        tokens, in the builder thread for the rest."""
+        request = parse_request(body, group)
         try:
-            return self.service.score(body, group, build=False)
+            return self.service.score_request(request, group, build=False)
         except SceneNotReady:
             if self._builder is None:
                 self._builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="scene-builder")
-            return await asyncio.get_running_loop().run_in_executor(self._builder, self.service.score, body, group)
+            return await asyncio.get_running_loop().run_in_executor(self._builder, self.service.score_request,
+                                                                    request, group)
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":  # lifespan: nothing to set up (the service is built before the fork)
