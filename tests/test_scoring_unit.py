@@ -222,3 +222,18 @@ def test_warmup_scene_reaches_the_kernels_it_names():
     df = score_trajectories(scene, np.stack([scene.ego.future_poses, scene.ego.future_poses * [1.5, 1.0, 1.0]]))
     assert df.valid.all() and df.tlc[1] == 0.0  # the faster candidate enters the red lane by 4 s
     assert warmup() < 60.0
+
+
+def test_wrap_equals_python_modulo_bit_for_bit():
+    """``simulation._wrap``'s in-range shortcut returns the bits of ``(a + pi) % (2 pi) - pi`` (Python float
+    modulo) for in-range, out-of-range, boundary, signed-zero and non-finite angles."""
+    from fte_pipeline.scoring.simulation import _wrap
+
+    rng = np.random.default_rng(3)
+    edges = [np.pi, -np.pi, np.nextafter(np.pi, 0), np.nextafter(-np.pi, 0), np.nextafter(np.pi, 4), 0.0, -0.0,
+             2 * np.pi, -2 * np.pi, 3 * np.pi, -3 * np.pi, 1e300, -1e300, np.inf, -np.inf, np.nan]
+    values = np.concatenate([rng.normal(0, 0.7, 4000), rng.uniform(-30, 30, 4000), edges])
+    for a in values.tolist():
+        want = (a + np.pi) % (2.0 * np.pi) - np.pi
+        got = _wrap(a)
+        assert np.float64(got).tobytes() == np.float64(want).tobytes(), a

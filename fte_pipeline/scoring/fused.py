@@ -131,7 +131,7 @@ def _prepare(poses, start):
         for i in range(1, n_knots):
             dd = knots[i, 2] - prev
             prev = knots[i, 2]
-            ddmod = (dd + np.pi) % (2.0 * np.pi) - np.pi
+            ddmod = _wrap(dd)  # (dd + pi) % (2 pi) - pi
             if ddmod == -np.pi and dd > 0:
                 ddmod = np.pi
             correct = ddmod - dd

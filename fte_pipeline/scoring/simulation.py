@@ -149,9 +149,17 @@ def fit_profiles(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return velocity, _curvature_fit(np.ascontiguousarray(velocity), np.ascontiguousarray(dpsi))
 
 
+_TWO_PI = 2.0 * np.pi
+
+
 @numba.njit(cache=True)
 def _wrap(a: float) -> float:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+    """``(a + pi) % (2 pi) - pi`` (Python's float modulo), bit for bit: when a + pi is already in [0, 2 pi) the
+    modulo returns it unchanged (fmod is exact there), so only the other values pay for the ~20 ns fmod."""
+    x = a + np.pi
+    if 0.0 <= x < _TWO_PI:
+        return x - np.pi
+    return x % _TWO_PI - np.pi
 
 
 @numba.njit(cache=True)
