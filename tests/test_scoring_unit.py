@@ -237,3 +237,21 @@ def test_wrap_equals_python_modulo_bit_for_bit():
         want = (a + np.pi) % (2.0 * np.pi) - np.pi
         got = _wrap(a)
         assert np.float64(got).tobytes() == np.float64(want).tobytes(), a
+
+
+def test_hypot_equals_math_hypot_bit_for_bit():
+    """``simulation._hypot``'s zero-y shortcut (|x|) returns the bits of compiled ``math.hypot`` (the libm call it
+    replaced; CPython's own ``math.hypot`` can differ from it by an ulp), signed zeros, subnormals, infinities and
+    NaN included."""
+    import math
+
+    import numba
+
+    from fte_pipeline.scoring.simulation import _hypot
+
+    libm_hypot = numba.njit(lambda x, y: math.hypot(x, y))
+    rng = np.random.default_rng(4)
+    xs = np.concatenate([rng.normal(0, 5, 3000), [0.0, -0.0, 5e-324, -1e308, np.inf, -np.inf, np.nan]]).tolist()
+    for x in xs:
+        for y in (0.0, -0.0, 1.5, -3e-9, np.nan):
+            assert np.float64(_hypot(x, y)).tobytes() == np.float64(libm_hypot(x, y)).tobytes(), (x, y)

@@ -30,7 +30,8 @@ from fte_pipeline.scoring.metrics import comfort
 from fte_pipeline.scoring.metrics.collision import chunk_windows, nc_kernel, ttc_kernel, ttc_windows
 from fte_pipeline.scoring.observation import Observation
 from fte_pipeline.scoring.simulation import (
-    AX, AY, HEADING, KNOT_STRIDE, NUM_STATE, YAW_ACCEL, YAW_RATE, _curvature_fit, _track_trig, _velocity_fit_operator, _wrap,
+    AX, AY, HEADING, KNOT_STRIDE, NUM_STATE, YAW_ACCEL, YAW_RATE, _curvature_fit, _hypot, _track_trig,
+    _velocity_fit_operator, _wrap,
 )
 
 #: Rows of the raw table (HEAD, then v1.1), as in ``metrics.evaluate.raw_metrics``.
@@ -239,7 +240,7 @@ def _comfortable(seq, with_history, lon_f, lat_f, smooth, deriv, yaw_acc, yaw_ra
         else:
             ax[i] = seq[i, AX]
         ay[i] = seq[i, AY]
-        mag[i] = math.hypot(seq[i, AX], seq[i, AY])
+        mag[i] = _hypot(seq[i, AX], seq[i, AY])
     # nuPlan phase_unwrap
     jumps = 0.0
     h[0] = seq[0, HEADING]
@@ -319,17 +320,22 @@ def _ring_meets_box(box, j, red) -> bool:
 
 
 @numba.njit(cache=True)
-def _ddc(coords, oncoming, center_int, r, head, horizon, comply, violate, step, csum) -> float:
-    """``area.driving_direction_compliance`` of rollout r."""
-    t_n = coords.shape[1]
+def _center_steps(coords, r, dist):
+    """Distances (T,) the box centre of rollout r moves into each step (0 at step 0), for :func:`_ddc`."""
+    dist[0] = 0.0
+    for t in range(1, coords.shape[1]):
+        dist[t] = math.hypot(coords[r, t, _CENTER, 0] - coords[r, t - 1, _CENTER, 0],
+                             coords[r, t, _CENTER, 1] - coords[r, t - 1, _CENTER, 1])
+
+
+@numba.njit(cache=True)
+def _ddc(dist, oncoming, center_int, r, head, horizon, comply, violate, step, csum) -> float:
+    """``area.driving_direction_compliance`` of rollout r, given its :func:`_center_steps` ``dist``."""
+    t_n = dist.shape[0]
     csum[0] = 0.0
     for t in range(t_n):
-        d = 0.0
-        if t > 0:
-            d = math.hypot(coords[r, t, _CENTER, 0] - coords[r, t - 1, _CENTER, 0],
-                           coords[r, t, _CENTER, 1] - coords[r, t - 1, _CENTER, 1])
         keep = oncoming[r, t] and not center_int[r, t] if head else oncoming[r, t]
-        step[t] = d if keep else 0.0
+        step[t] = dist[t] if keep else 0.0
         csum[t + 1] = csum[t] + step[t]
     worst = -np.inf
     for t in range(t_n):
@@ -393,7 +399,7 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
     ego_speed = np.empty((k, t_n))
     for r in range(k):
         for t in range(t_n):
-            ego_speed[r, t] = math.hypot(states[r, t, 3], states[r, t, 4])
+            ego_speed[r, t] = _hypot(states[r, t, 3], states[r, t, 4])
     # NC / TTC, HEAD then v1.1 observation (shared lazily evaluated multiple-lanes flags)
     for obs, nc_row, ttc_row, last in ((obs2, NC, TTC, last_v2), (obs1, NC_V1, TTC_V1, last_v1)):
         corners_o, cent, present, radius, is_agent, speed, alo, ahi, win, win_chunk, n_obj = obs
@@ -409,6 +415,7 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
     # DAC, DDC, LK, progress, TLC, comfort per rollout
     step = np.empty(t_n)
     csum = np.empty(t_n + 1)
+    dist = np.empty(t_n)
     ring_meta = red[3], red[4], red[5]
     bbox_r, active, n_rings = ring_meta
     box = np.empty((4, 2))
@@ -426,8 +433,9 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
         for t in range(t_n):
             ok = ok and not non_drivable[r, t]
         raw[DAC, r] = 1.0 if ok else 0.0
-        raw[DDC, r] = _ddc(coords, oncoming, center_int, r, True, horizon, comply, violate, step, csum)
-        raw[DDC_V1, r] = _ddc(coords, oncoming, center_int, r, False, horizon, comply, violate, step, csum)
+        _center_steps(coords, r, dist)
+        raw[DDC, r] = _ddc(dist, oncoming, center_int, r, True, horizon, comply, violate, step, csum)
+        raw[DDC_V1, r] = _ddc(dist, oncoming, center_int, r, False, horizon, comply, violate, step, csum)
         # LK: 0 after lk_steps consecutive counted steps beyond the centerline threshold
         run, lk = 0, 1.0
         for t in range(t_n):

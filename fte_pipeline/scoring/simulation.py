@@ -8,6 +8,7 @@ All poses are rear-axle poses in the ego t0 frame. States are (K, 41, 11) arrays
 from __future__ import annotations
 
 import functools
+import math
 
 import numba
 import numpy as np
@@ -150,6 +151,15 @@ def fit_profiles(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 _TWO_PI = 2.0 * np.pi
+
+
+@numba.njit(cache=True)
+def _hypot(x: float, y: float) -> float:
+    """``math.hypot(x, y)``, bit for bit: hypot(x, +-0) is |x| (C99 Annex F.9.4.3), so a zero y (the simulated
+    states' lateral velocity and acceleration) skips the ~12 ns libm call."""
+    if y == 0.0 and x == x:
+        return abs(x)
+    return math.hypot(x, y)
 
 
 @numba.njit(cache=True)
