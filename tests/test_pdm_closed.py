@@ -221,3 +221,29 @@ def test_corridor_objects_equal_geos_on_real_scenes():
                 np.testing.assert_array_equal(obj_s[u][hits[u]], want[hits[u]])
                 checked += int(hits[u].sum())
     assert checked > 0
+
+def test_compiled_forecast_boxes_equal_numpy():
+    """``observation._forecast_boxes`` equals the numpy expressions it replaced, bit for bit (NaN speeds too)."""
+    from fte_pipeline.scoring import observation
+
+    rng = np.random.default_rng(7)
+    n, steps = 300, observation.STEPS_V1
+    pose = np.c_[rng.uniform(-100, 100, (n, 2)), rng.uniform(-4, 4, n)]
+    speed = np.where(rng.random(n) < 0.3, 0.0, rng.uniform(0, 30, n))
+    speed[:3] = np.nan
+    heading = pose[:, 2] + np.where(rng.random(n) < 0.2, np.pi, 0.0)
+    half_l, half_w = rng.uniform(0.2, 8, n), rng.uniform(0.2, 2, n)
+    radius = np.hypot(half_l, half_w)
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    corners, centres, lo, hi = observation._forecast_boxes(pose, speed, np.cos(heading), np.sin(heading), c, s,
+                                                           half_l, half_w, radius, steps)
+    dxy = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    fx, fy, lx, ly = c * half_l, s * half_l, -s * half_w, c * half_w
+    box0 = np.stack([np.stack([fx + lx, fy + ly], 1), np.stack([-fx + lx, -fy + ly], 1),
+                     np.stack([-fx - lx, -fy - ly], 1), np.stack([fx - lx, fy - ly], 1)], axis=1)
+    t = (np.arange(steps) // observation.FORECAST_RESOLUTION) * observation.FORECAST_RESOLUTION * 0.1
+    want = pose[:, None, :2] + t[None, :, None] * dxy[:, None, :]
+    np.testing.assert_array_equal(centres, want)
+    np.testing.assert_array_equal(corners, want[:, :, None, :] + box0[:, None])
+    np.testing.assert_array_equal(lo, np.minimum(want[:, 0], want[:, -1]) - radius[:, None])
+    np.testing.assert_array_equal(hi, np.maximum(want[:, 0], want[:, -1]) + radius[:, None])

@@ -23,6 +23,7 @@ from fte_pipeline.scoring.metrics.geometry import convex_intersects
 KEYFRAME_STRIDE = 5
 STEPS_V1 = 51  # t = 0.0 .. 5.0 s
 STEPS_V2 = 41  # t = 0.0 .. 4.0 s
+_AGENT_SET = frozenset(AGENT_TYPES)
 _LOG_REPLAY_MARGIN = 1.0  # m: LogReplay skips the SAT test for boxes whose circumcircle is farther from the ego's
 
 
@@ -127,7 +128,7 @@ def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observa
     half_l = np.abs(agents.sizes[seen, 0]) / 2
     half_w = np.abs(agents.sizes[seen, 1]) / 2
     corners, centres, present, lo, hi = _interpolate_tracks(poses, sighted, num_steps, half_l, half_w)
-    is_agent = np.isin(agents.types[seen].astype(str), AGENT_TYPES)
+    is_agent = np.array([str(t) in _AGENT_SET for t in agents.types[seen]], dtype=bool)
     first = np.argmax(sighted, axis=1)
     velocity = agents.velocities[seen, frames[first], :2].reshape(len(seen), 2)
     velocity = np.where(is_agent[:, None], velocity, 0.0)
@@ -162,6 +163,39 @@ FORECAST_RADIUS = 100.0  # m, from the ego centre (PDM-Closed map_radius)
 FORECAST_RESOLUTION = 2  # steps: the forecast is sampled every 0.2 s and held for two 0.1 s steps
 
 
+@numba.njit(cache=True)
+def _forecast_boxes(pose, speed, cos_t, sin_t, c, sn, half_l, half_w, radius, num_steps):
+    """The forecast's boxes (N, S, 4, 2) FL, RL, RR, FR and centres (N, S, 2): t0 pose (N, 3) moved by speed (N,)
+    along the track heading (cos_t, sin_t (N,)) for t = (s // FORECAST_RESOLUTION) * FORECAST_RESOLUTION * 0.1 s,
+    box heading kept (c, sn (N,)); and the (N, 2) bounds of the centres -+ ``radius`` (the centres move
+    monotonically in t, so their extremes are at the first and last step)."""
+    n = pose.shape[0]
+    corners = np.empty((n, num_steps, 4, 2))
+    centres = np.empty((n, num_steps, 2))
+    lo = np.empty((n, 2))
+    hi = np.empty((n, 2))
+    box = np.empty((4, 2))
+    for i in range(n):
+        dx, dy = speed[i] * cos_t[i], speed[i] * sin_t[i]
+        fx, fy, lx, ly = c[i] * half_l[i], sn[i] * half_l[i], -sn[i] * half_w[i], c[i] * half_w[i]
+        box[0, 0], box[0, 1] = fx + lx, fy + ly
+        box[1, 0], box[1, 1] = -fx + lx, -fy + ly
+        box[2, 0], box[2, 1] = -fx - lx, -fy - ly
+        box[3, 0], box[3, 1] = fx - lx, fy - ly
+        for s in range(num_steps):
+            t = ((s // FORECAST_RESOLUTION) * FORECAST_RESOLUTION) * 0.1
+            x, y = pose[i, 0] + t * dx, pose[i, 1] + t * dy
+            centres[i, s, 0], centres[i, s, 1] = x, y
+            for k in range(4):
+                corners[i, s, k, 0], corners[i, s, k, 1] = x + box[k, 0], y + box[k, 1]
+        for d in range(2):
+            a, b = centres[i, 0, d], centres[i, num_steps - 1, d]
+            nan = a != a or b != b  # np.minimum / np.maximum propagate NaN
+            lo[i, d] = (np.nan if nan else min(a, b)) - radius[i]
+            hi[i, d] = (np.nan if nan else max(a, b)) + radius[i]
+    return corners, centres, lo, hi
+
+
 def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation, np.ndarray]:
     """PDM-Closed's own observation: the t0 boxes moved at constant velocity, and their (N,) t0 headings.
 
@@ -190,23 +224,18 @@ def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation
     forward = np.abs(np.arctan2(np.sin(pose[:, 2] - np.arctan2(vel[:, 1], vel[:, 0])),
                                 np.cos(pose[:, 2] - np.arctan2(vel[:, 1], vel[:, 0])))) < np.pi / 2
     track_heading = np.where(forward, pose[:, 2], pose[:, 2] + np.pi)
-    dxy = speed[:, None] * np.stack([np.cos(track_heading), np.sin(track_heading)], axis=1)
+    # trigonometry and hypot in numpy (its vectorised functions may differ from libm in the last bit)
+    cos_t, sin_t = np.cos(track_heading), np.sin(track_heading)
     half_l = np.abs(agents.sizes[keep, 0]) / 2
     half_w = np.abs(agents.sizes[keep, 1]) / 2
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    fx, fy, lx, ly = c * half_l, s * half_l, -s * half_w, c * half_w
-    box0 = np.stack([np.stack([fx + lx, fy + ly], 1), np.stack([-fx + lx, -fy + ly], 1),
-                     np.stack([-fx - lx, -fy - ly], 1), np.stack([fx - lx, fy - ly], 1)], axis=1)  # (N, 4, 2)
-    t = (np.arange(num_steps) // FORECAST_RESOLUTION) * FORECAST_RESOLUTION * 0.1
-    centres = pose[:, None, :2] + t[None, :, None] * dxy[:, None, :]  # (N, S, 2)
-    corners = centres[:, :, None, :] + box0[:, None]
     radius = np.hypot(half_l, half_w)
+    corners, centres, lo, hi = _forecast_boxes(np.ascontiguousarray(pose), speed, cos_t, sin_t, np.cos(pose[:, 2]),
+                                               np.sin(pose[:, 2]), half_l, half_w, radius, num_steps)
     obs = Observation(
         ids=np.asarray(agents.ids)[keep], corners=corners, centroids=centres,
         present=np.ones(centres.shape[:2], dtype=bool), radius=radius, is_agent=is_agent, speed=speed,
-        velocity=vel, bounds_lo=np.minimum(centres[:, 0], centres[:, -1]) - radius[:, None],
-        bounds_hi=np.maximum(centres[:, 0], centres[:, -1]) + radius[:, None],
-    )  # the centres move monotonically in t (t >= 0 non-decreasing, rounding monotone): extremes at the ends
+        velocity=vel, bounds_lo=lo, bounds_hi=hi,
+    )
     hit = np.zeros(len(keep), dtype=bool)
     if len(keep):
         ego0 = ego_geometry.ego_coords(np.zeros(3))
