@@ -11,7 +11,7 @@ another run under ``--runs-root`` with ``ingest`` and ``filter`` done. Challengi
 expand stage's own code (``ExpandStage.expand``) with the same checkpoint (ddim: k = 32 x noise scales 1.0,
 1.5 per (scene, intent) group, so up to 256 scorer calls in a challenging scene; search: the stage defaults,
 at most 256 scorer calls per scene split over its groups), then the score stage's ``score_scene`` and the
-select stage's ``select_rows`` with their defaults. ``--set FIELD=JSON`` changes search options for a
+select stage's ``select_rows`` with their defaults. ``--set FIELD=JSON`` changes search options (``--select FIELD=JSON`` select options, both samplers) for a
 comparison, ``--every N`` takes every N-th held-out scene, ``--samplers`` runs one of the two.
 
 One line per sampler (``sampler=ddim ...``), the search sampler's last and without the prefix:
@@ -44,6 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fte_pipeline.geometry.intent import geometric_intent  # noqa: E402
+from fte_pipeline.geometry.kinematics import lateral_acceleration  # noqa: E402
 from fte_pipeline.planner.expand_stage import ExpandConfig, ExpandStage, _challenging_from_filter  # noqa: E402
 from fte_pipeline.planner.interface import DiffusionPlanner  # noqa: E402
 from fte_pipeline.runner.stage import RunContext  # noqa: E402
@@ -98,9 +99,9 @@ def held_out(planner_run: Path, runs_root: Path, heldout: str) -> tuple[list[Sce
 
 
 def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], challenging: set[str], run: Path, seed: int,
-                overrides: dict | None = None):
-    """Expand + score + select of one sampler (``overrides``: ExpandConfig fields of the search sampler):
-    (selected frame, expand stats, wall seconds)."""
+                overrides: dict | None = None, select: dict | None = None):
+    """Expand + score + select of one sampler (``overrides``: ExpandConfig fields of the search sampler;
+    ``select``: SelectConfig fields, both samplers): (selected frame, expand stats, wall seconds)."""
     config = ExpandConfig(**{**SAMPLERS[name], **((overrides or {}) if name == "search" else {})})
     ctx = RunContext(run_dir=run, stage="expand", seed=seed, show_progress=False)
     start = time.perf_counter()
@@ -113,7 +114,7 @@ def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], chall
     tables = [score_scene(s, table.take(rows[s.token]), poses[rows[s.token]], ScoreConfig(), ScoreConfig().scorer_config())
               for s in scenes]
     seconds = time.perf_counter() - start
-    selected, _ = select_rows(_to_table(tables), SelectConfig())
+    selected, _ = select_rows(_to_table(tables), SelectConfig(**(select or {})))
     if failures:
         print(f"# {name}: {len(failures)} failures, e.g. {failures[0].error}")
     return selected.to_pandas(), stats, seconds
@@ -122,11 +123,9 @@ def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], chall
 def _kinematics(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """|longitudinal jerk| (m/s^3) and |lateral acceleration| (m/s^2) of (K, 8, 3) trajectories from t0 (2 Hz)."""
     xy = np.concatenate([np.zeros((len(poses), 1, 2)), poses[:, :, :2]], axis=1)
-    heading = np.unwrap(np.concatenate([np.zeros((len(poses), 1)), poses[:, :, 2]], axis=1), axis=1)
     v = np.linalg.norm(np.diff(xy, axis=1), axis=2) / 0.5
-    yaw_rate = np.diff(heading, axis=1) / 0.5
     jerk = np.abs(np.diff(v, n=2, axis=1)) / 0.25
-    return jerk.ravel(), np.abs(v * yaw_rate).ravel()
+    return jerk.ravel(), lateral_acceleration(poses).ravel()  # per step |v x yaw rate| from the poses' heading
 
 
 def figures(name: str, frame: pd.DataFrame, scenes: list[Scene], challenging: set[str], stats: dict) -> str:
@@ -186,7 +185,8 @@ def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: P
         poses = np.stack(rows.poses.to_numpy()).reshape(-1, 8, 3)
         defaults = ExpandConfig()
         pdm, limit = pdm_closed_anchors(scene, ScorerConfig())
-        own = build_anchors(scene, scene.route, defaults.anchor_offsets, defaults.anchor_speed_fractions, defaults.anchor_human_scales, limit)
+        own = build_anchors(scene, scene.route, defaults.anchor_offsets, defaults.anchor_speed_fractions, defaults.anchor_human_scales, limit,
+                            defaults.anchor_human_path)
         anchors = np.concatenate([pdm.poses, own.poses])
         fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
         plot_scene(scene, anchors, ax=axes[0], colors="#7f7f7f", title="anchors (own intent, PDM-Closed + map)")
@@ -211,6 +211,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--every", type=int, default=1, help="take every n-th held-out scene (1: all; a quicker look while tuning)")
     parser.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS), help="samplers to run (default both)")
+    parser.add_argument("--select", nargs="*", default=[], metavar="FIELD=JSON",
+                        help="select options other than the stage defaults (both samplers), e.g. tie_break='\"lateral_acc\"' (JSON)")
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=JSON",
                         help="search sampler options other than the stage defaults, e.g. search_perturb_lateral=1.0 search_keep_speed=false")
     parser.add_argument("--pictures", default="", help="folder for the BEV pictures of the search sampler (empty: none)")
@@ -226,7 +228,8 @@ def main() -> None:
     lines = {}
     for name in args.samplers:
         overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-        frame, stats, seconds = run_sampler(name, planner, scenes, challenging, run, args.seed, overrides)
+        frame, stats, seconds = run_sampler(name, planner, scenes, challenging, run, args.seed, overrides,
+                                            {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
         tables(name, frame)
         if name == "search":
             print(f"# search: infeasible intents: {len(stats.get('infeasible', []))}; groups per intent: {stats.get('intents')}")

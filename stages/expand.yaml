@@ -23,14 +23,17 @@ search_scene_budget: 256            # search: most scorer calls per scene, split
 search_smooth_basis: 3              # search: re-noising noise as polynomials of degree 1..3 in time (0 at t0); 0: white per waypoint
 search_speed_range: [0.9, 1.3]      # search: rounds > 0 retime each parent along its path by a speed scale in [lo, hi]
 search_perturb_lateral: 1.5         # search: rounds > 0 shift each parent sideways by up to +- this at 4 s, m (quintic ease-in: zero lateral speed / acceleration at t0, peak lateral acceleration 0.36 x shift m/s^2)
-search_perturb_shrink: 0.7          # search: round r > 0 scales both ranges' distance from no change by this ** (r - 1) (shrinking mutations: later children drift less)
+search_perturb_shrink: 0.8          # search: round r > 0 scales both ranges' distance from no change by this ** (r - 1) (shrinking mutations: later children drift less)
 search_lateral_acc: 2.5             # search: cap each parent's speed scale so its peak lateral acceleration stays within this, m/s^2 (0: no cap; NAVSIM comfort allows 4.89)
 search_smooth_residual: true        # search: keep only the smooth part (search_smooth_basis polynomials in time, 0 at t0) of the planner step's change
 search_keep_speed: true             # search: move each denoised sample along its path back to its anchor's / parent's distance travelled by every waypoint (the planner step slowed them)
+search_residual_scale: 1.0          # search: keep this fraction of the planner step's change to each anchor / parent (after search_smooth_residual), 0..1
 search_project: true                # search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it
 search_pass_bar: 0.95               # search: parents pass PDMS > this and >= the human's; none after a widening round: the group stops
 anchor_offsets: [-0.5, 0.0, 0.5]    # search: lateral offsets of the route-centerline anchor paths, m (left positive)
 anchor_speed_fractions: [0.2, 0.4, 0.6, 0.8, 1.0]  # search: anchor target speeds, fractions of the speed limit (fallback 15 m/s)
 anchor_human_scales: [0.8, 1.0, 1.2]  # search: anchor speed profiles, scaled copies of the human's
 anchor_min_travel: 0.9              # search: drop anchors (PDM-Closed's too) travelling in 4 s under this x PDM-Closed's EP reference (they cannot pass EP); 0: keep all
+anchor_human_path: true             # search: also anchor on the human GT's own path (its line through the lane) x every speed profile
+anchor_blend_s: 6.0                 # search: the ego's lateral offset from an anchor path fades out over this many seconds (smoothstep)
 anchor_max_lateral_acc: 0.0         # search: drop anchors whose peak lateral acceleration exceeds this, m/s^2 (where any remains); 0: keep all

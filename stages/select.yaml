@@ -5,5 +5,6 @@ require_not_below_human: true  # also require score >= human GT score - human_to
 human_tolerance: 0.0
 distance: ade                  # ade | fde | max, metres over the xy of the 8 poses
 margin: 1.0                    # metres; within-margin candidates of the GT or a kept one are pruned
+tie_break: lateral_acc         # equal-score order in the greedy pass: candidate_id, or lateral_acc (smoother first: RMS lateral acceleration, then candidate_id)
 max_per_scene: 0               # 0 = no cap
 intent_geometry: true          # drop candidates whose 4 s end pose shows neither their intent nor (intra) the human GT's maneuver

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from fte_pipeline.geometry.intent import LATERAL_M, TURN_RAD, agrees, geometric_intent
+from fte_pipeline.geometry.kinematics import lateral_acceleration
 from fte_pipeline.planner.anchors import (
-    BRAKE_MAX, LATERAL_FULL_AT_M, LATERAL_PEAK_ACC, _leads, arc_lengths, build_anchors, comfortable_speed_scale, lateral_acceleration,
-    pdm_closed_anchors, perturb,
+    BRAKE_MAX, LATERAL_FULL_AT_M, LATERAL_PEAK_ACC, _leads, arc_lengths, build_anchors, comfortable_speed_scale, pdm_closed_anchors, perturb,
     reference_travel, retime,
 )
 from fte_pipeline.planner.interface import draw_noise, polynomial_projection, smooth_projection
@@ -331,7 +331,7 @@ def test_export_rescore_uses_the_inter_intent_route(scenes):
         for intent, ir in intent_routes(scene).items():
             if ir.route is None or ir.own:
                 continue
-            answers = [answer_json(trajectory_to_text(p, stats)) for p in build_anchors(scene, ir.route, **OPTS).poses[::4]]
+            answers = [answer_json(trajectory_to_text(p, stats)) for p in build_anchors(scene, ir.route, **OPTS, blend_s=3.0).poses[::4]]
             on_route = answer_scores(scene_with_route(scene, ir), answers, stats, "pdms") > config.rescore_min
             on_scene = answer_scores(scene, answers, stats, "pdms") > config.rescore_min
             records = [{"id": scene.token, "candidate_id": f"c{j}", "kind": "inter", "conversations": [{}, {"value": a}]}
@@ -368,6 +368,12 @@ def test_search_keeps_only_the_smooth_part_of_the_planner_step(scenes):
     change = smooth.poses - a.poses
     np.testing.assert_allclose(np.einsum("ij,kjc->kic", p, change), change, atol=1e-9)  # a cubic in time, 0 at t0
     assert np.abs(change).max() > 0.05 and np.abs(np.einsum("ij,kjc->kic", p, white.poses - a.poses) - (white.poses - a.poses)).max() > 0.05
+    # residual_scale keeps that fraction of the (smooth) planner step: half a step, or none (the anchors themselves)
+    half, none = (search(_JitterPlanner(), [g], SearchSettings(**settings, residual_scale=f), 0, ScorerConfig())[0] for f in (0.5, 0.0))
+    np.testing.assert_allclose(half.poses - a.poses, 0.5 * change, atol=1e-9)
+    np.testing.assert_array_equal(none.poses, a.poses)
+    with pytest.raises(ValueError, match="residual_scale"):
+        SearchSettings(residual_scale=1.5)
 
 
 def test_perturbations_shrink_with_the_round():
@@ -411,3 +417,57 @@ def test_speed_scales_are_capped_by_lateral_acceleration():
     faster = perturb(np.stack([wide]), scale[1:2], np.zeros(1))
     assert lateral_acceleration(faster).max() <= 2.0 * 1.03  # headings re-derived from the motion: about the bound
     assert np.array_equal(comfortable_speed_scale(np.stack([tight]), np.array([1.2]), 0.0), [1.2])  # 0: no cap
+
+
+def test_human_path_anchors_follow_the_logged_line(scenes):
+    from fte_pipeline.planner.anchors import human_path
+
+    checked = 0
+    for scene in scenes[:16]:
+        line = human_path(scene)
+        gt = np.asarray(scene.ego.future_poses)
+        if np.linalg.norm(np.diff(np.concatenate([np.zeros((1, 2)), gt[:, :2]]), axis=0), axis=1).sum() < 5.0:
+            assert len(line) == 0  # a standing ego has no path
+            continue
+        # the path passes through t0 and every logged pose, its heading continuous along it
+        d = np.linalg.norm(line[None, :, :2] - gt[:, None, :2], axis=2).min(axis=1)
+        assert d.max() < 1e-6 and np.linalg.norm(line[0]) == 0.0
+        assert np.abs(np.diff(np.unwrap(line[:-1, 2]))).max() < 0.2
+        a = build_anchors(scene, scene.route, **OPTS, with_human_path=True)
+        plain = build_anchors(scene, scene.route, **OPTS)
+        assert len(a.names) == len(plain.names) + 6 and [n for n in a.names if n.startswith("human|")] == [
+            f"human|{p}" for p in ("v0.2", "v0.6", "v1", "h0.8", "h1", "h1.2")]
+        h1 = a.poses[a.names.index("human|h1")]
+        cl = line
+        rear, _ = _leads(scene, cl, np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(cl[:, :2], axis=0), axis=1))]))
+        if len(rear) == 0:  # nothing ahead: the human's own speed on the human's own path is the human, as comfortable
+            assert np.abs(h1[:, :2] - gt[:, :2]).max() < 0.3
+            assert lateral_acceleration(h1[None]).max() <= lateral_acceleration(gt[None]).max() + 0.3
+            checked += 1
+    assert checked >= 3
+
+
+def test_longer_blend_re_centres_more_gently(scenes):
+    # egos off their route's centreline: the anchor fades the offset out over blend_s, so a longer blend moves
+    # sideways more gently after the first step (the first step turns the ego's heading onto the path's either
+    # way); every anchor still starts at the ego
+    off = [s for s in scenes if len(s.route.centerline) >= 2 and abs(_lateral_offset(s)) > 0.2 and _straight(s)]
+    assert off
+    for scene in off[:4]:
+        quick, gentle = (build_anchors(scene, scene.route, [0.0], [0.6], [1.0], blend_s=b) for b in (3.0, 6.0))
+        assert np.linalg.norm(quick.poses[:, 0, :2] - gentle.poses[:, 0, :2], axis=1).max() < 0.2
+        assert lateral_acceleration(gentle.poses)[:, 1:].mean() < lateral_acceleration(quick.poses)[:, 1:].mean()
+
+
+def _straight(scene) -> bool:
+    """The route's first 60 m turn by under 0.05 rad (so an anchor's lateral acceleration is the blend's)."""
+    cl = np.asarray(scene.route.centerline)
+    arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(cl[:, :2], axis=0), axis=1))])
+    h = np.unwrap(cl[arc <= 60.0, 2])
+    return arc[-1] > 60.0 and float(np.ptp(h)) < 0.05
+
+
+def _lateral_offset(scene) -> float:
+    cl = np.asarray(scene.route.centerline)
+    normal = np.array([-np.sin(cl[0, 2]), np.cos(cl[0, 2])])
+    return float(-cl[0, :2] @ normal)

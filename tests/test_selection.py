@@ -176,3 +176,32 @@ def test_intent_geometry_inter_and_intra():
     assert r[f"{TOK}:inter_left_ok"] == r[f"{tok2}:intra_like_human"] == r[f"{tok2}:intra_like_command"] == ""
     off = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5, intent_geometry=False))[0])
     assert "intent_geometry" not in off.values()
+
+
+def _swerve(speed: float, lateral: float) -> np.ndarray:
+    """(8, 3) constant speed with a sideways swerve out to ``lateral`` m and back, headings from the motion."""
+    t = np.concatenate([[0.0], straight(speed)[:, 0] / speed])
+    y = lateral * np.sin(np.pi * t / t[-1])
+    x = speed * t
+    heading = np.arctan2(np.gradient(y), np.gradient(x))
+    return np.stack([x[1:], y[1:], heading[1:]], axis=-1)
+
+
+def test_tie_break_prefers_the_smoother_candidate():
+    from fte_pipeline.geometry.kinematics import rms_lateral_acceleration
+
+    # "a" swerves (its candidate_id sorts first), "b" drives straight: equal pdms, within the margin of each other
+    a, b = _swerve(8.0, 0.6), straight(8.0)
+    assert rms_lateral_acceleration(a[None])[0] > 0.1 > rms_lateral_acceleration(b[None])[0]
+    worse = straight(8.0, 3.0)  # a lower score keeps its place after both, whatever its comfort
+    rows = _rows(TOK, 0.9, [("a", a, 0.99), ("b", b, 0.99), ("c", worse, 0.98)])
+    by_id, _ = select_rows(score_table(rows), SelectConfig(margin=1.0, tie_break="candidate_id"))
+    smooth, _ = select_rows(score_table(rows), SelectConfig(margin=1.0))  # the default, lateral_acc
+    assert _reasons(by_id)[f"{TOK}:a"] == "" and _reasons(by_id)[f"{TOK}:b"] == f"near_selected:{TOK}:a"
+    assert _reasons(smooth)[f"{TOK}:b"] == "" and _reasons(smooth)[f"{TOK}:a"] == f"near_selected:{TOK}:b"
+    assert _reasons(smooth)[f"{TOK}:c"] == _reasons(by_id)[f"{TOK}:c"] == ""
+    # deterministic and independent of row order
+    again, _ = select_rows(score_table(rows[:1] + rows[1:][::-1]), SelectConfig(margin=1.0, tie_break="lateral_acc"))
+    assert _reasons(again) == _reasons(smooth)
+    with pytest.raises(ValueError, match="tie_break"):
+        SelectConfig(tie_break="comfort")

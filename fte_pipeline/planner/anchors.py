@@ -1,6 +1,8 @@
 """Route-consistent anchor trajectories of one (scene, intent) from the map, for the search sampler.
 
-Paths: the intent's route centerline shifted by each of ``offsets`` (metres, left positive), and the
+Paths: the intent's route centerline shifted by each of ``offsets`` (metres, left positive), optionally
+the human GT's own path (:func:`human_path`: the logged driver's line through the lane, as comfortable as
+the human by construction; retimed by the speed profiles it yields diverse, smooth samples), and the
 adjacent same-direction lanes of the route's first lane (lane changes,
 :func:`~fte_pipeline.sources.intent_route.lane_change_centerline`). The ego's own lateral offset from a path
 fades out over ``BLEND_S`` seconds (smoothstep), so every anchor starts at the ego.
@@ -22,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fte_pipeline.geometry.kinematics import lateral_acceleration
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
 from fte_pipeline.scoring.api import pdm_closed_references, scene_context
@@ -30,7 +33,7 @@ from fte_pipeline.scoring.pdm_closed import pdm_closed_proposals
 from fte_pipeline.sources.intent_route import lane_change_centerline
 
 DT = 0.1
-BLEND_S = 3.0
+BLEND_S = 6.0  # s: longer than the 4 s horizon, so an ego off the path drifts back gently (3 s gave anchors twice the human's lateral acceleration)
 ACCEL_MAX = 1.5
 DECEL_MAX = 3.0
 FALLBACK_SPEED_LIMIT = 15.0
@@ -112,7 +115,7 @@ def _behind_leads(s_free: np.ndarray, rear: np.ndarray, speed: np.ndarray) -> np
     return s
 
 
-def _follow(scene: Scene, path: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
+def _follow(scene: Scene, path: np.ndarray, offset: float, s: np.ndarray, blend_s: float = BLEND_S) -> np.ndarray:
     """(P, 8, 3) poses along a (C, 3) path following the free profiles ``s`` (P, 41) behind the leads, shifted
     ``offset`` m left, blended from the ego."""
     xy = path[:, :2]
@@ -120,7 +123,7 @@ def _follow(scene: Scene, path: np.ndarray, offset: float, s: np.ndarray) -> np.
     heading = np.unwrap(path[:, 2])
     normal0 = np.array([-np.sin(heading[0]), np.cos(heading[0])])
     d0 = float(-xy[0] @ normal0)  # the ego's lateral offset from the path start
-    w = np.clip(_FINE / BLEND_S, 0.0, 1.0)
+    w = np.clip(_FINE / blend_s, 0.0, 1.0)
     lateral = offset + (d0 - offset) * (1.0 - w * w * (3.0 - 2.0 * w))  # (41,)
     sc = np.clip(_behind_leads(s, *_leads(scene, path, arc)), 0.0, arc[-1])
     h = np.interp(sc, arc, heading)
@@ -133,16 +136,52 @@ def _follow(scene: Scene, path: np.ndarray, offset: float, s: np.ndarray) -> np.
     return np.stack([x, y, wrap_angle(yaw)], axis=-1)[:, _OUT]
 
 
+#: the human path anchor needs the human to travel at least this far in 4 s, m; past its end it goes straight on this far.
+HUMAN_PATH_MIN_M = 5.0
+HUMAN_PATH_EXTEND_M = 100.0
+_HERMITE_STEPS = 10
+
+
+def human_path(scene: Scene) -> np.ndarray:
+    """(C, 3) the human GT's own path from the ego (ego frame): a cubic Hermite curve through t0 and the 8
+    poses (tangents along each pose's heading, so the path's direction is continuous), then straight on along
+    the last heading for :data:`HUMAN_PATH_EXTEND_M`; (0, 3) when the human travels under
+    :data:`HUMAN_PATH_MIN_M` (a standing ego has no path to follow)."""
+    pts = np.concatenate([np.zeros((1, 3)), np.asarray(scene.ego.future_poses, dtype=np.float64)])
+    pts[:, 2] = np.unwrap(pts[:, 2])
+    chord = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
+    if chord.sum() < HUMAN_PATH_MIN_M:
+        return np.zeros((0, 3))
+    u = np.linspace(0.0, 1.0, _HERMITE_STEPS, endpoint=False)[None, :, None]  # (1, S, 1)
+    p0, p1 = pts[:-1, None, :2], pts[1:, None, :2]
+    m0 = chord[:, None, None] * np.stack([np.cos(pts[:-1, 2]), np.sin(pts[:-1, 2])], axis=1)[:, None]
+    m1 = chord[:, None, None] * np.stack([np.cos(pts[1:, 2]), np.sin(pts[1:, 2])], axis=1)[:, None]
+    xy = (2 * u**3 - 3 * u**2 + 1) * p0 + (u**3 - 2 * u**2 + u) * m0 + (-2 * u**3 + 3 * u**2) * p1 + (u**3 - u**2) * m1
+    d = (6 * u**2 - 6 * u) * p0 + (3 * u**2 - 4 * u + 1) * m0 + (-6 * u**2 + 6 * u) * p1 + (3 * u**2 - 2 * u) * m1
+    heading = np.where(np.linalg.norm(d, axis=2) > 1e-9, np.arctan2(d[..., 1], d[..., 0]), pts[:-1, None, 2])
+    end = pts[-1]
+    tail = end[None, :2] + HUMAN_PATH_EXTEND_M * np.array([[0.0, 0.0], [np.cos(end[2]), np.sin(end[2])]])[1:]
+    line = np.concatenate([np.concatenate([xy.reshape(-1, 2), heading.reshape(-1, 1)], axis=1),
+                           end[None], np.concatenate([tail, [[end[2]]]], axis=1)])
+    keep = np.r_[True, np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1) > 1e-6]  # no zero-length segments
+    return line[keep]
+
+
 def build_anchors(
     scene: Scene, route: Route, offsets: list[float], fractions: list[float], human_scales: list[float],
-    speed_limit: float = float("nan"),
+    speed_limit: float = float("nan"), with_human_path: bool = False, blend_s: float = BLEND_S,
 ) -> Anchors:
-    """Anchors of one intent's ``route`` (see the module docstring; ``speed_limit`` m/s, NaN: the fallback);
+    """Anchors of one intent's ``route`` (see the module docstring; ``speed_limit`` m/s, NaN: the fallback),
+    and with ``with_human_path`` also along the human's own path (:func:`human_path`, "human|<profile>");
     empty (0, 8, 3) when the route has no centerline."""
     centerline = np.asarray(route.centerline, dtype=np.float64).reshape(-1, 3)
     if len(centerline) < 2:
         return Anchors(np.zeros((0, len(EGO_FUTURE_TIMES), 3)), [])
     paths = [(f"route{o:+g}", centerline, o) for o in offsets]
+    if with_human_path:
+        line = human_path(scene)
+        if len(line) >= 2:
+            paths.append(("human", line, 0.0))
     m = scene.map
     index = m.lane_index()
     first = index.get(str(route.lane_ids[0])) if len(route.lane_ids) else None
@@ -153,7 +192,7 @@ def build_anchors(
                 if len(line) >= 2:
                     paths.append((f"{side}-lane", line, 0.0))
     s, profile_names = speed_profiles(scene, fractions, human_scales, speed_limit)
-    poses = np.concatenate([_follow(scene, p, o, s) for _, p, o in paths])
+    poses = np.concatenate([_follow(scene, p, o, s, blend_s) for _, p, o in paths])
     names = [f"{pn}|{sn}" for pn, _, _ in paths for sn in profile_names]
     return Anchors(poses, names)
 
@@ -218,13 +257,6 @@ def along_path(poses: np.ndarray, target: np.ndarray, lateral: np.ndarray | None
 def arc_lengths(poses: np.ndarray) -> np.ndarray:
     """(N, 9) distance travelled at 0 ... 4 s along (N, 8, 3) ego-frame poses, m."""
     return _arc(np.asarray(poses, dtype=np.float64))[3]
-
-
-def lateral_acceleration(poses: np.ndarray) -> np.ndarray:
-    """(N, 8) |lateral acceleration| over each 0.5 s step from t0 of (N, 8, 3) ego-frame poses, m/s^2: step speed
-    x heading change / 0.5 s."""
-    xy, heading, seg, _ = _arc(np.asarray(poses, dtype=np.float64))
-    return np.abs(seg / 0.5 * np.diff(heading, axis=1) / 0.5)
 
 
 def comfortable_speed_scale(poses: np.ndarray, speed_scale: np.ndarray, lateral_acc: float) -> np.ndarray:

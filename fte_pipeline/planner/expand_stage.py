@@ -73,12 +73,15 @@ class ExpandConfig:
     search_project: bool = field(default=True, metadata={"help": "search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it (kinematic projection)"})
     search_pass_bar: float = field(default=0.95, metadata={"help": "search: parents are samples with PDMS above this and >= the human's (the select bar); a group with none after a widening round stops"})
     search_smooth_residual: bool = field(default=True, metadata={"help": "search: keep only the smooth part (search_smooth_basis polynomials in time, 0 at t0) of the planner step's change to each anchor / parent"})
-    search_perturb_shrink: float = field(default=0.7, metadata={"help": "search: round r > 0 perturbs with the speed and lateral ranges' distance from no change x this ** (r - 1) (shrinking scales)"})
+    search_perturb_shrink: float = field(default=0.8, metadata={"help": "search: round r > 0 perturbs with the speed and lateral ranges' distance from no change x this ** (r - 1) (shrinking scales)"})
     search_lateral_acc: float = field(default=2.5, metadata={"help": "search: cap each parent's speed scale so its peak lateral acceleration stays within this, m/s^2 (0: no cap)"})
     search_keep_speed: bool = field(default=True, metadata={"help": "search: move every denoised sample along its own path back to its anchor's / parent's distance travelled at each waypoint (before the projection)"})
+    search_residual_scale: float = field(default=1.0, metadata={"help": "search: keep this fraction of the planner step's change to each anchor / parent (after search_smooth_residual), 0..1"})
     anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
     anchor_speed_fractions: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8, 1.0], metadata={"help": "search: anchor target speeds as fractions of the speed limit (fallback 15 m/s)"})
     anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
+    anchor_human_path: bool = field(default=True, metadata={"help": "search: also anchor on the human GT's own path (its line through the lane) x every speed profile"})
+    anchor_blend_s: float = field(default=6.0, metadata={"help": "search: the ego's lateral offset from an anchor path fades out over this many seconds (smoothstep; longer: gentler re-centring)"})
     anchor_max_lateral_acc: float = field(default=0.0, metadata={"help": "search: keep only anchors whose peak lateral acceleration (2 Hz) is within this, m/s^2, where any is; 0: all"})
     anchor_min_travel: float = field(default=0.9, metadata={"help": "search: keep only anchors (PDM-Closed's included) that travel in 4 s at least this fraction of what PDM-Closed's EP reference travels (where that is over EP's 5 m floor and any anchor does); 0: all"})
 
@@ -89,7 +92,13 @@ def _search_settings(config: ExpandConfig) -> SearchSettings:
                           config.search_scene_budget, config.search_smooth_basis, tuple(config.search_speed_range),
                           config.search_perturb_lateral, config.search_project, config.search_pass_bar,
                           config.search_keep_speed, config.search_smooth_residual,
-                          config.search_perturb_shrink, config.search_lateral_acc)
+                          config.search_perturb_shrink, config.search_lateral_acc, config.search_residual_scale)
+
+
+def _anchor_settings(config: ExpandConfig) -> AnchorSettings:
+    """The search sampler's anchor options from the stage options (raises ValueError on bad ones)."""
+    return AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales),
+                          config.anchor_min_travel, config.anchor_max_lateral_acc, config.anchor_human_path, config.anchor_blend_s)
 
 
 @functools.lru_cache(maxsize=4)
@@ -149,6 +158,7 @@ class ExpandStage(Stage):
         if config.sampler not in SAMPLERS:
             raise ValueError(f"expand: sampler {config.sampler!r}; expected one of {SAMPLERS}")
         _search_settings(config)  # validates the search options
+        _anchor_settings(config)
         if config.precision not in PRECISIONS:
             raise ValueError(f"expand: precision {config.precision!r}; expected one of {PRECISIONS}")
         tasks = super().plan(config, ctx)
@@ -248,8 +258,7 @@ class ExpandStage(Stage):
         if not hasattr(planner, "refine_features"):
             raise TypeError(f"expand: --sampler search needs a planner with features() and refine_features() (got {type(planner).__name__}; use --sampler ddim)")
         settings = _search_settings(config)
-        anchors = AnchorSettings(tuple(config.anchor_offsets), tuple(config.anchor_speed_fractions), tuple(config.anchor_human_scales),
-                                 config.anchor_min_travel, config.anchor_max_lateral_acc)
+        anchors = _anchor_settings(config)
         groups, infeasible, failed = build_groups(scenes, challenging, config.k > 0, config.inter_intents if config.k_inter else [],
                                                   anchors, SCORER_CONFIG, settings)
         failures += [Failure(source=source, error=error, scene=token, field="scene") for token, error in failed]

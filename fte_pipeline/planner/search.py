@@ -4,7 +4,9 @@ Per (scene, intent) group:
 
 * anchors: PDM-Closed's own 15 proposals on the intent's route
   (:func:`~fte_pipeline.planner.anchors.pdm_closed_anchors`) first, then the map anchors of
-  :func:`~fte_pipeline.planner.anchors.build_anchors` (speed targets from the route's speed limit); only
+  :func:`~fte_pipeline.planner.anchors.build_anchors` (speed targets from the route's speed limit; with
+  ``AnchorSettings.human_path`` also along the human's own path, and the ego's offset from each path faded
+  out over ``AnchorSettings.blend_s`` seconds); only
   those that can reach the ego-progress bar are kept (``AnchorSettings.min_travel``: an anchor travelling in
   4 s less than that fraction of what PDM-Closed's EP reference travels,
   :func:`~fte_pipeline.planner.anchors.reference_travel`, cannot pass; skipped where the reference is under
@@ -21,7 +23,7 @@ Per (scene, intent) group:
 * smooth planner step (``smooth_residual``): of the planner's change to each anchor / parent only its
   projection onto the same ``smooth_basis`` polynomials of time (zero at t0,
   :func:`~fte_pipeline.planner.interface.polynomial_projection`) is kept, so the step cannot add
-  per-waypoint jitter;
+  per-waypoint jitter, scaled by ``residual_scale`` (1: the whole smooth step);
 * speed kept (``keep_speed``): every denoised sample is then moved along its own path so that it has
   travelled, by every waypoint, what its anchor / perturbed parent travelled
   (:func:`~fte_pipeline.planner.anchors.retime`): the planner step shapes the path but no longer slows the
@@ -68,9 +70,9 @@ import numpy as np
 
 from fte_pipeline.geometry.distance import pairwise_distance
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS, agrees
+from fte_pipeline.geometry.kinematics import lateral_acceleration
 from fte_pipeline.planner.anchors import (
-    Anchors, arc_lengths, build_anchors, comfortable_speed_scale, lateral_acceleration, pdm_closed_anchors, perturb, reference_travel,
-    retime,
+    BLEND_S, Anchors, arc_lengths, build_anchors, comfortable_speed_scale, pdm_closed_anchors, perturb, reference_travel, retime,
 )
 from fte_pipeline.planner.interface import polynomial_projection
 from fte_pipeline.scene.datatypes import Scene
@@ -100,8 +102,9 @@ class SearchSettings:
     pass_bar: float = 0.95
     keep_speed: bool = True
     smooth_residual: bool = True
-    perturb_shrink: float = 0.7
+    perturb_shrink: float = 0.8
     lateral_acc: float = 2.5
+    residual_scale: float = 1.0
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
@@ -112,8 +115,8 @@ class SearchSettings:
         lo, hi = self.speed_range
         if self.scene_budget < 1 or not 0 <= self.smooth_basis <= 8 or not 0.5 <= lo <= hi <= 2.0 or self.perturb_lateral < 0:
             raise ValueError("search: scene budget must be >= 1, smooth basis 0..8, speed range lo <= hi within [0.5, 2], lateral >= 0")
-        if not 0.0 < self.perturb_shrink <= 1.0 or self.lateral_acc < 0:
-            raise ValueError("search: perturb_shrink must be in (0, 1] and lateral_acc >= 0")
+        if not 0.0 < self.perturb_shrink <= 1.0 or self.lateral_acc < 0 or not 0.0 <= self.residual_scale <= 1.0:
+            raise ValueError("search: perturb_shrink must be in (0, 1], lateral_acc >= 0 and residual_scale in [0, 1]")
 
 
 def group_budget(settings: SearchSettings, groups_in_scene: int) -> int:
@@ -307,7 +310,9 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             padded[j, : len(x)], padded[j, len(x) :] = x, x[:1]
         out = planner.refine_features(sub, padded, start, scale, seeds, settings.smooth_basis)
         if settings.smooth_residual and settings.smooth_basis:
-            out = padded + np.einsum("ij,bkjc->bkic", polynomial_projection(settings.smooth_basis), out - padded)
+            out = padded + settings.residual_scale * np.einsum("ij,bkjc->bkic", polynomial_projection(settings.smooth_basis), out - padded)
+        elif settings.residual_scale != 1.0:
+            out = padded + settings.residual_scale * (out - padded)
         if settings.keep_speed:
             out = retime(out.reshape(-1, 8, 3), padded.reshape(-1, 8, 3)).reshape(out.shape)
         for j, b in enumerate(active):
@@ -326,7 +331,8 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
 
 @dataclass(frozen=True)
 class AnchorSettings:
-    """Anchor options (:func:`~fte_pipeline.planner.anchors.build_anchors`), and the filters of
+    """Anchor options (:func:`~fte_pipeline.planner.anchors.build_anchors`: offsets, speed profiles, the human
+    path and the blend time of the ego's offset, s), and the filters of
     :func:`build_groups`: ``min_travel`` (fraction of PDM-Closed's EP reference travel, 0: off) and
     ``max_lateral_acc`` (m/s^2, 0: off)."""
 
@@ -335,6 +341,12 @@ class AnchorSettings:
     human_scales: tuple[float, ...] = (0.8, 1.0, 1.2)
     min_travel: float = 0.9
     max_lateral_acc: float = 0.0
+    human_path: bool = True
+    blend_s: float = BLEND_S
+
+    def __post_init__(self) -> None:
+        if not self.blend_s > 0:
+            raise ValueError(f"search: anchor blend_s must be > 0 seconds, got {self.blend_s}")
 
 
 def build_groups(
@@ -383,7 +395,8 @@ def build_groups(
             except Exception as exc:
                 failed.append((scene.token, f"{type(exc).__name__}: {exc}"))
                 continue
-            own_anchors = build_anchors(scene, route, list(anchors.offsets), list(anchors.speed_fractions), list(anchors.human_scales), limit)
+            own_anchors = build_anchors(scene, route, list(anchors.offsets), list(anchors.speed_fractions), list(anchors.human_scales), limit,
+                                        anchors.human_path, anchors.blend_s)
             a = Anchors(np.concatenate([pdm.poses, own_anchors.poses]), pdm.names + own_anchors.names)
             first = len(pdm.names)
             ok = np.ones(len(a.names), dtype=bool)

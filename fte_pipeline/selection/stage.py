@@ -9,7 +9,12 @@ show its intent, :mod:`fte_pipeline.geometry.intent`: an inter-intent row must s
 scored under; an intra-intent row the scene's command or, where the logged command and the human disagree, the
 maneuver the human GT's own end pose shows), ``unsafe_pdms``, ``below_human``,
 ``near_human``, ``near_selected:<candidate_id>``, ``cap``.
-Greedy order within a scene: score descending, then ``candidate_id`` ascending.
+Greedy order within a scene: score descending, then (``tie_break: lateral_acc``, the default) the smoother of
+equal-score candidates first, by RMS lateral acceleration over the 8 steps from t0
+(:func:`~fte_pipeline.geometry.kinematics.rms_lateral_acceleration`), then ``candidate_id`` ascending
+(``tie_break: candidate_id``: score, then ``candidate_id``). Both orders are deterministic and independent of the
+row order; three quarters of the search sampler's passing samples tie at PDMS 1.0, so without the comfort key the
+greedy 1 m diversity pass keeps whichever sideways-moving sample has the lowest id.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import pyarrow.parquet as pq
 
 from fte_pipeline.geometry.distance import DISTANCES
 from fte_pipeline.geometry.intent import agrees, geometric_intent
+from fte_pipeline.geometry.kinematics import rms_lateral_acceleration
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.selection.diversity import greedy_diverse
@@ -35,6 +41,7 @@ INVALID = "invalid"
 WRONG_GEOMETRY = "intent_geometry"
 SCORE_COLUMNS = ("pdms", "epdms")
 REQUIRED_COLUMNS = ("token", "candidate_id", "kind", "poses")
+TIE_BREAKS = ("candidate_id", "lateral_acc")
 
 
 @dataclass
@@ -48,6 +55,13 @@ class SelectConfig:
     distance: str = field(default="ade", metadata={"help": "trajectory distance for diversity: ade, fde or max (metres, xy)"})
     margin: float = field(default=1.0, metadata={"help": "metres; candidates within this distance of the GT or a kept one are pruned"})
     max_per_scene: int = field(default=0, metadata={"help": "keep at most this many candidates per scene (0 = no cap)"})
+    tie_break: str = field(
+        default="lateral_acc",
+        metadata={
+            "help": "order of equal-score candidates in the greedy pass: candidate_id (ascending), or lateral_acc (the "
+            "smoother first: RMS lateral acceleration over the 8 steps, geometry/kinematics.py, then candidate_id)"
+        },
+    )
     intent_geometry: bool = field(
         default=True,
         metadata={
@@ -61,6 +75,8 @@ class SelectConfig:
             raise ValueError(f"select.score must be one of {SCORE_COLUMNS}, got {self.score!r}")
         if self.distance not in DISTANCES:
             raise ValueError(f"select.distance must be one of {DISTANCES}, got {self.distance!r}")
+        if self.tie_break not in TIE_BREAKS:
+            raise ValueError(f"select.tie_break must be one of {TIE_BREAKS}, got {self.tie_break!r}")
         if self.margin < 0 or self.max_per_scene < 0:
             raise ValueError("select.margin and select.max_per_scene must be >= 0")
 
@@ -122,9 +138,13 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
         reasons[wrong] = WRONG_GEOMETRY
 
     safe = np.flatnonzero(valid & (reasons == ""))
-    # greedy order per scene: score descending, then candidate_id ascending
+    # greedy order per scene: score descending, then (tie_break lateral_acc) RMS lateral acceleration ascending,
+    # then candidate_id ascending
     id_arr = np.array(ids, dtype=object)
-    order = safe[np.lexsort((id_arr[safe].astype(str), -scores[safe], tokens[safe].astype(str)))]
+    keys = [id_arr[safe].astype(str)]
+    if config.tie_break == "lateral_acc":
+        keys.append(rms_lateral_acceleration(poses[safe]))
+    order = safe[np.lexsort((*keys, -scores[safe], tokens[safe].astype(str)))]
     scene_of = tokens[order]
     bounds = np.flatnonzero(np.r_[True, scene_of[1:] != scene_of[:-1], True]) if len(order) else np.zeros(1, int)
     for start, stop in zip(bounds[:-1], bounds[1:]):

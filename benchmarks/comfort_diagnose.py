@@ -1,0 +1,188 @@
+"""Where the search sampler's kept samples' lateral acceleration comes from (issue 10, comfort diagnosis).
+
+Runs the search sampler as ``bench_expansion.py`` does (same held-out scenes, checkpoint, options), recording
+every planner call's input (anchors / perturbed parents) and the samples before and after the kinematic
+projection, then prints |lateral acceleration| p50 / p90 / p99 (``bench_expansion._kinematics``: per
+waypoint |v x yaw rate| from the poses' heading, 2 Hz, from t0), m/s^2, split by stage, kind, intent, round,
+parent, speed, waypoint, and kept-vs-human per scene.
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/comfort_diagnose.py --every 4 [--set FIELD=JSON ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import fte_pipeline.planner.search as search_mod  # noqa: E402
+from bench_expansion import _kinematics, held_out, run_sampler  # noqa: E402
+from fte_pipeline.planner.interface import DiffusionPlanner  # noqa: E402
+
+Q = [50, 90, 99]
+
+
+def lat(poses: np.ndarray) -> np.ndarray:
+    """(N, 8) |lateral acceleration| per waypoint, m/s^2 (the benchmark's measure)."""
+    return _kinematics(np.asarray(poses, dtype=np.float64).reshape(-1, 8, 3))[1].reshape(-1, 8)
+
+
+def path_lat(poses: np.ndarray) -> np.ndarray:
+    """(N, 8) the same measure with the heading taken from the xy path (direction of travel) instead of the poses."""
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 8, 3)
+    xy = np.concatenate([np.zeros((len(p), 1, 2)), p[:, :, :2]], axis=1)
+    d = np.diff(xy, axis=1)
+    h = np.unwrap(np.concatenate([np.zeros((len(p), 1)), np.arctan2(d[..., 1], d[..., 0])], axis=1), axis=1)
+    moving = np.linalg.norm(d, axis=2) > 0.1
+    h[:, 1:] = np.where(moving, h[:, 1:], np.concatenate([np.zeros((len(p), 1)), p[:, :, 2]], axis=1)[:, 1:])
+    q = p.copy()
+    q[:, :, 2] = h[:, 1:]
+    return lat(q)
+
+
+def row(label: str, values: np.ndarray, n: int | None = None) -> None:
+    values = np.asarray(values).ravel()
+    if len(values) == 0:
+        print(f"{label:<44} (none)")
+        return
+    print(f"{label:<44} n={n if n is not None else len(values):>7} " + " ".join(f"{x:5.2f}" for x in np.percentile(values, Q)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", default="demo")
+    parser.add_argument("--runs-root", default=str(REPO / "runs"))
+    parser.add_argument("--every", type=int, default=4)
+    parser.add_argument("--select", nargs="*", default=[], metavar="FIELD=JSON",
+                        help="select options other than the stage defaults (both samplers), e.g. tie_break='\"lateral_acc\"' (JSON)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=JSON")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    run = Path(args.runs_root) / args.run
+    scenes, challenging, _ = held_out(run, Path(args.runs_root), "auto")
+    scenes = scenes[:: args.every]
+    challenging &= {s.token for s in scenes}
+    planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
+
+    calls = {"refine_in": [], "refine_out": [], "proj_in": [], "proj_out": [], "proj_token": []}
+    refine, simulate = planner.refine_features, search_mod.simulate_candidates
+
+    def rec_refine(feats, anchors, *a, **kw):
+        out = refine(feats, anchors, *a, **kw)
+        calls["refine_in"].append(np.asarray(anchors).reshape(-1, 8, 3))
+        calls["refine_out"].append(out.reshape(-1, 8, 3))
+        return out
+
+    def rec_simulate(scene, poses, config):
+        out = simulate(scene, poses, config)
+        calls["proj_in"].append(np.asarray(poses))
+        calls["proj_out"].append(out[:, 5::5, :3])
+        calls["proj_token"] += [scene.token] * len(poses)
+        return out
+
+    build = search_mod.build_groups
+
+    def rec_build(*a, **kw):
+        groups, inf, failed = build(*a, **kw)
+        for g in groups:
+            pdm = np.array([n.startswith("pdm") for n in g.anchors.names])
+            calls["anchors_pdm"].append(g.anchors.poses[pdm])
+            calls["anchors_map"].append(g.anchors.poses[~pdm])
+        return groups, inf, failed
+
+    calls["anchors_pdm"], calls["anchors_map"] = [], []
+    import fte_pipeline.planner.expand_stage as es
+    es.build_groups = rec_build
+    planner.refine_features = rec_refine
+    search_mod.simulate_candidates = rec_simulate
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    frame, _, _ = run_sampler("search", planner, scenes, challenging, run, 0, overrides, {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
+    print(f"# {len(scenes)} scenes, {len(challenging)} challenging; |lat acc| m/s^2 p50 p90 p99 (per waypoint)")
+    cand = frame[frame.kind != "human"]
+    kept = cand[cand.selected]
+    human = frame[frame.kind == "human"].set_index("token")
+    P = lambda f: np.stack(f.poses.to_numpy()).reshape(-1, 8, 3)  # noqa: E731
+    hl, kl, cl = lat(P(human)), lat(P(kept)), lat(P(cand))
+    print("## stages (all samples)")
+    row("human", hl)
+    row("all scored samples (after projection)", cl)
+    row("kept", kl)
+    row("kept, heading from xy path", path_lat(P(kept)))
+    row("human, heading from xy path", path_lat(P(human)))
+    r0 = frame[(frame.kind != "human") & (frame["round"] == 0)]
+    pdm = r0[r0.parent.str.startswith("anchor:pdm")]
+    row("round-0 samples from PDM-Closed anchors", lat(P(pdm)))
+    row("round-0 samples from map anchors", lat(P(r0[~r0.parent.str.startswith("anchor:pdm")])))
+    if calls["refine_in"]:
+        rin, rout = np.concatenate(calls["refine_in"]), np.concatenate(calls["refine_out"])
+        row("planner input (anchors / perturbed parents)", lat(rin))
+        row("planner raw output", lat(rout))
+        row("planner raw output, heading from xy", path_lat(rout))
+        from fte_pipeline.planner.interface import polynomial_projection
+        smooth = rin + np.einsum("ij,kjc->kic", polynomial_projection(3), rout - rin)
+        row("smoothed residual (before retime)", lat(smooth))
+        row("smoothed residual, heading from xy", path_lat(smooth))
+        a = np.concatenate(calls["anchors_pdm"])
+        row("anchors: PDM-Closed proposals", lat(a))
+        row("anchors: map", lat(np.concatenate(calls["anchors_map"])))
+    pin, pout = np.concatenate(calls["proj_in"]), np.concatenate(calls["proj_out"])
+    row("projection input (smoothed + retimed)", lat(pin))
+    row("projection output", lat(pout))
+    row("projection input, heading from xy", path_lat(pin))
+    # kept samples: their pre-projection version (match the projected poses within the scene)
+    tok = np.array(calls["proj_token"], dtype=object)
+    pre = []
+    for t, pz in zip(kept.token, P(kept)):
+        idx = np.flatnonzero(tok == t)
+        d = np.abs(pout[idx] - pz).max(axis=(1, 2))
+        pre.append(pin[idx[np.argmin(d)]])
+    pre = np.stack(pre)
+    row("kept, before projection", lat(pre))
+    row("kept, before projection, heading from xy", path_lat(pre))
+    print("## kept split")
+    for name, col in (("kind", kept.kind), ("intent", kept.kind + ":" + kept.intent), ("round", kept["round"].astype(str))):
+        for v in sorted(col.unique()):
+            m = (col == v).to_numpy()
+            row(f"{name}={v}", kl[m], int(m.sum()))
+    par = np.where(kept.parent.str.startswith("anchor:pdm"), "anchor:pdm", np.where(kept.parent.str.startswith("anchor:"), "anchor:map", "child"))
+    for v in sorted(set(par)):
+        row(f"parent={v}", kl[par == v], int((par == v).sum()))
+    # lateral shift: the kept sample's lateral offset from the nearest human-path / straight line? use parent's lateral at 4 s vs parent
+    speed = np.linalg.norm(np.diff(np.concatenate([np.zeros((len(kl), 1, 2)), P(kept)[:, :, :2]], axis=1), axis=1), axis=2) / 0.5
+    for lo, hi in ((0, 3), (3, 8), (8, 12), (12, 16), (16, 40)):
+        m = (speed >= lo) & (speed < hi)
+        row(f"waypoint speed [{lo},{hi}) m/s", kl[m])
+    for w in range(8):
+        row(f"waypoint t={0.5 * (w + 1):.1f} s  kept / human", kl[:, w], None)
+        row("                                   human", hl[:, w])
+    print("## like with like: per kept sample, its scene's human")
+    hmax = human.loc[kept.token]
+    hl_k = lat(P(hmax))
+    row("human of each kept sample's scene", hl_k)
+    straight_h = hl.max(axis=1) < 0.5
+    sh = dict(zip(human.index, straight_h))
+    m = np.array([sh[t] for t in kept.token])
+    row("kept, human drives straight (peak < 0.5)", kl[m], int(m.sum()))
+    row("kept, human turns (peak >= 0.5)", kl[~m], int((~m).sum()))
+    row("humans that drive straight", hl[straight_h], int(straight_h.sum()))
+    row("humans that turn", hl[~straight_h], int((~straight_h).sum()))
+    diff = kl.max(axis=1) - hl_k.max(axis=1)
+    print(f"kept peak - own human's peak: p10/p50/p90 {np.percentile(diff, [10, 50, 90]).round(2).tolist()}; share above human +0.5: {(diff > 0.5).mean():.2f}")
+    # where on the path: lateral offset from the human path at 4 s
+    ends = P(kept)[:, -1, :2] - P(hmax)[:, -1, :2]
+    print(f"kept |end - human end| p50 {np.percentile(np.linalg.norm(ends, axis=1), 50):.2f} m")
+    # how much of the kept lat acc is from samples whose kept-set rivals were smoother: pass pool vs kept
+    ok = (cand.pdms > 0.95) & (cand.pdms >= cand.token.map(human.pdms))
+    row("passing pool (before diversity)", lat(P(cand[ok])))
+    print(f"passing pool pdms == 1.0 share: {(cand[ok].pdms == 1.0).mean():.2f}; kept pdms==1: {(kept.pdms == 1.0).mean():.2f}")
+
+
+if __name__ == "__main__":
+    main()
