@@ -4,7 +4,9 @@ Runs the search sampler as ``bench_expansion.py`` does (same held-out scenes, ch
 every planner call's input (anchors / perturbed parents) and the samples before and after the kinematic
 projection, then prints |lateral acceleration| p50 / p90 / p99 (``bench_expansion._kinematics``: per
 waypoint |v x yaw rate| from the poses' heading, 2 Hz, from t0), m/s^2, split by stage, kind, intent, round,
-parent, speed, waypoint, and kept-vs-human per scene.
+parent (PDM-Closed anchor, map anchor, perturbed child), speed, waypoint, and kept against the human of the
+same scene (scenes whose human drives straight / turns). Whether lateral shifts matter is tested by
+re-running with ``--set search_perturb_lateral=0`` (the shift is not recorded per sample).
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/comfort_diagnose.py --every 4 [--set FIELD=JSON ...]
 """
@@ -154,7 +156,6 @@ def main() -> None:
     par = np.where(kept.parent.str.startswith("anchor:pdm"), "anchor:pdm", np.where(kept.parent.str.startswith("anchor:"), "anchor:map", "child"))
     for v in sorted(set(par)):
         row(f"parent={v}", kl[par == v], int((par == v).sum()))
-    # lateral shift: the kept sample's lateral offset from the nearest human-path / straight line? use parent's lateral at 4 s vs parent
     speed = np.linalg.norm(np.diff(np.concatenate([np.zeros((len(kl), 1, 2)), P(kept)[:, :, :2]], axis=1), axis=1), axis=2) / 0.5
     for lo, hi in ((0, 3), (3, 8), (8, 12), (12, 16), (16, 40)):
         m = (speed >= lo) & (speed < hi)
@@ -163,8 +164,8 @@ def main() -> None:
         row(f"waypoint t={0.5 * (w + 1):.1f} s  kept / human", kl[:, w], None)
         row("                                   human", hl[:, w])
     print("## like with like: per kept sample, its scene's human")
-    hmax = human.loc[kept.token]
-    hl_k = lat(P(hmax))
+    own_human = human.loc[kept.token]
+    hl_k = lat(P(own_human))
     row("human of each kept sample's scene", hl_k)
     straight_h = hl.max(axis=1) < 0.5
     sh = dict(zip(human.index, straight_h))
@@ -175,10 +176,9 @@ def main() -> None:
     row("humans that turn", hl[~straight_h], int((~straight_h).sum()))
     diff = kl.max(axis=1) - hl_k.max(axis=1)
     print(f"kept peak - own human's peak: p10/p50/p90 {np.percentile(diff, [10, 50, 90]).round(2).tolist()}; share above human +0.5: {(diff > 0.5).mean():.2f}")
-    # where on the path: lateral offset from the human path at 4 s
-    ends = P(kept)[:, -1, :2] - P(hmax)[:, -1, :2]
+    ends = P(kept)[:, -1, :2] - P(own_human)[:, -1, :2]
     print(f"kept |end - human end| p50 {np.percentile(np.linalg.norm(ends, axis=1), 50):.2f} m")
-    # how much of the kept lat acc is from samples whose kept-set rivals were smoother: pass pool vs kept
+    # the passing pool the select stage's diversity pass chooses from
     ok = (cand.pdms > 0.95) & (cand.pdms >= cand.token.map(human.pdms))
     row("passing pool (before diversity)", lat(P(cand[ok])))
     print(f"passing pool pdms == 1.0 share: {(cand[ok].pdms == 1.0).mean():.2f}; kept pdms==1: {(kept.pdms == 1.0).mean():.2f}")
