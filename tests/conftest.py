@@ -8,6 +8,16 @@ from navsim_fixtures import NavsimFixture, build_navsim_fixture
 from pipeline_fixtures import run_pipeline
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_scorer_memory():
+    """Each test module starts with an empty in-memory scorer cache: it is keyed by token (a token names one scene),
+    and the fixtures of different modules reuse tokens such as ``"a" * 16`` for different synthetic scenes."""
+    from fte_pipeline.scoring.api import forget_scenes
+
+    forget_scenes()
+    yield
+
+
 @pytest.fixture(scope="session")
 def navsim_fixture(tmp_path_factory) -> NavsimFixture:
     """The NAVSIM / OpenScene fixture tree built once from the bundled nuScenes scenes (tests/navsim_fixtures.py)."""

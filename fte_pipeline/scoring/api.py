@@ -76,6 +76,10 @@ def scene_context(scene: Scene | str, config: ScorerConfig | None = None, cache_
     """The per-scene structures, from memory (LRU), else from the persistent cache ``cache_dir``
     (:mod:`scene_cache`, its baselines installed too), else built from ``scene``.
 
+    Memory is keyed by (token, config), as NAVSIM's metric cache is by token: a token names one scene. A process
+    that gives a token a different scene (re-ingested with other options, a synthetic test scene) must
+    :func:`forget_scenes` it first.
+
     Raises:
         ScoringInputError: unscorable scene.
         KeyError: ``scene`` is a token that is neither in memory nor (current) in ``cache_dir``.
