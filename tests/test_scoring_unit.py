@@ -224,6 +224,46 @@ def test_warmup_scene_reaches_the_kernels_it_names():
     assert warmup() < 60.0
 
 
+def _compiled_signatures() -> dict[str, int]:
+    """How many specialisations each numba kernel of the scoring package holds in this process."""
+    import sys
+
+    from numba.core.registry import CPUDispatcher
+
+    return {f"{name}.{attr}": len(obj.signatures) for name, module in list(sys.modules.items())
+            if name.startswith("fte_pipeline.scoring") for attr, obj in vars(module).items()
+            if isinstance(obj, CPUDispatcher)}
+
+
+def test_warmup_leaves_nothing_to_compile_for_real_scenes(tmp_path):
+    """After the install-time warm-up, scoring a real AV2 scene the ways the score stage, the search sampler and the
+    reward server do (candidates alone, a given reference, a previous frame, by token from the persistent scene
+    cache) adds no kernel specialisation: the first score after a fresh install compiles nothing."""
+    from scoring_fixtures import sample_av2_windows
+
+    from fte_pipeline.scoring import scene_cache
+    from fte_pipeline.scoring.api import forget_scenes, scene_entry, score_columns
+    from fte_pipeline.scoring.warmup import warmup
+
+    scenes = sample_av2_windows(1, 1)
+    if not scenes:
+        pytest.skip("bundled AV2 sample absent")
+    scene = scenes[0]
+    warmup()
+    before = _compiled_signatures()
+    assert before["fte_pipeline.scoring.fused._score_kernel"] >= 1
+    cands = np.stack([scene.ego.future_poses * [f, 1.0, 1.0] for f in (0.8, 1.0, 1.2)])
+    config = ScorerConfig()
+    assert score_columns(scene, cands, config=config)["valid"].all()
+    score_columns(scene, cands, reference=scene.ego.future_poses, config=config)
+    score_columns(scene, cands, config=config, previous_states=simulate_candidates(scene, cands))
+    scene_cache.save(tmp_path, *scene_entry(scene, config), config)
+    forget_scenes([scene.token])
+    assert score_columns(scene.token, cands, config=config, cache_dir=tmp_path)["valid"].all()
+    after = _compiled_signatures()
+    assert {k: v for k, v in after.items() if v != before.get(k, 0)} == {}
+
+
 def test_wrap_equals_python_modulo_bit_for_bit():
     """``simulation._wrap``'s in-range shortcut returns the bits of ``(a + pi) % (2 pi) - pi`` (Python float
     modulo) for in-range, out-of-range, boundary, signed-zero and non-finite angles."""

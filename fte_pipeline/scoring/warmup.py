@@ -3,8 +3,8 @@
 The kernels are ``cache=True``: compiled once, then loaded from ``__pycache__`` (about 0.5 s). ``make install``
 runs this module so that the first score after a fresh install does not pay the compile (~20-45 s on
 2 cores). It scores a synthetic straight road with one car ahead, a cone and a red route lane, with and
-without a previous frame, which reaches every kernel of the scoring path (the fused per-call kernels of
-``scoring/fused.py``, map index, observation, PDM-Closed's compiled lead search and its proposal scoring).
+without a previous frame and with a given EP reference, which reaches every kernel of the scoring path (the fused
+per-call kernels of ``scoring/fused.py``, map index, observation, PDM-Closed's compiled lead search and its proposal scoring).
 """
 
 from __future__ import annotations
@@ -73,8 +73,10 @@ def warmup() -> float:
     t0 = time.perf_counter()
     scene = warmup_scene()
     cands = np.stack([scene.ego.future_poses, scene.ego.future_poses * [1.5, 1.0, 1.0]])
+    score_trajectories(scene, cands, config=ScorerConfig())  # the per-call kernel of the stage, search and server
+    score_trajectories(scene, cands, reference=scene.ego.future_poses, config=ScorerConfig())  # a given EP reference
     previous = simulate_candidates(scene, cands)
-    score_trajectories(scene, cands, config=ScorerConfig(), previous_states=previous)
+    score_trajectories(scene, cands, config=ScorerConfig(), previous_states=previous)  # EC's rollout + columns
     return time.perf_counter() - t0
 
 
