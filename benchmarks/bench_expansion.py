@@ -37,14 +37,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fte_pipeline.geometry.intent import geometric_intent  # noqa: E402
-from fte_pipeline.geometry.kinematics import lateral_acceleration  # noqa: E402
+from fte_pipeline.geometry.kinematics import lateral_acceleration, longitudinal_jerk  # noqa: E402
 from fte_pipeline.planner.expand_stage import ExpandConfig, ExpandStage, _challenging_from_filter  # noqa: E402
 from fte_pipeline.planner.interface import DiffusionPlanner  # noqa: E402
 from fte_pipeline.runner.stage import RunContext  # noqa: E402
@@ -122,10 +121,7 @@ def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], chall
 
 def _kinematics(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """|longitudinal jerk| (m/s^3) and |lateral acceleration| (m/s^2) of (K, 8, 3) trajectories from t0 (2 Hz)."""
-    xy = np.concatenate([np.zeros((len(poses), 1, 2)), poses[:, :, :2]], axis=1)
-    v = np.linalg.norm(np.diff(xy, axis=1), axis=2) / 0.5
-    jerk = np.abs(np.diff(v, n=2, axis=1)) / 0.25
-    return jerk.ravel(), lateral_acceleration(poses).ravel()  # per step |v x yaw rate| from the poses' heading
+    return longitudinal_jerk(poses).ravel(), lateral_acceleration(poses).ravel()  # per step |v x yaw rate| from the poses' heading
 
 
 def figures(name: str, frame: pd.DataFrame, scenes: list[Scene], challenging: set[str], stats: dict) -> str:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fte_pipeline.geometry.kinematics import lateral_acceleration
+from fte_pipeline.geometry.kinematics import lateral_acceleration, steps_from_t0
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
 from fte_pipeline.scoring.api import pdm_closed_references, scene_context
@@ -225,11 +225,8 @@ LATERAL_PEAK_ACC = 10.0 / np.sqrt(3.0)
 def _arc(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(N, 9, 2) positions and (N, 9) unwrapped headings at 0 ... 4 s of (N, 8, 3) ego-frame poses (the ego at
     the origin first), their (N, 8) segment lengths and (N, 9) arc lengths, m."""
-    n = len(poses)
-    xy = np.concatenate([np.zeros((n, 1, 2)), poses[:, :, :2]], axis=1)
-    heading = np.unwrap(np.concatenate([np.zeros((n, 1)), poses[:, :, 2]], axis=1), axis=1)
-    seg = np.linalg.norm(np.diff(xy, axis=1), axis=2)
-    return xy, heading, seg, np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
+    xy, heading, seg = steps_from_t0(poses)
+    return xy, heading, seg, np.concatenate([np.zeros((len(seg), 1)), np.cumsum(seg, axis=1)], axis=1)
 
 
 def along_path(poses: np.ndarray, target: np.ndarray, lateral: np.ndarray | None = None) -> np.ndarray:
