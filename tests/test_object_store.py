@@ -41,6 +41,18 @@ def test_store_primitives(moto_s3, tmp_path):
     assert join_uri("s3://b/runs/", "demo") == "s3://b/runs/demo"
 
 
+def test_local_store_lists_one_object_a_prefix_and_a_missing_path(tmp_path):
+    """A ``file://`` store: a path naming one object lists that object (it used to raise NotADirectoryError)."""
+    (tmp_path / "s" / "d").mkdir(parents=True)
+    (tmp_path / "s" / "a.bin").write_bytes(b"abc")
+    (tmp_path / "s" / "d" / "b.bin").write_bytes(b"de")
+    store = ObjectStore(tmp_path.as_uri())
+    assert store.list_files("s/a.bin") == ["s/a.bin"] and store.listing("s/a.bin")[1] == []
+    assert store.list_files() == store.list_files("s") == ["s/a.bin", "s/d/b.bin"] and store.list_files("nope") == []
+    files, dirs = store.listing("s", recursive=False)
+    assert list(files) == ["s/a.bin"] and files["s/a.bin"][0] == 3 and dirs == ["s/d"]
+
+
 def test_a_live_writer_locks_the_stage(moto_s3, tmp_path, monkeypatch):
     monkeypatch.setenv("FTE_SCRATCH", str(tmp_path / "scratch"))
     run = moto_s3.uri("locked")

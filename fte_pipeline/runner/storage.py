@@ -124,11 +124,8 @@ class ObjectStore:
         return info.size if info.type == pafs.FileType.File else None
 
     def list_files(self, rel: str = "") -> list[str]:
-        """Every file below ``rel`` (recursive), as paths relative to the run, sorted."""
-        base = self.key(rel) if rel else self.root.rstrip("/")
-        selector = pafs.FileSelector(base, recursive=True, allow_not_found=True)
-        prefix = self.root.rstrip("/") + "/"
-        return sorted(i.path[len(prefix):] for i in self.fs.get_file_info(selector) if i.type == pafs.FileType.File)
+        """Every file at or below ``rel`` (recursive), as paths relative to the run, sorted (``listing``'s keys)."""
+        return list(self.listing(rel)[0])
 
     def listing(self, rel: str = "", recursive: bool = True) -> tuple[dict[str, tuple[int, str]], list[str]]:
         """The objects at or below ``rel`` and, when not ``recursive``, the sub-folders directly below it.
@@ -162,8 +159,8 @@ class ObjectStore:
                 dirs += [f"{bucket}/{p['Prefix'].rstrip('/')}"[len(prefix):] for p in page.get("CommonPrefixes", [])]
             return dict(sorted(files.items())), sorted(dirs)
         info = self.fs.get_file_info(base)
-        if info.type == pafs.FileType.File:
-            files[base[len(prefix):]] = (info.size, str(info.mtime_ns))
+        if info.type == pafs.FileType.File:  # ``rel`` names one object: nothing to list below it
+            return {base[len(prefix):]: (info.size, str(info.mtime_ns))}, []
         for i in self.fs.get_file_info(pafs.FileSelector(base, recursive=recursive, allow_not_found=True)):
             if i.type == pafs.FileType.File:
                 files[i.path[len(prefix):]] = (i.size, str(i.mtime_ns))
