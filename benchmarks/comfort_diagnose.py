@@ -25,10 +25,27 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import fte_pipeline.planner.search as search_mod  # noqa: E402
-from bench_expansion import _kinematics, held_out, run_sampler  # noqa: E402
+from bench_expansion import _kinematics, figures, held_out, run_sampler  # noqa: E402
 from fte_pipeline.planner.interface import DiffusionPlanner  # noqa: E402
 
 Q = [50, 90, 99]
+#: a kept sample whose every waypoint lies within this of the human's own path is a speed variant of it, m.
+LATERAL_SAME_M = 0.5
+
+
+def _off_human_path(scene, poses: np.ndarray) -> float:
+    """Largest distance of (8, 3) ``poses``' xy from the human's own path (anchors.human_path; the logged
+    poses where the human stands), m."""
+    from fte_pipeline.planner.anchors import human_path
+
+    line = human_path(scene)
+    if len(line) < 2:
+        line = np.concatenate([np.zeros((1, 3)), np.asarray(scene.ego.future_poses)])
+    a, b = line[:-1, :2], line[1:, :2]
+    ab = b - a
+    q = poses[:, None, :2]
+    u = np.clip(np.einsum("ksc,sc->ks", q - a, ab) / np.maximum(np.einsum("sc,sc->s", ab, ab), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(q - (a + u[..., None] * ab), axis=-1).min(axis=1).max())
 
 
 def lat(poses: np.ndarray) -> np.ndarray:
@@ -70,6 +87,7 @@ def main() -> None:
     run = Path(args.runs_root) / args.run
     scenes, challenging, _ = held_out(run, Path(args.runs_root), "auto")
     scenes = scenes[:: args.every]
+    by_scene = {s.token: s for s in scenes}
     challenging &= {s.token for s in scenes}
     planner = DiffusionPlanner.load(str(run / "train-planner" / "planner.pt"))
 
@@ -105,7 +123,8 @@ def main() -> None:
     planner.refine_features = rec_refine
     search_mod.simulate_candidates = rec_simulate
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-    frame, _, _ = run_sampler("search", planner, scenes, challenging, run, 0, overrides, {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
+    frame, stats, _ = run_sampler("search", planner, scenes, challenging, run, 0, overrides, {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
+    print(figures("search", frame, scenes, challenging, stats))
     print(f"# {len(scenes)} scenes, {len(challenging)} challenging; |lat acc| m/s^2 p50 p90 p99 (per waypoint)")
     cand = frame[frame.kind != "human"]
     kept = cand[cand.selected]
@@ -153,6 +172,33 @@ def main() -> None:
         for v in sorted(col.unique()):
             m = (col == v).to_numpy()
             row(f"{name}={v}", kl[m], int(m.sum()))
+    from fte_pipeline.planner.search import anchor_path_kind
+    parent_of = dict(zip(cand.candidate_id, cand.parent))
+
+    def root(cid: str) -> str:
+        p = parent_of.get(cid, "")
+        while p and not p.startswith("anchor:"):
+            p = parent_of.get(p, "")
+        return anchor_path_kind(p[len("anchor:"):]) if p else "?"
+
+    roots = np.array([root(c) for c in kept.candidate_id])
+    along = set(overrides.get("search_along_path", []))
+    for v in sorted(set(roots)):
+        m = roots == v
+        row(f"root anchor path={v}{' (path kept)' if v in along else ''}", kl[m], int(m.sum()))
+    cand_roots = np.array([root(c) for c in cand.candidate_id])
+    for v in sorted(set(cand_roots)):
+        m = cand_roots == v
+        reason = cand.drop_reason[m].str.replace(r"near_selected:.*", "near_selected", regex=True)
+        print(f"candidates rooted at {v}: {int(m.sum())}, why not kept: {reason.replace('', 'kept').value_counts().to_dict()}")
+    by_id = cand.set_index("candidate_id")
+    for v in sorted(along):
+        m = (cand_roots == v) & cand.drop_reason.str.startswith("near_selected").to_numpy()
+        pruner = cand.drop_reason[m].str.slice(len("near_selected:"))
+        pr = np.array([root(c) for c in pruner])
+        dp = by_id.pdms.reindex(pruner).to_numpy() - cand.pdms[m].to_numpy()
+        print(f"path-kept {v} pruned by a kept sample rooted at: {dict(zip(*np.unique(pr, return_counts=True)))}; "
+              f"pruner's PDMS higher in {(dp > 0).mean():.2f}, equal {(dp == 0).mean():.2f}")
     par = np.where(kept.parent.str.startswith("anchor:pdm"), "anchor:pdm", np.where(kept.parent.str.startswith("anchor:"), "anchor:map", "child"))
     for v in sorted(set(par)):
         row(f"parent={v}", kl[par == v], int((par == v).sum()))
@@ -172,6 +218,17 @@ def main() -> None:
     m = np.array([sh[t] for t in kept.token])
     row("kept, human drives straight (peak < 0.5)", kl[m], int(m.sum()))
     row("kept, human turns (peak >= 0.5)", kl[~m], int((~m).sum()))
+    kept_along = np.isin(roots, list(along))
+    for name, sel in (("straight", m), ("turns", ~m)):
+        row(f"  human {name}: path-kept (root anchor kind)", kl[sel & kept_along], int((sel & kept_along).sum()))
+        row(f"  human {name}: planner-bent (other kinds)", kl[sel & ~kept_along], int((sel & ~kept_along).sum()))
+    # geometry: a kept sample within LATERAL_SAME_M of the human's own path at every waypoint is a speed variant
+    # of the human's line; farther, it is laterally distinct
+    off = np.array([_off_human_path(by_scene[t], pz) for t, pz in zip(kept.token, P(kept))])
+    same = off <= LATERAL_SAME_M
+    for name, sel in (("straight", m), ("turns", ~m)):
+        row(f"  human {name}: on the human's line (<= {LATERAL_SAME_M} m)", kl[sel & same], int((sel & same).sum()))
+        row(f"  human {name}: laterally distinct", kl[sel & ~same], int((sel & ~same).sum()))
     row("humans that drive straight", hl[straight_h], int(straight_h.sum()))
     row("humans that turn", hl[~straight_h], int((~straight_h).sum()))
     diff = kl.max(axis=1) - hl_k.max(axis=1)

@@ -17,8 +17,8 @@ from fte_pipeline.planner.anchors import (
 from fte_pipeline.planner.interface import draw_noise, polynomial_projection, smooth_projection
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod, ddim_timesteps
 from fte_pipeline.planner.search import (
-    AnchorSettings, Anchors, Group, GroupResult, SearchSettings, _anchor_capped, _parents, _perturbations, _round0_anchor_index, build_groups,
-    farthest_point_order, group_budget, round_plan, search,
+    AnchorSettings, Anchors, Group, GroupResult, SearchSettings, _anchor_capped, _parents, _perturbations, _round0_anchor_index, anchor_path_kind,
+    build_groups, farthest_point_order, group_budget, round_plan, search,
 )
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.sources.intent_route import intent_routes, reach_m, scene_with_route
@@ -275,16 +275,16 @@ def test_widening_and_perturbed_parents_keep_the_intent(scenes):
     settings = SearchSettings(round_sizes=(8, 16, 16), noise_scales=(1, 1, 1), start_steps=(4, 4, 4))
     idx = _round0_anchor_index(len(a.names), 8)
     res = GroupResult(a.poses[idx], np.zeros(8, np.int32), np.arange(8, dtype=np.int32), [], np.zeros(8, np.int64), np.zeros(8),
-                      pdms=np.zeros(8))
-    x, names, widened = _parents(g, res, settings, 1, 16, 0)
+                      pdms=np.zeros(8), along=np.zeros(8, dtype=bool))
+    x, names, _, widened = _parents(g, res, settings, 1, 16, 0)
     assert widened and all(n.startswith("anchor:") for n in names) and x.shape == (16, 8, 3)
     assert not set(names[:4]) & {f"anchor:{a.names[j]}" for j in idx}  # the anchors round 0 skipped come first
     assert _parents(g, res, settings, 2, 16, 0)[0] is None  # nothing passed again: stop
     res.pdms = np.array([0.99, 0.2, 0.97, 0.2, 0.2, 0.96, 0.2, 0.2])
-    x, names, widened = _parents(g, res, settings, 1, 16, 0)
+    x, names, _, widened = _parents(g, res, settings, 1, 16, 0)
     assert not widened and set(names) == {f"{scene.token}:straight:r0:{i}" for i in (0, 2, 5)}
     assert agrees(np.full(16, "straight", dtype=object), x[:, -1]).all()
-    again, _, _ = _parents(g, res, settings, 1, 16, 0)
+    again, _, _, _ = _parents(g, res, settings, 1, 16, 0)
     assert np.array_equal(x, again) and not np.array_equal(x, _parents(g, res, settings, 1, 16, 1)[0])
 
 
@@ -362,7 +362,8 @@ def test_search_keeps_only_the_smooth_part_of_the_planner_step(scenes):
     scene = next(s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 30)
     a = build_anchors(scene, scene.route, **OPTS)
     g = Group(scene, "unknown", "intra", scene, a, human_pdms=0.9)
-    settings = dict(round_sizes=(len(a.names),), noise_scales=(1.0,), start_steps=(4,), project=False, keep_speed=False)
+    settings = dict(round_sizes=(len(a.names),), noise_scales=(1.0,), start_steps=(4,), project=False, keep_speed=False,
+                    along_path=())  # no path-kept kinds: every sample takes the planner's step
     smooth, white = (search(_JitterPlanner(), [g], SearchSettings(**settings, smooth_residual=on), 0, ScorerConfig())[0] for on in (True, False))
     p = polynomial_projection(3)
     change = smooth.poses - a.poses
@@ -471,3 +472,57 @@ def _lateral_offset(scene) -> float:
     cl = np.asarray(scene.route.centerline)
     normal = np.array([-np.sin(cl[0, 2]), np.cos(cl[0, 2])])
     return float(-cl[0, :2] @ normal)
+
+
+def _off_path(poses: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """(N,) largest distance, m, of (N, 8, 3) poses' xy from the polyline ``path`` (C, >= 2) (extended straight
+    past its end)."""
+    pts = np.asarray(path, dtype=np.float64)[:, :2]
+    pts = np.concatenate([pts, pts[-1:] + 200.0 * (pts[-1:] - pts[-2:-1]) / np.linalg.norm(pts[-1] - pts[-2])])
+    a, b = pts[:-1], pts[1:]
+    q = poses[:, :, None, :2]
+    u = np.clip(np.einsum("nksc,sc->nks", q - a, b - a) / np.einsum("sc,sc->s", b - a, b - a), 0.0, 1.0)
+    return np.linalg.norm(q - (a + u[..., None] * (b - a)), axis=-1).min(axis=2).max(axis=1)
+
+
+def test_path_kept_anchors_and_their_children_keep_the_path(scenes):
+    """With ``along_path`` ("human"), the planner step moves the samples of the human-path anchors, and of every
+    descendant, only along their parent's path (keep_speed then restores the parent's progress), so without
+    lateral perturbations they stay on the human's line while changing speed; the other anchors' samples
+    still take the planner's lateral step, and with no kinds (the old behaviour) all of them do."""
+    from fte_pipeline.planner.expand_stage import ExpandConfig, _search_settings
+    from fte_pipeline.scoring.config import ScorerConfig
+
+    assert anchor_path_kind("pdm+0.5|f0.8") == "pdm" and anchor_path_kind("route-0.5|v0.6") == "route"
+    assert anchor_path_kind("human|h1.2") == "human" and anchor_path_kind("left-lane|v1") == "left-lane"
+    assert _search_settings(ExpandConfig()).along_path == ("human", "pdm", "route")  # the stage default
+    with pytest.raises(ValueError, match="along_path"):
+        SearchSettings(along_path=("sideways",))
+    scene = next(s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 30)
+    a = build_anchors(scene, scene.route, **OPTS, with_human_path=True)
+    moving = np.linalg.norm(a.poses[:, -1, :2] - a.poses[:, -2, :2], axis=1) > 1.0
+    a = Anchors(a.poses[moving], [n for n, m in zip(a.names, moving) if m])
+    human = np.array([n.startswith("human|") for n in a.names])
+    assert human.sum() >= 3 and (~human).sum() >= 3
+    g = Group(scene, "unknown", "intra", scene, a, human_pdms=0.0)  # every sample passes: rounds 1, 2 have parents
+    n = len(a.names)
+    base = dict(round_sizes=(n, n, n), noise_scales=(1.0, 1.0, 1.0), start_steps=(4, 4, 4), project=False, pass_bar=-1.0,
+                perturb_lateral=0.0)
+    kept, bent = (search(_JitterPlanner(), [g], SearchSettings(**base, along_path=kinds), 0, ScorerConfig())[0] for kinds in (("human",), ()))
+    from fte_pipeline.planner.anchors import human_path
+
+    line = human_path(scene)  # every human-path anchor lies on it
+    r0 = kept.rounds == 0
+    assert np.array_equal(kept.along[r0], human) and not bent.along.any()
+    along_of = {f"{scene.token}:unknown:r{r}:{i}": v for r, i, v in zip(kept.rounds, kept.indices, kept.along)}
+    assert all(along_of[p] == v for p, v in zip(kept.parents[n:], kept.along[n:]))  # children inherit it
+    assert kept.along[~r0].any() and not kept.along[~r0].all()
+    np.testing.assert_allclose(kept.poses[r0 & kept.along], a.poses[human], atol=0.05)  # round 0: the anchor itself
+    assert _off_path(kept.poses[kept.along], line).max() < 0.1  # children too (up to chords): speed changed, path kept
+    assert np.ptp(arc_lengths(kept.poses[kept.along])[:, -1]) > 2.0  # they differ along the path
+    assert _off_path(bent.poses[:n][human], line).max() > 0.2  # without it the planner step bends them
+    others = ~kept.along & r0
+    assert np.abs(kept.poses[others] - a.poses[~human]).max() > 0.1  # others still bent
+    # lateral perturbations still apply to path-kept children (the bounded quintic shift)
+    shifted = search(_JitterPlanner(), [g], SearchSettings(**{**base, "perturb_lateral": 1.5}, along_path=("human",)), 0, ScorerConfig())[0]
+    assert _off_path(shifted.poses[shifted.along & (shifted.rounds > 0)], line).max() > 0.3

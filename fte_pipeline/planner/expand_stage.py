@@ -68,7 +68,7 @@ class ExpandConfig:
     search_start_steps: list[int] = field(default_factory=lambda: [4, 4, 4, 4, 4, 4], metadata={"help": "search: DDIM step index each round noises its anchors / parents to (of 5 steps: 2 t=40, 3 t=20, 4 t=0: one planner denoising step)"})
     search_scene_budget: int = field(default=256, metadata={"help": "search: most scorer calls per scene, split evenly over its (scene, intent) groups"})
     search_smooth_basis: int = field(default=3, metadata={"help": "search: re-noising noise as polynomials of degree 1..this in time (smooth, 0 at t0); 0: white per waypoint"})
-    search_speed_range: list[float] = field(default_factory=lambda: [0.9, 1.3], metadata={"help": "search: rounds > 0 retime each parent along its path by a speed scale uniform in [lo, hi]"})
+    search_speed_range: list[float] = field(default_factory=lambda: [0.8, 1.4], metadata={"help": "search: rounds > 0 retime each parent along its path by a speed scale uniform in [lo, hi]"})
     search_perturb_lateral: float = field(default=1.5, metadata={"help": "search: rounds > 0 shift each parent sideways by up to +- this at 4 s, m"})
     search_project: bool = field(default=True, metadata={"help": "search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it (kinematic projection)"})
     search_pass_bar: float = field(default=0.95, metadata={"help": "search: parents are samples with PDMS above this and >= the human's (the select bar); a group with none after a widening round stops"})
@@ -77,6 +77,7 @@ class ExpandConfig:
     search_lateral_acc: float = field(default=2.5, metadata={"help": "search: cap each parent's speed scale so its peak lateral acceleration stays within this, m/s^2 (0: no cap)"})
     search_keep_speed: bool = field(default=True, metadata={"help": "search: move every denoised sample along its own path back to its anchor's / parent's distance travelled at each waypoint (before the projection)"})
     search_residual_scale: float = field(default=1.0, metadata={"help": "search: keep this fraction of the planner step's change to each anchor / parent (after search_smooth_residual), 0..1"})
+    search_along_path: list[str] = field(default_factory=lambda: ["human", "pdm", "route"], metadata={"help": "search: anchor path kinds (pdm, route, human, left-lane, right-lane) whose samples and all their descendants take the planner step only along their parent's path (no lateral bending; with search_keep_speed the parent's progress is then restored); the perturbations still retime and shift them"})
     anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
     anchor_speed_fractions: list[float] = field(default_factory=lambda: [0.2, 0.4, 0.6, 0.8, 1.0], metadata={"help": "search: anchor target speeds as fractions of the speed limit (fallback 15 m/s)"})
     anchor_human_scales: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2], metadata={"help": "search: anchor speed profiles as scaled copies of the human's"})
@@ -92,7 +93,8 @@ def _search_settings(config: ExpandConfig) -> SearchSettings:
                           config.search_scene_budget, config.search_smooth_basis, tuple(config.search_speed_range),
                           config.search_perturb_lateral, config.search_project, config.search_pass_bar,
                           config.search_keep_speed, config.search_smooth_residual,
-                          config.search_perturb_shrink, config.search_lateral_acc, config.search_residual_scale)
+                          config.search_perturb_shrink, config.search_lateral_acc, config.search_residual_scale,
+                          tuple(config.search_along_path))
 
 
 def _anchor_settings(config: ExpandConfig) -> AnchorSettings:

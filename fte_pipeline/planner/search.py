@@ -24,6 +24,14 @@ Per (scene, intent) group:
   projection onto the same ``smooth_basis`` polynomials of time (zero at t0,
   :func:`~fte_pipeline.planner.interface.polynomial_projection`) is kept, so the step cannot add
   per-waypoint jitter, scaled by ``residual_scale`` (1: the whole smooth step);
+* path-kept samples (``along_path``: anchor path kinds, :func:`anchor_path_kind`): a sample rooted at an
+  anchor of such a kind (the anchor in round 0, every descendant after; ``GroupResult.along``) takes the
+  planner step only along its parent's path: it is placed on that path at the arc lengths the planner's
+  output travels (:func:`~fte_pipeline.planner.anchors.along_path`), so it keeps the path's lateral
+  geometry (the human's own line, PDM-Closed's proposal, the route centerline offsets) instead of the
+  planner's lateral bending, the largest source of the kept samples' lateral acceleration; with
+  ``keep_speed`` its progress is then its parent's too, so the planner step leaves it unchanged and its
+  diversity comes from the perturbations of rounds > 0 (speed along the path, the bounded lateral shift);
 * speed kept (``keep_speed``): every denoised sample is then moved along its own path so that it has
   travelled, by every waypoint, what its anchor / perturbed parent travelled
   (:func:`~fte_pipeline.planner.anchors.retime`): the planner step shapes the path but no longer slows the
@@ -64,6 +72,7 @@ token, intent, r, i), the perturbations of round r index -2, so results are dete
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,13 +81,18 @@ from fte_pipeline.geometry.distance import pairwise_distance
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS, agrees
 from fte_pipeline.geometry.kinematics import lateral_acceleration
 from fte_pipeline.planner.anchors import (
-    BLEND_S, Anchors, arc_lengths, build_anchors, comfortable_speed_scale, pdm_closed_anchors, perturb, reference_travel, retime,
+    BLEND_S, Anchors, along_path, arc_lengths, build_anchors, comfortable_speed_scale, pdm_closed_anchors, perturb, reference_travel, retime,
 )
 from fte_pipeline.planner.interface import polynomial_projection
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scoring.api import score_columns, simulate_candidates
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.sources.intent_route import intent_routes, scene_with_route
+
+
+#: the anchor path kinds (:func:`anchor_path_kind`): PDM-Closed's proposals, the route centerline offsets, the
+#: human's own path and the adjacent lanes.
+PATH_KINDS = ("pdm", "route", "human", "left-lane", "right-lane")
 
 
 @dataclass(frozen=True)
@@ -88,15 +102,16 @@ class SearchSettings:
     are projected through the scorer's tracker, the PDMS bar a sample must pass (above it and >= the human's)
     to become a parent, whether denoised samples keep their anchor's / parent's distance travelled by every
     waypoint, whether only the smooth part of the planner step is kept, the per-round shrink factor of the
-    perturbation ranges and the lateral acceleration (m/s^2, 0: none) that caps a parent's speed scale
-    (see the module docstring)."""
+    perturbation ranges, the lateral acceleration (m/s^2, 0: none) that caps a parent's speed scale, the
+    fraction of the planner step kept and the anchor path kinds (:func:`anchor_path_kind`) whose samples and
+    descendants keep their path (see the module docstring)."""
 
     round_sizes: tuple[int, ...] = (32, 32, 48, 48, 48, 48)
     noise_scales: tuple[float, ...] = (1.2, 1.2, 1.0, 1.0, 1.0, 1.0)
     start_steps: tuple[int, ...] = (4, 4, 4, 4, 4, 4)
     scene_budget: int = 256
     smooth_basis: int = 3
-    speed_range: tuple[float, float] = (0.9, 1.3)
+    speed_range: tuple[float, float] = (0.8, 1.4)
     perturb_lateral: float = 1.5
     project: bool = True
     pass_bar: float = 0.95
@@ -105,6 +120,7 @@ class SearchSettings:
     perturb_shrink: float = 0.8
     lateral_acc: float = 2.5
     residual_scale: float = 1.0
+    along_path: tuple[str, ...] = ("human", "pdm", "route")
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
@@ -117,6 +133,9 @@ class SearchSettings:
             raise ValueError("search: scene budget must be >= 1, smooth basis 0..8, speed range lo <= hi within [0.5, 2], lateral >= 0")
         if not 0.0 < self.perturb_shrink <= 1.0 or self.lateral_acc < 0 or not 0.0 <= self.residual_scale <= 1.0:
             raise ValueError("search: perturb_shrink must be in (0, 1], lateral_acc >= 0 and residual_scale in [0, 1]")
+        unknown = set(self.along_path) - set(PATH_KINDS)
+        if unknown:
+            raise ValueError(f"search: along_path kinds must be among {PATH_KINDS}, got {sorted(unknown)}")
 
 
 def group_budget(settings: SearchSettings, groups_in_scene: int) -> int:
@@ -160,7 +179,7 @@ class Group:
 @dataclass
 class GroupResult:
     """All rounds' samples of a group: (N, 8, 3) ``poses`` and per sample round, index, parent, seed, noise scale,
-    PDMS; ``stopped`` the first round not run because no sample passed (-1: all rounds ran); ``widened`` whether
+    PDMS, whether it is path-kept (``along``: rooted at an ``along_path`` anchor kind); ``stopped`` the first round not run because no sample passed (-1: all rounds ran); ``widened`` whether
     round 1 was a widening round."""
 
     poses: np.ndarray
@@ -170,6 +189,7 @@ class GroupResult:
     seeds: np.ndarray
     scales: np.ndarray
     pdms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    along: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     stopped: int = -1
     widened: bool = False
 
@@ -178,6 +198,12 @@ def search_seed(run_seed: int, token: str, intent: str, round_: int, index: int)
     """A non-negative int64 seed from sha256 of (run seed, token, intent, round, index)."""
     key = f"{int(run_seed)}|{token}|{intent}|search-r{int(round_)}|{int(index)}".encode()
     return int.from_bytes(hashlib.sha256(key).digest()[:8], "little") >> 1
+
+
+def anchor_path_kind(name: str) -> str:
+    """The path kind of an anchor name "<path>|<profile>": the path without its signed offset ("pdm+0.5|f0.8" ->
+    "pdm", "route-0.5|v0.6" -> "route", "human|h1.2" -> "human", "left-lane|v1" -> "left-lane")."""
+    return re.sub(r"[+-][0-9.]+$", "", name.split("|", 1)[0])
 
 
 def candidate_id(token: str, intent: str, round_: int, index: int) -> str:
@@ -251,22 +277,31 @@ def _perturbed(g: Group, settings: SearchSettings, poses: np.ndarray, speed: np.
     return out
 
 
-def _parents(g: Group, res: GroupResult, settings: SearchSettings, r: int, k: int, run_seed: int) -> tuple[np.ndarray | None, list[str], bool]:
-    """(k, 8, 3) parent poses of round r > 0, their names and whether it is a widening round; None: stop."""
+def _along(g: Group, settings: SearchSettings, idx: np.ndarray) -> np.ndarray:
+    """(k,) bool: the anchors ``idx`` of ``g`` whose path kind is one of ``settings.along_path``."""
+    return np.array([anchor_path_kind(g.anchors.names[j]) in settings.along_path for j in idx], dtype=bool)
+
+
+def _parents(g: Group, res: GroupResult, settings: SearchSettings, r: int, k: int,
+             run_seed: int) -> tuple[np.ndarray | None, list[str], np.ndarray, bool]:
+    """(k, 8, 3) parent poses of round r > 0, their names, whether each keeps its path and whether it is a
+    widening round; None: stop."""
     passing = np.flatnonzero(passes(g, res, settings))
     seed = search_seed(run_seed, g.scene.token, g.intent, r, -2)
     if len(passing):
         idx = passing[farthest_point_order(res.poses[passing], res.pdms[passing])][np.arange(k) % len(passing)]
         speed, lateral = _perturbations(settings, seed, k, False, r)
         names = [candidate_id(g.scene.token, g.intent, int(res.rounds[j]), int(res.indices[j])) for j in idx]
-        return _perturbed(g, settings, res.poses[idx], speed, lateral), names, False
+        along = res.along[idx]
+        return _perturbed(g, settings, res.poses[idx], speed, lateral), names, along, False
     if r > 1 or res.widened:
-        return None, [], False
+        return None, [], np.zeros(0, dtype=bool), False
     used = set(_round0_anchor_index(len(g.anchors.names), int((res.rounds == 0).sum()), g.anchors_first).tolist())
     pool = np.array([j for j in range(len(g.anchors.names)) if j not in used] + sorted(used), dtype=np.int64)
     idx = pool[np.arange(k) % len(pool)]
     speed, lateral = _perturbations(settings, seed, k, True, r)
-    return _perturbed(g, settings, g.anchors.poses[idx], speed, lateral), [f"anchor:{g.anchors.names[j]}" for j in idx], True
+    along = _along(g, settings, idx)
+    return _perturbed(g, settings, g.anchors.poses[idx], speed, lateral), [f"anchor:{g.anchors.names[j]}" for j in idx], along, True
 
 
 def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int, scorer_config: ScorerConfig) -> list[GroupResult]:
@@ -282,7 +317,7 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
                            np.zeros(0)) for _ in groups]
     plans = [_anchor_capped(round_plan(settings, g.budget or sum(settings.round_sizes)), len(g.anchors.names)) for g in groups]
     for r, (scale, start) in enumerate(zip(settings.noise_scales, settings.start_steps)):
-        active, parents_x, parent_names = [], [], []
+        active, parents_x, parent_names, alongs = [], [], [], []
         for b, (g, res) in enumerate(zip(groups, results)):
             k = plans[b][r]
             if res.stopped >= 0 or k == 0:
@@ -290,8 +325,9 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             if r == 0:
                 idx = _round0_anchor_index(len(g.anchors.names), k, g.anchors_first)
                 x, names = g.anchors.poses[idx], [f"anchor:{g.anchors.names[j]}" for j in idx]
+                along = _along(g, settings, idx)
             else:
-                x, names, widened = _parents(g, res, settings, r, k, run_seed)
+                x, names, along, widened = _parents(g, res, settings, r, k, run_seed)
                 if x is None:
                     res.stopped = r
                     continue
@@ -299,13 +335,16 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             active.append(b)
             parents_x.append(x)
             parent_names.append(names)
+            alongs.append(along)
         if not active:
             continue
         width = max(len(x) for x in parents_x)
         sub = {key: v[active] for key, v in feats.items()} if len(active) < len(groups) else feats
         seeds = np.zeros((len(active), width), dtype=np.int64)
         padded = np.zeros((len(active), width, 8, 3))
+        locked = np.zeros((len(active), width), dtype=bool)
         for j, (b, x) in enumerate(zip(active, parents_x)):
+            locked[j, : len(x)] = alongs[j]
             seeds[j, : len(x)] = [search_seed(run_seed, groups[b].scene.token, groups[b].intent, r, i) for i in range(len(x))]
             padded[j, : len(x)], padded[j, len(x) :] = x, x[:1]
         out = planner.refine_features(sub, padded, start, scale, seeds, settings.smooth_basis)
@@ -313,6 +352,8 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             out = padded + settings.residual_scale * np.einsum("ij,bkjc->bkic", polynomial_projection(settings.smooth_basis), out - padded)
         elif settings.residual_scale != 1.0:
             out = padded + settings.residual_scale * (out - padded)
+        if locked.any():  # path-kept samples: only the planner step's progress along the parent's path
+            out[locked] = along_path(padded[locked], arc_lengths(out[locked]))
         if settings.keep_speed:
             out = retime(out.reshape(-1, 8, 3), padded.reshape(-1, 8, 3)).reshape(out.shape)
         for j, b in enumerate(active):
@@ -326,6 +367,7 @@ def search(planner, groups: list[Group], settings: SearchSettings, run_seed: int
             res.seeds = np.concatenate([res.seeds, seeds[j, :k]])
             res.scales = np.concatenate([res.scales, np.full(k, float(scale))])
             res.pdms = np.concatenate([res.pdms, pdms])
+            res.along = np.concatenate([res.along, alongs[j]])
     return results
 
 
