@@ -5,7 +5,9 @@ every planner call's input (anchors / perturbed parents) and the samples before 
 projection, then prints |lateral acceleration| p50 / p90 / p99 (``bench_expansion._kinematics``: per
 waypoint |v x yaw rate| from the poses' heading, 2 Hz, from t0), m/s^2, split by stage, kind, intent, round,
 parent (PDM-Closed anchor, map anchor, perturbed child), speed, waypoint, and kept against the human of the
-same scene (scenes whose human drives straight / turns). Whether lateral shifts matter is tested by
+same scene (scenes whose human drives straight / turns); the kept set's composition by root anchor path kind
+(path-kept or not, ``search_along_path``) and by geometry (on the human's own line within
+:data:`LATERAL_SAME_M`, or laterally distinct), and why candidates of each root kind were not kept. Whether lateral shifts matter is tested by
 re-running with ``--set search_perturb_lateral=0`` (the shift is not recorded per sample).
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/comfort_diagnose.py --every 4 [--set FIELD=JSON ...]
@@ -26,7 +28,10 @@ sys.path.insert(0, str(REPO))
 
 import fte_pipeline.planner.search as search_mod  # noqa: E402
 from bench_expansion import _kinematics, figures, held_out, run_sampler  # noqa: E402
+from fte_pipeline.planner.anchors import human_path  # noqa: E402
+from fte_pipeline.planner.expand_stage import ExpandConfig  # noqa: E402
 from fte_pipeline.planner.interface import DiffusionPlanner  # noqa: E402
+from fte_pipeline.planner.search import anchor_path_kind  # noqa: E402
 
 Q = [50, 90, 99]
 #: a kept sample whose every waypoint lies within this of the human's own path is a speed variant of it, m.
@@ -36,8 +41,6 @@ LATERAL_SAME_M = 0.5
 def _off_human_path(scene, poses: np.ndarray) -> float:
     """Largest distance of (8, 3) ``poses``' xy from the human's own path (anchors.human_path; the logged
     poses where the human stands), m."""
-    from fte_pipeline.planner.anchors import human_path
-
     line = human_path(scene)
     if len(line) < 2:
         line = np.concatenate([np.zeros((1, 3)), np.asarray(scene.ego.future_poses)])
@@ -172,7 +175,6 @@ def main() -> None:
         for v in sorted(col.unique()):
             m = (col == v).to_numpy()
             row(f"{name}={v}", kl[m], int(m.sum()))
-    from fte_pipeline.planner.search import anchor_path_kind
     parent_of = dict(zip(cand.candidate_id, cand.parent))
 
     def root(cid: str) -> str:
@@ -182,7 +184,7 @@ def main() -> None:
         return anchor_path_kind(p[len("anchor:"):]) if p else "?"
 
     roots = np.array([root(c) for c in kept.candidate_id])
-    along = set(overrides.get("search_along_path", []))
+    along = set(overrides.get("search_along_path", ExpandConfig().search_along_path))
     for v in sorted(set(roots)):
         m = roots == v
         row(f"root anchor path={v}{' (path kept)' if v in along else ''}", kl[m], int(m.sum()))
