@@ -25,7 +25,7 @@ import numpy as np
 from fte_pipeline.scoring import ego_geometry
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext
-from fte_pipeline.scoring.map_index import PolygonIndex, _any_kernel, _any_of_kernel, _beyond_kernel, _pip, _project_kernel
+from fte_pipeline.scoring.map_index import PolygonIndex, _any_kernel, _any_of_kernel, _beyond_point, _pip, _project_kernel
 from fte_pipeline.scoring.metrics import comfort
 from fte_pipeline.scoring.metrics.collision import chunk_windows, nc_kernel, ttc_kernel, ttc_windows
 from fte_pipeline.scoring.observation import Observation
@@ -320,10 +320,14 @@ def _ring_meets_box(box, j, red) -> bool:
 
 
 @numba.njit(cache=True)
-def _center_steps(coords, r, dist):
-    """Distances (T,) the box centre of rollout r moves into each step (0 at step 0), for :func:`_ddc`."""
+def _center_steps(coords, oncoming, r, dist):
+    """Distances (T,) the box centre of rollout r moves into each step (0 at step 0), for :func:`_ddc`: computed
+    only at the ``oncoming`` steps, the only ones :func:`_ddc` counts (0 elsewhere)."""
     dist[0] = 0.0
     for t in range(1, coords.shape[1]):
+        if not oncoming[r, t]:
+            dist[t] = 0.0
+            continue
         dist[t] = math.hypot(coords[r, t, _CENTER, 0] - coords[r, t - 1, _CENTER, 0],
                              coords[r, t, _CENTER, 1] - coords[r, t - 1, _CENTER, 1])
 
@@ -420,7 +424,6 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
     bbox_r, active, n_rings = ring_meta
     box = np.empty((4, 2))
     pl = centerline
-    far = _beyond_kernel(center, pl[0], pl[2], pl[3], pl[4], pl[5], pl[6], pl[7], pl[8])
     ends = np.empty((2, 2))
     n_hist = history.shape[0]
     seq = np.empty((n_hist + t_n, NUM_STATE))
@@ -433,18 +436,21 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
         for t in range(t_n):
             ok = ok and not non_drivable[r, t]
         raw[DAC, r] = 1.0 if ok else 0.0
-        _center_steps(coords, r, dist)
+        _center_steps(coords, oncoming, r, dist)
         raw[DDC, r] = _ddc(dist, oncoming, center_int, r, True, horizon, comply, violate, step, csum)
         raw[DDC_V1, r] = _ddc(dist, oncoming, center_int, r, False, horizon, comply, violate, step, csum)
-        # LK: 0 after lk_steps consecutive counted steps beyond the centerline threshold
+        # LK: 0 after lk_steps consecutive counted steps beyond the centerline threshold (a step's distance is
+        # only computed when it counts: outside intersections, until LK is 0)
         run, lk = 0, 1.0
         for t in range(t_n):
             if center_int[r, t]:
                 continue
-            if far[r * t_n + t]:
+            if _beyond_point(coords[r, t, _CENTER, 0], coords[r, t, _CENTER, 1], pl[0], pl[2], pl[3], pl[4], pl[5],
+                             pl[6], pl[7], pl[8]):
                 run += 1
                 if run >= lk_steps:
                     lk = 0.0
+                    break
             else:
                 run = 0
         raw[LK, r] = lk
@@ -531,11 +537,12 @@ def _columns_kernel(raw, ec, ref, ref_v1, human, use_human, weights, threshold, 
 
 
 @numba.njit(cache=True)
-def _score_kernel(ref, velocity, dpsi, cos_ref, sin_ref, start, args, states, raw, ec, refs, use_human, weights,
-                  threshold, out):
-    """:func:`_rollout_raw` (with history) then :func:`_columns_kernel` in one compiled call; ``refs`` (3, RAW + 1) =
-    the HEAD reference's, the v1.1 reference's and the human's :func:`raw_vector`."""
-    _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, True, args, states, raw)
+def _score_kernel(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args, states, raw, ec, refs, use_human,
+                  weights, threshold, out):
+    """:func:`_rollout_raw` then :func:`_columns_kernel` in one compiled call; ``refs`` (3, RAW + 1) = the HEAD
+    reference's, the v1.1 reference's and the human's :func:`raw_vector`. ``use_history`` is an argument, not a
+    literal, so that this call shares :func:`_rollout_raw`'s one specialisation (a literal True compiles a second)."""
+    _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args, states, raw)
     _columns_kernel(raw, ec, refs[0], refs[1], refs[2], use_human, weights, threshold, out)
 
 
@@ -584,7 +591,7 @@ def score_prepared(ctx: SceneContext, reference: np.ndarray, fit_inputs: tuple, 
     raw = np.empty((len(RAW), k))
     out = np.empty((len(COLUMNS), k))
     weights, threshold = _column_constants(config)
-    _score_kernel(reference, velocity, dpsi, cos_ref, sin_ref, ctx.start, kernel_args(ctx, config), states, raw,
+    _score_kernel(reference, velocity, dpsi, cos_ref, sin_ref, ctx.start, True, kernel_args(ctx, config), states, raw,
                   np.full(k, np.nan), refs, use_human, weights, threshold, out)
     return states, raw, out
 

@@ -546,20 +546,25 @@ def _segment_distance(px, py, pts, s) -> tuple[float, float]:
     return math.hypot(px - (ax + t * dx), py - (ay + t * dy)), t
 
 
+@numba.njit(cache=True, inline="always")
+def _beyond_point(x, y, pts, threshold, origin, cell, nx, ny, cell_start, cell_seg) -> bool:
+    """Distance from (x, y) to the polyline > threshold (:meth:`PolylineIndex.beyond` of one point)."""
+    ix = int(np.floor((x - origin[0]) / cell))
+    iy = int(np.floor((y - origin[1]) / cell))
+    if not (0 <= ix < nx and 0 <= iy < ny):
+        return True
+    c = iy * nx + ix
+    for j in range(cell_start[c], cell_start[c + 1]):
+        if _segment_distance(x, y, pts, cell_seg[j])[0] <= threshold:
+            return False
+    return True
+
+
 @numba.njit(cache=True)
 def _beyond_kernel(points, pts, threshold, origin, cell, nx, ny, cell_start, cell_seg) -> np.ndarray:
-    out = np.ones(points.shape[0], dtype=np.bool_)
+    out = np.empty(points.shape[0], dtype=np.bool_)
     for q in range(points.shape[0]):
-        x, y = points[q, 0], points[q, 1]
-        ix = int(np.floor((x - origin[0]) / cell))
-        iy = int(np.floor((y - origin[1]) / cell))
-        if not (0 <= ix < nx and 0 <= iy < ny):
-            continue
-        c = iy * nx + ix
-        for j in range(cell_start[c], cell_start[c + 1]):
-            if _segment_distance(x, y, pts, cell_seg[j])[0] <= threshold:
-                out[q] = False
-                break
+        out[q] = _beyond_point(points[q, 0], points[q, 1], pts, threshold, origin, cell, nx, ny, cell_start, cell_seg)
     return out
 
 
