@@ -251,7 +251,9 @@ def _reference_vectors(scene: Scene | str, ctx: SceneContext, config: ScorerConf
     if reference is not None:
         given = fused.raw_vector(_given_reference(ctx, config, reference))
         human = fused.raw_vector(_baselines(scene, ctx, config, False)["human"]) if config.human_penalty_filter else given
-        return np.stack([given, given, human])
+        vectors = np.stack([given, given, human])
+        vectors.flags.writeable = False  # read-only like the cached ones: one specialisation of the fused kernel
+        return vectors
 
     def make() -> np.ndarray:
         base = _baselines(scene, ctx, config, need_pdm_closed=True)

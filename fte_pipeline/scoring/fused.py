@@ -27,7 +27,7 @@ from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext
 from fte_pipeline.scoring.map_index import PolygonIndex, _any_kernel, _any_of_kernel, _beyond_point, _pip, _project_kernel
 from fte_pipeline.scoring.metrics import comfort
-from fte_pipeline.scoring.metrics.collision import chunk_windows, nc_kernel, ttc_kernel, ttc_windows
+from fte_pipeline.scoring.metrics.collision import chunk_windows, nc_chunk_windows, nc_kernel, ttc_kernel, ttc_windows
 from fte_pipeline.scoring.observation import Observation
 from fte_pipeline.scoring.simulation import (
     AX, AY, HEADING, KNOT_STRIDE, NUM_STATE, YAW_ACCEL, YAW_RATE, _curvature_fit, _hypot, _track_trig,
@@ -51,7 +51,8 @@ _SG_HC = ((8, 2, 0), (15, 2, 1), (5, 3, 2), (5, 2, 1))
 def _observation_args(obs: Observation, last_step: int, config: ScorerConfig) -> tuple:
     win = ttc_windows(obs.centroids, obs.present, obs.radius, last_step, max(config.ttc_future_steps))
     return (obs.corners, obs.centroids, obs.present, obs.radius, obs.is_agent, obs.speed, obs.bounds_lo,
-            obs.bounds_hi, win, chunk_windows(win), len(obs.ids))
+            obs.bounds_hi, win, chunk_windows(win), nc_chunk_windows(obs.centroids, obs.present, obs.radius),
+            len(obs.ids))
 
 
 def _band_layout(coef: np.ndarray, start: np.ndarray) -> tuple:
@@ -406,13 +407,14 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
             ego_speed[r, t] = _hypot(states[r, t, 3], states[r, t, 4])
     # NC / TTC, HEAD then v1.1 observation (shared lazily evaluated multiple-lanes flags)
     for obs, nc_row, ttc_row, last in ((obs2, NC, TTC, last_v2), (obs1, NC_V1, TTC_V1, last_v1)):
-        corners_o, cent, present, radius, is_agent, speed, alo, ahi, win, win_chunk, n_obj = obs
+        corners_o, cent, present, radius, is_agent, speed, alo, ahi, win, win_chunk, nc_chunk, n_obj = obs
         if n_obj == 0:
             raw[nc_row, :] = 1.0
             raw[ttc_row, :] = 1.0
             continue
         raw[nc_row, :] = nc_kernel(states, coords, non_drivable, memo, lanes, corners_o, cent, present, radius, is_agent,
-                                   speed, alo, ahi, stopped_nc, behind, static_score, ego_geometry.CIRCUMRADIUS)
+                                   speed, alo, ahi, nc_chunk, stopped_nc, behind, static_score,
+                                   ego_geometry.CIRCUMRADIUS)
         raw[ttc_row, :] = ttc_kernel(states, ego_speed, cos_psi, sin_psi, coords, non_drivable, rear_int, memo, lanes,
                                      corners_o, cent, present, radius, alo, ahi, win, win_chunk, last, offsets, dt,
                                      stopped_ttc, ahead, behind, ego_geometry.CIRCUMRADIUS)

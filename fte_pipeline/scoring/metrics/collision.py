@@ -96,24 +96,56 @@ def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
     return m
 
 
+#: Extra margin (m) of NC's chunk prefilter: an object is skipped over a chunk only if its boxes are farther than
+#: this beyond the reach of every ego centre of the chunk, so the per-step distance test would skip it too.
+_NC_CHUNK_MARGIN = 1e-6
+
+
+def nc_chunk_windows(cent: np.ndarray, present: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(C, N, 4) per chunk of :data:`TTC_CHUNK` steps (of all the observation's steps) and object: the bounding box
+    of its circumcircles at its present steps of the chunk (NC's prefilter; per scene, independent of the
+    candidates)."""
+    return chunk_windows(ttc_windows(cent, present, radius, present.shape[1] - 1, 0))
+
+
 @numba.njit(cache=True)
 def nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present, radius, is_agent, speed, alo, ahi,
-               stopped, behind_deg, static_score, reach):
+              nc_chunk, stopped, behind_deg, static_score, reach):
+    """(K,) NC; ``nc_chunk`` = :func:`nc_chunk_windows` of the observation: per chunk of steps only the near
+    objects whose chunk window comes within reach of the chunk's ego centres are tried (the others are farther
+    than reach + radius at every step of the chunk, which the per-step test skips)."""
     k, t_n = states.shape[0], states.shape[1]
     n_obj = corners.shape[0]
     out = np.ones(k)
     ignore = np.zeros(n_obj, dtype=np.bool_)
     near = np.empty(n_obj, dtype=np.int64)
+    chunk_near = np.empty(n_obj, dtype=np.int64)
     bumper = np.empty((2, 2))
     seen = np.empty(256, dtype=np.int64)
     counts = np.empty(256, dtype=np.int64)
+    grow = reach + _NC_CHUNK_MARGIN
     for r in range(k):
         ignore[:] = False
         n_near = _near_objects(coords, r, t_n, reach, alo, ahi, near)
+        n_chunk = 0
         for t in range(t_n):
+            if t % TTC_CHUNK == 0:  # the near objects whose chunk windows come within reach, in order
+                bx0, by0, bx1, by1 = np.inf, np.inf, -np.inf, -np.inf
+                for u in range(t, min(t + TTC_CHUNK, t_n)):
+                    cx, cy = coords[r, u, CENTER, 0], coords[r, u, CENTER, 1]
+                    bx0, by0, bx1, by1 = min(bx0, cx), min(by0, cy), max(bx1, cx), max(by1, cy)
+                bx0, by0, bx1, by1 = bx0 - grow, by0 - grow, bx1 + grow, by1 + grow
+                c = t // TTC_CHUNK
+                n_chunk = 0
+                for i in range(n_near):
+                    n = near[i]
+                    if (bx0 <= nc_chunk[c, n, 2] and bx1 >= nc_chunk[c, n, 0] and by0 <= nc_chunk[c, n, 3]
+                            and by1 >= nc_chunk[c, n, 1]):
+                        chunk_near[n_chunk] = n
+                        n_chunk += 1
             ex, ey = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
-            for i in range(n_near):
-                n = near[i]
+            for i in range(n_chunk):
+                n = chunk_near[i]
                 if ignore[n] or not present[n, t]:
                     continue
                 lim = reach + radius[n]
@@ -308,7 +340,8 @@ def no_at_fault_collisions(
         return np.ones(k)
     return nc_kernel(
         states, coords, areas.non_drivable, areas.multi_memo, lanes.arrays(), obs.corners, obs.centroids, obs.present,
-        obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi, config.collision_stopped_speed,
+        obs.radius, obs.is_agent, obs.speed, obs.bounds_lo, obs.bounds_hi,
+        nc_chunk_windows(obs.centroids, obs.present, obs.radius), config.collision_stopped_speed,
         config.behind_angle_deg, config.static_collision_score, _EGO_REACH,
     )
 
