@@ -310,10 +310,20 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
 
 
 @numba.njit(cache=True, inline="always")
+def _grid_coord(v, o, cell) -> int:
+    """``int(floor((v - o) / cell))``, the grid row / column of coordinate v; the division is skipped for the default
+    1 m cell (dividing by 1.0 is exact: same value)."""
+    d = v - o
+    if cell != 1.0:
+        d = d / cell
+    return int(np.floor(d))
+
+
+@numba.njit(cache=True, inline="always")
 def _pip(x, y, p, edges, edge_start, band_start, band_edge, origin, cell, ny) -> bool:
     """Strict containment of (x, y) in polygon p: crossing number over the edges of the point's row band
     (all of p's edges outside the grid rows); a point on an edge is outside."""
-    row = int(np.floor((y - origin[1]) / cell))
+    row = _grid_coord(y, origin[1], cell)
     if 0 <= row < ny:
         key = p * ny + row
         lo, hi = band_start[key], band_start[key + 1]
@@ -339,8 +349,8 @@ def _pairs_kernel(points, edges, edge_start, band_start, band_edge, origin, cell
     n = 0
     for q in range(points.shape[0]):
         x, y = points[q, 0], points[q, 1]
-        ix = int(np.floor((x - origin[0]) / cell))
-        iy = int(np.floor((y - origin[1]) / cell))
+        ix = _grid_coord(x, origin[0], cell)
+        iy = _grid_coord(y, origin[1], cell)
         if 0 <= ix < nx and 0 <= iy < ny:
             c = iy * nx + ix
             for j in range(cell_start[c], cell_start[c + 1]):
@@ -365,8 +375,8 @@ def _any_of_kernel(points, edges, edge_start, band_start, band_edge, origin, cel
     out = np.zeros(points.shape[0], dtype=np.bool_)
     for q in range(points.shape[0]):
         x, y = points[q, 0], points[q, 1]
-        ix = int(np.floor((x - origin[0]) / cell))
-        iy = int(np.floor((y - origin[1]) / cell))
+        ix = _grid_coord(x, origin[0], cell)
+        iy = _grid_coord(y, origin[1], cell)
         if 0 <= ix < nx and 0 <= iy < ny:
             c = iy * nx + ix
             for j in range(cell_start[c], cell_start[c + 1]):
@@ -407,8 +417,8 @@ def box_membership(boxes, q, seen, counts, arrays) -> tuple[int, bool]:
     m = 0
     for k in range(4):
         x, y = boxes[q, k, 0], boxes[q, k, 1]
-        ix = int(np.floor((x - origin[0]) / cell))
-        iy = int(np.floor((y - origin[1]) / cell))
+        ix = _grid_coord(x, origin[0], cell)
+        iy = _grid_coord(y, origin[1], cell)
         if 0 <= ix < nx and 0 <= iy < ny:
             c = iy * nx + ix
             for j in range(cell_start[c], cell_start[c + 1]):
@@ -445,8 +455,8 @@ def _any_kernel(points, edges, edge_start, band_start, band_edge, origin, cell, 
     out = np.zeros(points.shape[0], dtype=np.bool_)
     for q in range(points.shape[0]):
         x, y = points[q, 0], points[q, 1]
-        ix = int(np.floor((x - origin[0]) / cell))
-        iy = int(np.floor((y - origin[1]) / cell))
+        ix = _grid_coord(x, origin[0], cell)
+        iy = _grid_coord(y, origin[1], cell)
         if 0 <= ix < nx and 0 <= iy < ny:
             c = iy * nx + ix
             status = union[c]
@@ -549,8 +559,8 @@ def _segment_distance(px, py, pts, s) -> tuple[float, float]:
 @numba.njit(cache=True, inline="always")
 def _beyond_point(x, y, pts, threshold, origin, cell, nx, ny, cell_start, cell_seg) -> bool:
     """Distance from (x, y) to the polyline > threshold (:meth:`PolylineIndex.beyond` of one point)."""
-    ix = int(np.floor((x - origin[0]) / cell))
-    iy = int(np.floor((y - origin[1]) / cell))
+    ix = _grid_coord(x, origin[0], cell)
+    iy = _grid_coord(y, origin[1], cell)
     if not (0 <= ix < nx and 0 <= iy < ny):
         return True
     c = iy * nx + ix
