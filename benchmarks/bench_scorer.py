@@ -19,8 +19,10 @@ completed ingest and expand, copied to a temporary folder; by default the bundle
 filter, a 1-epoch train-planner and expand with their defaults, built in a temporary run first and not
 timed): rows (candidates + one human row per scene) per second of the stage's shards.
 
-The LAST line is ``traj_per_s=<warm K=64> cold_traj_per_s=<cold K=64> k8_traj_per_s=<warm K=8>
-k1_ms=<warm K=1 ms per call> stage_rows_per_s=<fte score on the demo-sized run> human_pdms_mean=<float>``.
+Before it, the CPU-time rates of the cold and of the warm K = 64 calls are printed (``process_time``: steadier
+than the wall clock when the core is shared). The LAST line is ``traj_per_s=<warm K=64>
+cold_traj_per_s=<cold K=64> k8_traj_per_s=<warm K=8> k1_ms=<warm K=1 ms per call>
+stage_rows_per_s=<fte score on the demo-sized run> human_pdms_mean=<float>``.
 ``traj_per_s`` follows the cost model of the official numbers it is compared with (about 62 ms per
 trajectory *plus* about 0.3 s per scene for the PDM-Closed reference, i.e. NAVSIM's metric cache built once
 per scene): candidate trajectories per second with the per-scene structures (map indices, observation,
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench_scorer: {total} scenes in {len(paths)} shards, K={args.k} candidates/scene, pinned to core {core}")
     full_s, ref_s, score_s, human, rss = [], [], [], [], []
     k8_s, k1_s, frame_s = [], [], []
-    full_cpu = 0.0
+    full_cpu = warm_cpu = 0.0
     skipped: list[str] = []
     done = 0
     for path in paths:
@@ -182,12 +184,14 @@ def main(argv: list[str] | None = None) -> int:
                 t0, c0 = time.perf_counter(), time.process_time()
                 table = score_columns(scene, cands, config=config)  # cold: context + PDM-Closed + scoring
                 t1 = time.perf_counter()
-                full_cpu += time.process_time() - c0
+                c1 = time.process_time()  # the cold call's end, the warm call's start
+                full_cpu += c1 - c0
             except ScoringInputError as exc:
                 skipped.append(f"{scene.token}: {exc}")
                 continue
             score_columns(scene, cands, config=config)  # warm: per-scene structures cached
             t2 = time.perf_counter()
+            warm_cpu += time.process_time() - c1
             score_trajectories(scene, cands, config=config)  # warm, as a DataFrame
             frame_s.append(time.perf_counter() - t2)
             for part, out in ((cands[:8], k8_s), (cands[:1], k1_s)):  # warm RL-server shapes
@@ -223,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     traj_per_s = args.k * done / sum(score_s)
     print(f"end-to-end CPU time: {1e3 * full_cpu / done:.1f} ms per scene -> {args.k * done / full_cpu:.1f} traj per CPU-second "
           f"(wall-clock rate below; they differ when the core is shared)")
+    print(f"warm K={args.k} CPU time: {1e3 * warm_cpu / done:.2f} ms per scene -> {args.k * done / warm_cpu:.1f} traj per "
+          f"CPU-second (traj_per_s below is the same calls' wall clock: lower when the core is shared or the VM slow)")
     print(f"pdm_cache_size={config.pdm_cache_size}")
     build_ms = 1e3 * (sum(full_s) - sum(score_s)) / done
     k8_traj_per_s = 8 * done / sum(k8_s)

@@ -109,3 +109,46 @@ def test_fused_kernel_reaches_red_lights_and_collisions():
         assert (cols[name] < 1.0).any() and (cols[name] == 1.0).any(), name
     for name in ("ep", "ep_v1", "pdms", "epdms"):
         assert len(set(np.round(cols[name], 6))) > 20, name
+
+
+def test_nc_chunk_prefilter_changes_no_result():
+    """NC's chunk prefilter (``collision.nc_chunk_windows``) only skips objects the per-step test skips: NC with
+    the real chunk windows equals NC with windows that let every near object through, per candidate, on real
+    and constructed scenes whose candidates hit (NC < 1) and miss objects; and it does skip objects."""
+    from fte_pipeline.scoring import ego_geometry
+    from fte_pipeline.scoring.metrics.area import ego_areas
+    from fte_pipeline.scoring.metrics.collision import nc_chunk_windows, nc_kernel
+
+    config = ScorerConfig()
+    rng = np.random.default_rng(5)
+    hits = skipped = 0
+    for scene in _constructed_scenes() + sample_av2_windows(6, 3):
+        ctx = scene_context(scene, config)
+        cands = _candidates(scene, 32, rng)[3:]  # the valid rows
+        states = sim.simulate_poses(cands, ctx.start)
+        coords = ego_geometry.ego_coords(states)
+        for obs in (ctx.obs_v2, ctx.obs_v1):
+            if len(obs.ids) == 0:
+                continue
+            windows = nc_chunk_windows(obs.centroids, obs.present, obs.radius)
+            everything = np.empty_like(windows)
+            everything[..., :2], everything[..., 2:] = -np.inf, np.inf
+            got = []
+            for chunk in (windows, everything):
+                areas = ego_areas(ctx, coords, states)  # a fresh lazily filled multiple-lanes memo per run
+                got.append(nc_kernel(states, coords, areas.non_drivable, areas.multi_memo, ctx.lanes.arrays(),
+                                     obs.corners, obs.centroids, obs.present, obs.radius, obs.is_agent, obs.speed,
+                                     obs.bounds_lo, obs.bounds_hi, chunk, config.collision_stopped_speed,
+                                     config.behind_angle_deg, config.static_collision_score,
+                                     ego_geometry.CIRCUMRADIUS))
+            assert np.array_equal(got[0], got[1]), scene.token
+            hits += int((got[0] < 1.0).sum())
+            # (candidate, chunk, object) triples the prefilter rules out: window off the chunk's grown centre box
+            centre = np.pad(coords[:, :, ego_geometry.CENTER], ((0, 0), (0, -coords.shape[1] % 8), (0, 0)), mode="edge")
+            centre = centre.reshape(len(coords), -1, 8, 2)
+            lo = centre.min(axis=2)[:, :, None] - ego_geometry.CIRCUMRADIUS
+            hi = centre.max(axis=2)[:, :, None] + ego_geometry.CIRCUMRADIUS
+            w = windows[None, : lo.shape[1]]
+            off = (lo[..., 0] > w[..., 2]) | (hi[..., 0] < w[..., 0]) | (lo[..., 1] > w[..., 3]) | (hi[..., 1] < w[..., 1])
+            skipped += int((off & np.isfinite(w[..., 0])).sum())
+    assert hits > 0 and skipped > 0
