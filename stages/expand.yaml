@@ -21,14 +21,14 @@ search_noise_scales: [1.2, 1.2, 1.0, 1.0, 1.0, 1.0]  # search: noise scale of ea
 search_start_steps: [4, 4, 4, 4, 4, 4]  # search: DDIM step index each round noises its anchors / parents to (of 5: 2 t=40, 3 t=20, 4 t=0)
 search_scene_budget: 256            # search: most scorer calls per scene, split evenly over its (scene, intent) groups
 search_smooth_basis: 3              # search: re-noising noise as polynomials of degree 1..3 in time (0 at t0); 0: white per waypoint
-search_speed_range: [0.8, 1.4]      # search: rounds > 0 retime each parent along its path by a speed scale in [lo, hi]
+search_speed_range: [0.9, 1.3]      # search: rounds > 0 retime each parent along its path by a speed scale in [lo, hi]
 search_perturb_lateral: 1.5         # search: rounds > 0 shift each parent sideways by up to +- this at 4 s, m (quintic ease-in: zero lateral speed / acceleration at t0, peak lateral acceleration 0.36 x shift m/s^2)
 search_perturb_shrink: 0.8          # search: round r > 0 scales both ranges' distance from no change by this ** (r - 1) (shrinking mutations: later children drift less)
 search_lateral_acc: 2.5             # search: cap each parent's speed scale so its peak lateral acceleration stays within this, m/s^2 (0: no cap; NAVSIM comfort allows 4.89)
 search_smooth_residual: true        # search: keep only the smooth part (search_smooth_basis polynomials in time, 0 at t0) of the planner step's change
 search_keep_speed: true             # search: move each denoised sample along its path back to its anchor's / parent's distance travelled by every waypoint (the planner step slowed them)
 search_residual_scale: 1.0          # search: keep this fraction of the planner step's change to each anchor / parent (after search_smooth_residual), 0..1
-search_along_path: [human, pdm, route]  # search: anchor path kinds (pdm, route, human, left-lane, right-lane) whose samples and descendants take the planner step only along their parent's path (no lateral bending); perturbations still retime and shift them
+search_along_path: []               # search (default none: every sample takes the planner step): anchor path kinds (pdm, route, human, left-lane, right-lane) whose samples and descendants take the planner step only along their parent's path (no lateral bending); perturbations still retime and shift them
 search_project: true                # search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it
 search_pass_bar: 0.95               # search: parents pass PDMS > this and >= the human's; none after a widening round: the group stops
 anchor_offsets: [-0.5, 0.0, 0.5]    # search: lateral offsets of the route-centerline anchor paths, m (left positive)

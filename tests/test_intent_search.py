@@ -495,7 +495,7 @@ def test_path_kept_anchors_and_their_children_keep_the_path(scenes):
 
     assert anchor_path_kind("pdm+0.5|f0.8") == "pdm" and anchor_path_kind("route-0.5|v0.6") == "route"
     assert anchor_path_kind("human|h1.2") == "human" and anchor_path_kind("left-lane|v1") == "left-lane"
-    assert _search_settings(ExpandConfig()).along_path == ("human", "pdm", "route")  # the stage default
+    assert _search_settings(ExpandConfig()).along_path == ()  # the stage default: every sample takes the planner step
     with pytest.raises(ValueError, match="along_path"):
         SearchSettings(along_path=("sideways",))
     scene = next(s for s in scenes if np.linalg.norm(s.ego.future_poses[-1, :2]) > 30)

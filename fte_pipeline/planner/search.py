@@ -111,7 +111,7 @@ class SearchSettings:
     start_steps: tuple[int, ...] = (4, 4, 4, 4, 4, 4)
     scene_budget: int = 256
     smooth_basis: int = 3
-    speed_range: tuple[float, float] = (0.8, 1.4)
+    speed_range: tuple[float, float] = (0.9, 1.3)
     perturb_lateral: float = 1.5
     project: bool = True
     pass_bar: float = 0.95
@@ -120,7 +120,7 @@ class SearchSettings:
     perturb_shrink: float = 0.8
     lateral_acc: float = 2.5
     residual_scale: float = 1.0
-    along_path: tuple[str, ...] = ("human", "pdm", "route")
+    along_path: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
