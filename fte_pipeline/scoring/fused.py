@@ -227,13 +227,15 @@ def _within(x, lo, hi, absolute) -> bool:
 
 
 @numba.njit(cache=True)
-def _comfortable(seq, with_history, lon_f, lat_f, smooth, deriv, yaw_acc, yaw_rate, tmp) -> float:
+def _comfortable(seq, with_history, lon_f, lat_f, smooth, deriv, yaw_acc, yaw_rate, lon_is_smooth, tmp) -> float:
     """v1.1 C (``with_history`` False) or HEAD HC of one (n, 11) state sequence (``comfort.comfort_v1`` /
     ``history_comfort``); the filters are :func:`comfort.savgol_bands` (lon / lat accelerations, the smoothing
-    before the jerk derivative, that derivative, yaw acceleration, yaw rate)."""
+    before the jerk derivative, that derivative, yaw acceleration, yaw rate). ``lon_is_smooth``: ``lon_f`` is
+    ``smooth`` (HEAD's filters), so the smoothed lon acceleration of the lon-jerk check is the lon check's, reused.
+    ``tmp``: (7, >= n) scratch."""
     n = seq.shape[0]
     ax, ay, mag, h = tmp[0, :n], tmp[1, :n], tmp[2, :n], tmp[3, :n]
-    a, b = tmp[4, :n], tmp[5, :n]
+    a, b, lon = tmp[4, :n], tmp[5, :n], tmp[6, :n]
     for i in range(n):
         if with_history:
             ax[i] = seq[i, AX] + ego_geometry.REAR_AXLE_TO_CENTER * seq[i, YAW_RATE] ** 2 \
@@ -249,8 +251,8 @@ def _comfortable(seq, with_history, lon_f, lat_f, smooth, deriv, yaw_acc, yaw_ra
         jumps += np.rint((seq[i, HEADING] - seq[i - 1, HEADING]) / (2 * np.pi))
         h[i] = seq[i, HEADING] - 2 * np.pi * jumps
     inf = np.inf
-    _apply(lon_f, ax, a)
-    if not _within(a, comfort.MIN_LON_ACCEL, comfort.MAX_LON_ACCEL, False):
+    _apply(lon_f, ax, lon)
+    if not _within(lon, comfort.MIN_LON_ACCEL, comfort.MAX_LON_ACCEL, False):
         return 0.0
     _apply(lat_f, ay, a)
     if not _within(a, -inf, comfort.MAX_ABS_LAT_ACCEL, True):
@@ -259,8 +261,11 @@ def _comfortable(seq, with_history, lon_f, lat_f, smooth, deriv, yaw_acc, yaw_ra
     _apply(deriv, a, b)
     if not _within(b, -inf, comfort.MAX_ABS_MAG_JERK, True):
         return 0.0
-    _apply(smooth, ax, a)
-    _apply(deriv, a, b)
+    if lon_is_smooth:
+        _apply(deriv, lon, b)
+    else:
+        _apply(smooth, ax, a)
+        _apply(deriv, a, b)
     if not _within(b, -inf, comfort.MAX_ABS_LON_JERK, True):
         return 0.0
     _apply(yaw_acc, h, a)
@@ -432,7 +437,7 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
     for i in range(n_hist):
         for c in range(NUM_STATE):
             seq[i, c] = history[i, c]
-    tmp = np.empty((6, n_hist + t_n))
+    tmp = np.empty((7, n_hist + t_n))
     for r in range(k):
         ok = True
         for t in range(t_n):
@@ -479,13 +484,13 @@ def _rollout_raw(ref, velocity, dpsi, cos_ref, sin_ref, start, use_history, args
                 break
         raw[TLC, r] = tlc
         raw[C, r] = _comfortable(states[r], False, bands_c[0], bands_c[0], bands_c[1], bands_c[2], bands_c[3],
-                                 bands_c[4], tmp)
+                                 bands_c[4], False, tmp)
         if use_history:
             for i in range(t_n):
                 for c in range(NUM_STATE):
                     seq[n_hist + i, c] = states[r, i, c]
             raw[HC, r] = _comfortable(seq, True, bands_hc[0], bands_hc[0], bands_hc[0], bands_hc[1], bands_hc[2],
-                                      bands_hc[3], tmp)
+                                      bands_hc[3], True, tmp)
         else:
             raw[HC, r] = 1.0
 
