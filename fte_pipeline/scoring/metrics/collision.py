@@ -101,6 +101,19 @@ def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
 _NC_CHUNK_MARGIN = 1e-6
 
 
+@numba.njit(cache=True, inline="always")
+def _objects_meeting_box(bx0, by0, bx1, by1, near, n_near, windows, c, out) -> int:
+    """How many of the objects ``near[:n_near]`` have a window ``windows[c, n]`` = (x0, y0, x1, y1), m, of chunk or
+    step ``c`` that meets the box [bx0, bx1] x [by0, by1]; writes their indices, in ``near``'s order, to ``out``."""
+    n_out = 0
+    for i in range(n_near):
+        n = near[i]
+        if bx0 <= windows[c, n, 2] and bx1 >= windows[c, n, 0] and by0 <= windows[c, n, 3] and by1 >= windows[c, n, 1]:
+            out[n_out] = n
+            n_out += 1
+    return n_out
+
+
 def nc_chunk_windows(cent: np.ndarray, present: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """(C, N, 4) per chunk of :data:`TTC_CHUNK` steps (of all the observation's steps) and object: the bounding box
     of its circumcircles at its present steps of the chunk (NC's prefilter; per scene, independent of the
@@ -135,14 +148,7 @@ def nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present,
                     cx, cy = coords[r, u, CENTER, 0], coords[r, u, CENTER, 1]
                     bx0, by0, bx1, by1 = min(bx0, cx), min(by0, cy), max(bx1, cx), max(by1, cy)
                 bx0, by0, bx1, by1 = bx0 - grow, by0 - grow, bx1 + grow, by1 + grow
-                c = t // TTC_CHUNK
-                n_chunk = 0
-                for i in range(n_near):
-                    n = near[i]
-                    if (bx0 <= nc_chunk[c, n, 2] and bx1 >= nc_chunk[c, n, 0] and by0 <= nc_chunk[c, n, 3]
-                            and by1 >= nc_chunk[c, n, 1]):
-                        chunk_near[n_chunk] = n
-                        n_chunk += 1
+                n_chunk = _objects_meeting_box(bx0, by0, bx1, by1, near, n_near, nc_chunk, t // TTC_CHUNK, chunk_near)
             ex, ey = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
             for i in range(n_chunk):
                 n = chunk_near[i]
@@ -273,14 +279,7 @@ def ttc_kernel(states, speed, cos_h, sin_h, coords, non_drivable, rear_in_inters
                     ux0, uy0, ux1, uy1 = _swept_box(coords, r, u, speed[r, u], cos_h[r, u], sin_h[r, u], f_max, dt,
                                                     reach)
                     bx0, by0, bx1, by1 = min(bx0, ux0), min(by0, uy0), max(bx1, ux1), max(by1, uy1)
-                c = t // TTC_CHUNK
-                n_chunk = 0
-                for i in range(n_near):
-                    n = near[i]
-                    if (bx0 <= win_chunk[c, n, 2] and bx1 >= win_chunk[c, n, 0] and by0 <= win_chunk[c, n, 3]
-                            and by1 >= win_chunk[c, n, 1]):
-                        chunk_near[n_chunk] = n
-                        n_chunk += 1
+                n_chunk = _objects_meeting_box(bx0, by0, bx1, by1, near, n_near, win_chunk, t // TTC_CHUNK, chunk_near)
             x, y, h = states[r, t, 0], states[r, t, 1], states[r, t, 2]
             v = speed[r, t]
             if v < stopped or n_chunk == 0:
@@ -289,12 +288,7 @@ def ttc_kernel(states, speed, cos_h, sin_h, coords, non_drivable, rear_in_inters
             # objects whose window box meets the box swept by the projected ego centre (+ reach) at this t
             cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
             sx0, sy0, sx1, sy1 = _swept_box(coords, r, t, v, ch, sh, f_max, dt, reach)
-            n_cand = 0
-            for i in range(n_chunk):
-                n = chunk_near[i]
-                if sx0 <= win[t, n, 2] and sx1 >= win[t, n, 0] and sy0 <= win[t, n, 3] and sy1 >= win[t, n, 1]:
-                    cand[n_cand] = n
-                    n_cand += 1
+            n_cand = _objects_meeting_box(sx0, sy0, sx1, sy1, chunk_near, n_chunk, win, t, cand)
             if n_cand == 0:
                 continue
             for f in offsets:
