@@ -27,7 +27,11 @@ stage_rows_per_s=<fte score on the demo-sized run> human_pdms_mean=<float>``.
 trajectory *plus* about 0.3 s per scene for the PDM-Closed reference, i.e. NAVSIM's metric cache built once
 per scene): candidate trajectories per second with the per-scene structures (map indices, observation,
 PDM-Closed, human baseline) built. ``cold_traj_per_s`` is the cold end-to-end rate (first sight of a scene,
-everything included), the rate of a single pass over unseen scenes.
+everything included), the rate of a single pass over unseen scenes. The process's first scorer call also
+loads every cached numba kernel from disk (about 0.5 - 0.7 s once per process, whichever scene it scores:
+``benchmarks/first_score.py`` measures it after an install): it is made, timed and printed before the timed
+loop, on the first scene, whose per-scene structures are then dropped (``forget_scenes``), so the per-scene
+rates do not carry it.
 """
 
 from __future__ import annotations
@@ -170,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
 
     total = sum(len(read_scene_tokens(p)) for p in paths)
     print(f"bench_scorer: {total} scenes in {len(paths)} shards, K={args.k} candidates/scene, pinned to core {core}")
+    print(f"process start-up, not in the rates: {1e3 * first_call_s(paths, args, config):.1f} ms for the first scorer call")
     full_s, ref_s, score_s, human, rss = [], [], [], [], []
     k8_s, k1_s, frame_s = [], [], []
     full_cpu = warm_cpu = 0.0
@@ -241,6 +246,23 @@ def main(argv: list[str] | None = None) -> int:
         f"k1_ms={k1_ms:.3f} stage_rows_per_s={stage_rows_per_s:.1f} human_pdms_mean={float(np.mean(human)):.4f}"
     )
     return 0
+
+
+def first_call_s(paths: list[Path], args, config) -> float:
+    """Wall seconds of the process's first ``score_columns`` call (the first scene scorable: cached kernels loaded
+    from disk, its structures built), whose per-scene structures are dropped afterwards."""
+    from fte_pipeline.scoring.api import ScoringInputError, forget_scenes, score_columns
+
+    for path in paths:
+        for scene in read_scenes(path):
+            t0 = time.perf_counter()
+            try:
+                score_columns(scene, perturbed_candidates(scene, args.k, args.seed), config=config)
+            except ScoringInputError:
+                continue
+            forget_scenes([scene.token])
+            return time.perf_counter() - t0
+    return float("nan")
 
 
 def stage_rate(args, scene_paths: list[Path]) -> float:
