@@ -80,14 +80,20 @@ def _angle_deg(x, y, h, cx, cy) -> float:
 
 
 @numba.njit(cache=True, inline="always")
+def _centre_box(coords, r, t_lo, t_hi, margin) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1), m: the bounding box of rollout r's box centres at steps t_lo..t_hi-1, grown by ``margin``."""
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for t in range(t_lo, t_hi):
+        cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
+        x0, y0, x1, y1 = min(x0, cx), min(y0, cy), max(x1, cx), max(y1, cy)
+    return x0 - margin, y0 - margin, x1 + margin, y1 + margin
+
+
+@numba.njit(cache=True, inline="always")
 def _near_objects(coords, r, t_end, margin, alo, ahi, near) -> int:
     """Writes the objects whose swept bounding box comes within ``margin`` of proposal r's box centres over
     steps 0..t_end-1 into ``near``; returns their count."""
-    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
-    for t in range(t_end):
-        cx, cy = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
-        x0, y0, x1, y1 = min(x0, cx), min(y0, cy), max(x1, cx), max(y1, cy)
-    x0, y0, x1, y1 = x0 - margin, y0 - margin, x1 + margin, y1 + margin
+    x0, y0, x1, y1 = _centre_box(coords, r, 0, t_end, margin)
     m = 0
     for n in range(alo.shape[0]):
         if x0 <= ahi[n, 0] and x1 >= alo[n, 0] and y0 <= ahi[n, 1] and y1 >= alo[n, 1]:
@@ -143,11 +149,7 @@ def nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present,
         n_chunk = 0
         for t in range(t_n):
             if t % TTC_CHUNK == 0:  # the near objects whose chunk windows come within reach, in order
-                bx0, by0, bx1, by1 = np.inf, np.inf, -np.inf, -np.inf
-                for u in range(t, min(t + TTC_CHUNK, t_n)):
-                    cx, cy = coords[r, u, CENTER, 0], coords[r, u, CENTER, 1]
-                    bx0, by0, bx1, by1 = min(bx0, cx), min(by0, cy), max(bx1, cx), max(by1, cy)
-                bx0, by0, bx1, by1 = bx0 - grow, by0 - grow, bx1 + grow, by1 + grow
+                bx0, by0, bx1, by1 = _centre_box(coords, r, t, min(t + TTC_CHUNK, t_n), grow)
                 n_chunk = _objects_meeting_box(bx0, by0, bx1, by1, near, n_near, nc_chunk, t // TTC_CHUNK, chunk_near)
             ex, ey = coords[r, t, CENTER, 0], coords[r, t, CENTER, 1]
             for i in range(n_chunk):
