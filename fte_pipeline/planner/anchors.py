@@ -154,13 +154,13 @@ def human_path(scene: Scene) -> np.ndarray:
         return np.zeros((0, 3))
     u = np.linspace(0.0, 1.0, _HERMITE_STEPS, endpoint=False)[None, :, None]  # (1, S, 1)
     p0, p1 = pts[:-1, None, :2], pts[1:, None, :2]
-    m0 = chord[:, None, None] * np.stack([np.cos(pts[:-1, 2]), np.sin(pts[:-1, 2])], axis=1)[:, None]
-    m1 = chord[:, None, None] * np.stack([np.cos(pts[1:, 2]), np.sin(pts[1:, 2])], axis=1)[:, None]
+    tangent = np.stack([np.cos(pts[:, 2]), np.sin(pts[:, 2])], axis=1)  # (9, 2) unit headings
+    m0, m1 = chord[:, None, None] * tangent[:-1, None], chord[:, None, None] * tangent[1:, None]
     xy = (2 * u**3 - 3 * u**2 + 1) * p0 + (u**3 - 2 * u**2 + u) * m0 + (-2 * u**3 + 3 * u**2) * p1 + (u**3 - u**2) * m1
     d = (6 * u**2 - 6 * u) * p0 + (3 * u**2 - 4 * u + 1) * m0 + (-6 * u**2 + 6 * u) * p1 + (3 * u**2 - 2 * u) * m1
     heading = np.where(np.linalg.norm(d, axis=2) > 1e-9, np.arctan2(d[..., 1], d[..., 0]), pts[:-1, None, 2])
     end = pts[-1]
-    tail = end[None, :2] + HUMAN_PATH_EXTEND_M * np.array([[0.0, 0.0], [np.cos(end[2]), np.sin(end[2])]])[1:]
+    tail = end[None, :2] + HUMAN_PATH_EXTEND_M * tangent[-1:]
     line = np.concatenate([np.concatenate([xy.reshape(-1, 2), heading.reshape(-1, 1)], axis=1),
                            end[None], np.concatenate([tail, [[end[2]]]], axis=1)])
     keep = np.r_[True, np.linalg.norm(np.diff(line[:, :2], axis=0), axis=1) > 1e-6]  # no zero-length segments
