@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import atexit
+import functools
+import shutil
+import tempfile
+from pathlib import Path
+
 import pytest
 
 from navsim_fixtures import NavsimFixture, build_navsim_fixture
@@ -71,3 +77,26 @@ def moto_s3():
         else:
             os.environ[key] = value
     s3.stop()
+
+
+@functools.lru_cache(maxsize=1)
+def _shared_tiny() -> tuple[Path, object]:
+    """One tiny Qwen2.5-VL checkpoint (in a temporary folder removed at exit) and its transformers backend for
+    every test module (``tiny_checkpoint`` / ``tiny_backend``)."""
+    from fte_pipeline.vlm.base import get_backend
+    from fte_pipeline.vlm.tiny import build_tiny_qwen2_5_vl
+
+    folder = Path(tempfile.mkdtemp(prefix="tiny-qwen2.5-vl-"))
+    atexit.register(shutil.rmtree, folder, True)
+    path = build_tiny_qwen2_5_vl(folder)
+    return path, get_backend("transformers", model=str(path), device="cpu", batch_size=4)
+
+
+@pytest.fixture
+def tiny_checkpoint() -> Path:
+    return _shared_tiny()[0]
+
+
+@pytest.fixture
+def tiny_backend(tiny_checkpoint):
+    return _shared_tiny()[1]

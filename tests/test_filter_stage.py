@@ -10,7 +10,6 @@ import pytest
 from export_fixtures import write_upstream
 from test_filter_heuristic import road_scene
 from test_vlm_openai import LoopbackServer, request_from_messages
-from test_vlm_transformers import tiny_backend, tiny_checkpoint  # noqa: F401 (fixtures)
 
 from fte_pipeline.filter.parse import parse_answer
 from fte_pipeline.filter.prompt import EXAMPLE_1, EXAMPLE_2, QUESTION

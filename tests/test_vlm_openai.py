@@ -11,7 +11,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Callable
 
 import pytest
-from test_vlm_transformers import image_bytes, sample_requests, tiny_backend, tiny_checkpoint  # noqa: F401 (fixtures)
+from test_vlm_transformers import image_bytes, sample_requests
 
 from fte_pipeline.vlm.base import VLMBackend, VLMRequest, get_backend
 

@@ -2,43 +2,19 @@
 
 from __future__ import annotations
 
-import atexit
-import functools
 import io
 import shutil
-import tempfile
-from pathlib import Path
 
 import pytest
 from PIL import Image
 
 from fte_pipeline.vlm.base import VLMRequest, get_backend
-from fte_pipeline.vlm.tiny import build_tiny_qwen2_5_vl
 
 
 def image_bytes(colour: tuple[int, int, int], size: tuple[int, int] = (64, 48), fmt: str = "JPEG") -> bytes:
     buf = io.BytesIO()
     Image.new("RGB", size, colour).save(buf, format=fmt)
     return buf.getvalue()
-
-
-@functools.lru_cache(maxsize=1)
-def _shared_tiny() -> tuple[Path, object]:
-    """One tiny checkpoint (in a temporary folder removed at exit) and its backend for every test module."""
-    folder = Path(tempfile.mkdtemp(prefix="tiny-qwen2.5-vl-"))
-    atexit.register(shutil.rmtree, folder, True)
-    path = build_tiny_qwen2_5_vl(folder)
-    return path, get_backend("transformers", model=str(path), device="cpu", batch_size=4)
-
-
-@pytest.fixture
-def tiny_checkpoint() -> Path:
-    return _shared_tiny()[0]
-
-
-@pytest.fixture
-def tiny_backend(tiny_checkpoint):
-    return _shared_tiny()[1]
 
 
 def sample_requests() -> list[VLMRequest]:
