@@ -162,6 +162,33 @@ def tables(name: str, frame: pd.DataFrame) -> None:
         q = [50, 90, 99]
         print(f"# {name}: |jerk| m/s^3 p50/p90/p99 kept {np.percentile(kj, q).round(2).tolist()} human {np.percentile(hj, q).round(2).tolist()}; "
               f"|lat acc| m/s^2 kept {np.percentile(kl, q).round(2).tolist()} human {np.percentile(hl, q).round(2).tolist()}")
+        like_with_like(name, frame)
+
+
+#: A scene's human "turns" where its peak |lateral acceleration| over the 8 steps reaches this, m/s^2.
+TURNING_HUMAN = 0.5
+
+
+def like_with_like(name: str, frame: pd.DataFrame) -> None:
+    """Kept samples' |lateral acceleration| p50 / p90 / p99 (m/s^2) beside the humans of the same scenes, split by
+    whether the scene's human drives straight or turns (peak < / >= TURNING_HUMAN), and per (kind, intent)."""
+    q = [50, 90, 99]
+    poses = np.stack(frame.poses.to_numpy()).reshape(-1, 8, 3)
+    lat = lateral_acceleration(poses)
+    is_human = (frame.kind == "human").to_numpy()
+    human_of = dict(zip(frame.token[is_human], np.flatnonzero(is_human)))
+    kept = np.flatnonzero(frame.selected.to_numpy() & ~is_human)
+    turns = {t: lat[i].max() >= TURNING_HUMAN for t, i in human_of.items()}
+    for label, want in (("human drives straight", False), ("human turns", True)):
+        rows = kept[[turns[t] == want for t in frame.token.to_numpy()[kept]]]
+        if not len(rows):
+            continue
+        humans = [human_of[t] for t in sorted(set(frame.token.to_numpy()[rows]))]
+        print(f"# {name}: like with like, scenes where the {label}: {len(rows)} kept |lat acc| "
+              f"{np.percentile(lat[rows], q).round(2).tolist()}, their {len(humans)} humans {np.percentile(lat[humans], q).round(2).tolist()}")
+    sub = frame.iloc[kept]
+    for (kind, intent), rows in sub.groupby(["kind", "intent"]).indices.items():
+        print(f"# {name}: kept {kind} {intent}: {len(rows)} samples, |lat acc| {np.percentile(lat[kept[rows]], q).round(2).tolist()}")
 
 
 def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: Path) -> None:

@@ -27,6 +27,7 @@ search_perturb_shrink: 0.8          # search: round r > 0 scales both ranges' di
 search_lateral_acc: 2.5             # search: cap each parent's speed scale so its peak lateral acceleration stays within this, m/s^2 (0: no cap; NAVSIM comfort allows 4.89)
 search_smooth_residual: true        # search: keep only the smooth part (search_smooth_basis polynomials in time, 0 at t0) of the planner step's change
 search_keep_speed: true             # search: move each denoised sample along its path back to its anchor's / parent's distance travelled by every waypoint (the planner step slowed them)
+search_max_lateral_acc: 4.89        # search: a sample becomes a parent only if its peak |lateral acceleration| over its 8 waypoint steps is within this, m/s^2 (the select bar; 0: none)
 search_residual_scale: 1.0          # search: keep this fraction of the planner step's change to each anchor / parent (after search_smooth_residual), 0..1
 search_along_path: []               # search (default none: every sample takes the planner step): anchor path kinds (pdm, route, human, left-lane, right-lane) whose samples and descendants take the planner step only along their parent's path (no lateral bending); perturbations still retime and shift them
 search_project: true                # search: replace every denoised sample by the scorer's LQR tracker + bicycle rollout of it

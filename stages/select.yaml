@@ -7,4 +7,5 @@ distance: ade                  # ade | fde | max, metres over the xy of the 8 po
 margin: 1.0                    # metres; within-margin candidates of the GT or a kept one are pruned
 tie_break: lateral_acc         # equal-score order in the greedy pass: candidate_id, or lateral_acc (smoother first: RMS lateral acceleration, then candidate_id)
 max_per_scene: 0               # 0 = no cap
+max_lateral_acc: 4.89           # m/s^2; drop a passing candidate whose peak |lateral acceleration| over its 8 waypoint steps exceeds this (NAVSIM's comfort bound; 0 = off)
 intent_geometry: true          # drop candidates whose 4 s end pose shows neither their intent nor (intra) the human GT's maneuver

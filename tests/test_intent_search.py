@@ -18,7 +18,7 @@ from fte_pipeline.planner.interface import draw_noise, polynomial_projection, sm
 from fte_pipeline.planner.schedule import DDIMSampler, cosine_alphas_cumprod, ddim_timesteps
 from fte_pipeline.planner.search import (
     AnchorSettings, Anchors, Group, GroupResult, SearchSettings, _anchor_capped, _parents, _perturbations, _round0_anchor_index, anchor_path_kind,
-    build_groups, farthest_point_order, group_budget, round_plan, search,
+    build_groups, farthest_point_order, group_budget, passes, round_plan, search,
 )
 from fte_pipeline.scoring.api import score_trajectories
 from fte_pipeline.sources.intent_route import intent_routes, reach_m, scene_with_route
@@ -165,6 +165,22 @@ def test_scene_budget_is_never_exceeded():
         SearchSettings(speed_range=(1.3, 1.0))
     with pytest.raises(ValueError):
         SearchSettings(round_sizes=(4, 2))
+
+
+def test_parents_pass_the_comfort_bar():
+    """A sample becomes a parent only under the select stage's bar, comfort included (peak lateral acceleration)."""
+    from types import SimpleNamespace
+
+    t = np.arange(1, 9) * 0.5
+    arcs = []
+    for radius in (10.0, 40.0):  # 9 m/s on a circle: v^2 / r = 8.1 and 2.0 m/s^2
+        phi = 9.0 * t / radius
+        arcs.append(np.stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi)), phi], axis=-1))
+    group = SimpleNamespace(intent="unknown", human_pdms=0.9)
+    result = SimpleNamespace(poses=np.stack(arcs), pdms=np.array([1.0, 1.0]))
+    assert passes(group, result, SearchSettings()).tolist() == [False, True]
+    assert passes(group, result, SearchSettings(max_lateral_acc=0.0)).tolist() == [True, True]
+    assert passes(group, result, SearchSettings(max_lateral_acc=1.5)).tolist() == [False, False]
 
 
 def test_smooth_noise_is_smooth_and_deterministic():

@@ -170,11 +170,12 @@ def test_intent_geometry_inter_and_intra():
         row("intra_like_command", "intra", "left", straight(2.0, 3.0), tok2),  # shows the command: kept
         row("intra_right", "intra", "left", straight(8.0, -3.0), tok2),  # neither: wrong
     ]
-    r = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5))[0])
+    # the fixtures' end headings jump within a step (not a comfort test: the comfort bar is off)
+    r = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5, max_lateral_acc=0.0))[0])
     wrong = {k.split(":", 1)[1] for k, v in r.items() if v == "intent_geometry"}
     assert wrong == {"intra_drift_left", "inter_left_straight", "intra_right"}
     assert r[f"{TOK}:inter_left_ok"] == r[f"{tok2}:intra_like_human"] == r[f"{tok2}:intra_like_command"] == ""
-    off = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5, intent_geometry=False))[0])
+    off = _reasons(select_rows(score_table(rows), SelectConfig(margin=0.5, intent_geometry=False, max_lateral_acc=0.0))[0])
     assert "intent_geometry" not in off.values()
 
 
@@ -205,3 +206,28 @@ def test_tie_break_prefers_the_smoother_candidate():
     assert _reasons(again) == _reasons(smooth)
     with pytest.raises(ValueError, match="tie_break"):
         SelectConfig(tie_break="comfort")
+
+
+def _arc(speed: float, radius: float) -> np.ndarray:
+    """(8, 3) a left turn on a circle of ``radius`` m at constant ``speed`` m/s (lateral acceleration v^2 / r)."""
+    t = np.arange(1, 9) * 0.5
+    phi = speed * t / radius
+    return np.stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi)), phi], axis=-1)
+
+
+def test_comfort_bar_drops_sharp_turns_at_speed():
+    from fte_pipeline.geometry.kinematics import peak_lateral_acceleration
+
+    sharp, gentle = _arc(9.0, 10.0), _arc(9.0, 40.0)  # v^2 / r: 8.1 and 2.0 m/s^2
+    peaks = peak_lateral_acceleration(np.stack([sharp, gentle]))
+    assert peaks[0] > 4.89 > peaks[1]
+    rows = _rows(TOK, 0.9, [("sharp", sharp, 1.0), ("gentle", gentle, 1.0), ("slow", straight(2.0), 0.5)])
+    default, _ = select_rows(score_table(rows), SelectConfig())
+    assert _reasons(default)[f"{TOK}:sharp"] == "uncomfortable" and _reasons(default)[f"{TOK}:gentle"] == ""
+    assert _reasons(default)[f"{TOK}:slow"] == "unsafe_pdms"  # the safety reasons come first
+    tight, _ = select_rows(score_table(rows), SelectConfig(max_lateral_acc=1.5))
+    assert _reasons(tight)[f"{TOK}:gentle"] == "uncomfortable"
+    off, _ = select_rows(score_table(rows), SelectConfig(max_lateral_acc=0.0))
+    assert _reasons(off)[f"{TOK}:sharp"] == "" and _reasons(off)[f"{TOK}:gentle"] == ""
+    with pytest.raises(ValueError, match="max_lateral_acc"):
+        SelectConfig(max_lateral_acc=-1.0)

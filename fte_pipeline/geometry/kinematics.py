@@ -28,6 +28,11 @@ def lateral_acceleration(poses: np.ndarray) -> np.ndarray:
     return np.abs(seg / STEP_S * np.diff(heading, axis=1) / STEP_S)
 
 
+def peak_lateral_acceleration(poses: np.ndarray) -> np.ndarray:
+    """(N,) largest :func:`lateral_acceleration` over the 8 steps, m/s^2."""
+    return lateral_acceleration(poses).max(axis=1)
+
+
 def longitudinal_jerk(poses: np.ndarray) -> np.ndarray:
     """(N, 6) |longitudinal jerk| from the 0.5 s step speeds from t0 (second difference / 0.25 s^2), m/s^3."""
     _, _, seg = steps_from_t0(poses)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fte_pipeline.geometry.kinematics import lateral_acceleration, steps_from_t0
+from fte_pipeline.geometry.kinematics import peak_lateral_acceleration, steps_from_t0
 from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, EGO_FUTURE_TIMES, Route, Scene
 from fte_pipeline.scoring.api import pdm_closed_references, scene_context
@@ -263,7 +263,7 @@ def comfortable_speed_scale(poses: np.ndarray, speed_scale: np.ndarray, lateral_
     scale = np.asarray(speed_scale, dtype=np.float64)
     if lateral_acc <= 0:
         return scale
-    peak = lateral_acceleration(poses).max(axis=1)
+    peak = peak_lateral_acceleration(poses)
     cap = np.sqrt(lateral_acc / np.maximum(peak, 1e-9))
     return np.minimum(scale, np.maximum(cap, np.minimum(scale, 1.0)))
 

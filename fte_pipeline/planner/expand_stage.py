@@ -38,6 +38,7 @@ from fte_pipeline.scene.codec import poses_to_arrow
 from fte_pipeline.scene.datatypes import COMMANDS, Scene
 from fte_pipeline.scene.io import read_scenes
 from fte_pipeline.scoring.config import ScorerConfig
+from fte_pipeline.scoring.metrics.comfort import MAX_ABS_LAT_ACCEL
 
 log = logging.getLogger("fte.expand")
 SAMPLERS = ("search", "ddim")
@@ -76,6 +77,7 @@ class ExpandConfig:
     search_perturb_shrink: float = field(default=0.8, metadata={"help": "search: round r > 0 perturbs with the speed and lateral ranges' distance from no change x this ** (r - 1) (shrinking scales)"})
     search_lateral_acc: float = field(default=2.5, metadata={"help": "search: cap each parent's speed scale so its peak lateral acceleration stays within this, m/s^2 (0: no cap)"})
     search_keep_speed: bool = field(default=True, metadata={"help": "search: move every denoised sample along its own path back to its anchor's / parent's distance travelled at each waypoint (before the projection)"})
+    search_max_lateral_acc: float = field(default=MAX_ABS_LAT_ACCEL, metadata={"help": "search: a sample becomes a parent only if its peak |lateral acceleration| over its 8 waypoint steps is within this, m/s^2 (the select stage's max_lateral_acc; 0: no bar)"})
     search_residual_scale: float = field(default=1.0, metadata={"help": "search: keep this fraction of the planner step's change to each anchor / parent (after search_smooth_residual), 0..1"})
     search_along_path: list[str] = field(default_factory=list, metadata={"help": "search (default none: every sample takes the planner step): anchor path kinds (pdm, route, human, left-lane, right-lane) whose samples and all their descendants take the planner step only along their parent's path (no lateral bending; with search_keep_speed the parent's progress is then restored); the perturbations still retime and shift them"})
     anchor_offsets: list[float] = field(default_factory=lambda: [-0.5, 0.0, 0.5], metadata={"help": "search: lateral offsets of the route-centerline anchor paths, m (left positive)"})
@@ -94,7 +96,7 @@ def _search_settings(config: ExpandConfig) -> SearchSettings:
                           config.search_perturb_lateral, config.search_project, config.search_pass_bar,
                           config.search_keep_speed, config.search_smooth_residual,
                           config.search_perturb_shrink, config.search_lateral_acc, config.search_residual_scale,
-                          tuple(config.search_along_path))
+                          tuple(config.search_along_path), config.search_max_lateral_acc)
 
 
 def _anchor_settings(config: ExpandConfig) -> AnchorSettings:

@@ -44,7 +44,8 @@ Per (scene, intent) group:
 * every sample is scored in process (PDMS v1.1 under the intent's route, whose PDM-Closed is the EP
   reference; :func:`~fte_pipeline.scoring.api.score_columns`, no DataFrame); a sample *passes* at the select
   stage's bar: PDMS > ``pass_bar`` and >= the human's PDMS, and for a left / straight / right group its 4 s
-  end pose shows the intent (:func:`~fte_pipeline.geometry.intent.agrees`);
+  end pose shows the intent (:func:`~fte_pipeline.geometry.intent.agrees`), and its peak lateral acceleration
+  over the 8 waypoint steps is within ``max_lateral_acc`` (the select stage's comfort bar);
 * round r > 0 of a group with passing samples (Diffusion-ES, feasibility- and diversity-preserving): its
   parents are the passing samples so far in farthest-point order (:func:`farthest_point_order`: the best
   PDMS first, then always the one farthest, by ADE, from those already taken; cycled when fewer pass than
@@ -79,7 +80,7 @@ import numpy as np
 
 from fte_pipeline.geometry.distance import pairwise_distance
 from fte_pipeline.geometry.intent import GEOMETRIC_INTENTS, agrees
-from fte_pipeline.geometry.kinematics import lateral_acceleration
+from fte_pipeline.geometry.kinematics import peak_lateral_acceleration
 from fte_pipeline.planner.anchors import (
     BLEND_S, Anchors, along_path, arc_lengths, build_anchors, comfortable_speed_scale, pdm_closed_anchors, perturb, reference_travel, retime,
 )
@@ -87,6 +88,7 @@ from fte_pipeline.planner.interface import polynomial_projection
 from fte_pipeline.scene.datatypes import Scene
 from fte_pipeline.scoring.api import score_columns, simulate_candidates
 from fte_pipeline.scoring.config import ScorerConfig
+from fte_pipeline.scoring.metrics.comfort import MAX_ABS_LAT_ACCEL
 from fte_pipeline.sources.intent_route import intent_routes, scene_with_route
 
 
@@ -103,8 +105,9 @@ class SearchSettings:
     to become a parent, whether denoised samples keep their anchor's / parent's distance travelled by every
     waypoint, whether only the smooth part of the planner step is kept, the per-round shrink factor of the
     perturbation ranges, the lateral acceleration (m/s^2, 0: none) that caps a parent's speed scale, the
-    fraction of the planner step kept and the anchor path kinds (:func:`anchor_path_kind`) whose samples and
-    descendants keep their path (see the module docstring)."""
+    fraction of the planner step kept, the anchor path kinds (:func:`anchor_path_kind`) whose samples and
+    descendants keep their path and the peak lateral acceleration a parent may have (m/s^2, 0: any; see the
+    module docstring)."""
 
     round_sizes: tuple[int, ...] = (32, 32, 48, 48, 48, 48)
     noise_scales: tuple[float, ...] = (1.2, 1.2, 1.0, 1.0, 1.0, 1.0)
@@ -121,6 +124,7 @@ class SearchSettings:
     lateral_acc: float = 2.5
     residual_scale: float = 1.0
     along_path: tuple[str, ...] = ()
+    max_lateral_acc: float = MAX_ABS_LAT_ACCEL
 
     def __post_init__(self) -> None:
         n = len(self.round_sizes)
@@ -243,6 +247,8 @@ def passes(g: Group, res: GroupResult, settings: SearchSettings) -> np.ndarray:
     ok = (res.pdms > settings.pass_bar) & (res.pdms >= g.human_pdms)
     if g.intent in GEOMETRIC_INTENTS:
         ok &= agrees(np.full(len(ok), g.intent, dtype=object), res.poses[:, -1])
+    if settings.max_lateral_acc > 0:
+        ok &= peak_lateral_acceleration(res.poses) <= settings.max_lateral_acc
     return ok
 
 
@@ -450,7 +456,7 @@ def build_groups(
                 if ref > scorer_config.progress_distance_threshold and (ok & far).any():
                     ok &= far
             if anchors.max_lateral_acc > 0:
-                calm = lateral_acceleration(a.poses).max(axis=1) <= anchors.max_lateral_acc
+                calm = peak_lateral_acceleration(a.poses) <= anchors.max_lateral_acc
                 if (ok & calm).any():
                     ok &= calm
             first = int(ok[:first].sum())

@@ -7,8 +7,12 @@ samples). Drop reasons, first failed check wins: ``invalid`` (non-finite poses o
 the scorer, or no valid human row for the scene), ``intent_geometry`` (a candidate whose 4 s end pose does not
 show its intent, :mod:`fte_pipeline.geometry.intent`: an inter-intent row must show the intent it was sampled and
 scored under; an intra-intent row the scene's command or, where the logged command and the human disagree, the
-maneuver the human GT's own end pose shows), ``unsafe_pdms``, ``below_human``,
-``near_human``, ``near_selected:<candidate_id>``, ``cap``.
+maneuver the human GT's own end pose shows), ``unsafe_pdms``, ``below_human``, ``uncomfortable`` (a passing
+candidate whose peak |lateral acceleration| over the 8 waypoint steps,
+:func:`~fte_pipeline.geometry.kinematics.peak_lateral_acceleration`, exceeds ``max_lateral_acc``: NAVSIM's
+comfort bound by default, which the score checks on the tracked 10 Hz rollout only, so a sharp turn taken at
+speed can score C = 1 while its exported 2 Hz waypoints turn at 8 m/s^2), ``near_human``,
+``near_selected:<candidate_id>``, ``cap``.
 Greedy order within a scene: score descending, then (``tie_break: lateral_acc``, the default) the smoother of
 equal-score candidates first, by RMS lateral acceleration over the 8 steps from t0
 (:func:`~fte_pipeline.geometry.kinematics.rms_lateral_acceleration`), then ``candidate_id`` ascending
@@ -28,10 +32,11 @@ import pyarrow.parquet as pq
 
 from fte_pipeline.geometry.distance import DISTANCES
 from fte_pipeline.geometry.intent import agrees, geometric_intent
-from fte_pipeline.geometry.kinematics import rms_lateral_acceleration
+from fte_pipeline.geometry.kinematics import peak_lateral_acceleration, rms_lateral_acceleration
 from fte_pipeline.runner.stage import Failure, RunContext, ShardResult, ShardTask, Stage
 from fte_pipeline.scene.codec import arrow_to_poses
 from fte_pipeline.selection.diversity import greedy_diverse
+from fte_pipeline.scoring.metrics.comfort import MAX_ABS_LAT_ACCEL
 from fte_pipeline.selection.safety import safety_reasons
 
 HUMAN_KIND = "human"
@@ -39,6 +44,7 @@ INTER_KIND = "inter"
 INTRA_KIND = "intra"
 INVALID = "invalid"
 WRONG_GEOMETRY = "intent_geometry"
+UNCOMFORTABLE = "uncomfortable"
 SCORE_COLUMNS = ("pdms", "epdms")
 REQUIRED_COLUMNS = ("token", "candidate_id", "kind", "poses")
 TIE_BREAKS = ("candidate_id", "lateral_acc")
@@ -62,6 +68,13 @@ class SelectConfig:
             "smoother first: RMS lateral acceleration over the 8 steps, geometry/kinematics.py, then candidate_id)"
         },
     )
+    max_lateral_acc: float = field(
+        default=MAX_ABS_LAT_ACCEL,
+        metadata={
+            "help": "m/s^2; drop a passing candidate whose peak |lateral acceleration| over its 8 waypoint steps exceeds "
+            "this (default NAVSIM's comfort bound, 4.89; 0 = off)"
+        },
+    )
     intent_geometry: bool = field(
         default=True,
         metadata={
@@ -77,8 +90,8 @@ class SelectConfig:
             raise ValueError(f"select.distance must be one of {DISTANCES}, got {self.distance!r}")
         if self.tie_break not in TIE_BREAKS:
             raise ValueError(f"select.tie_break must be one of {TIE_BREAKS}, got {self.tie_break!r}")
-        if self.margin < 0 or self.max_per_scene < 0:
-            raise ValueError("select.margin and select.max_per_scene must be >= 0")
+        if self.margin < 0 or self.max_per_scene < 0 or self.max_lateral_acc < 0:
+            raise ValueError("select.margin, select.max_per_scene and select.max_lateral_acc must be >= 0")
 
 
 def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tuple[pa.Table, list[Failure]]:
@@ -137,6 +150,9 @@ def select_rows(table: pa.Table, config: SelectConfig, source: str = "") -> tupl
         wrong = valid & (((kinds == INTER_KIND) & ~shows_label) | ((kinds == INTRA_KIND) & ~shows_label & ~shows_human))
         reasons[wrong] = WRONG_GEOMETRY
 
+    if config.max_lateral_acc > 0:
+        passing = np.flatnonzero(valid & (reasons == ""))
+        reasons[passing[peak_lateral_acceleration(poses[passing]) > config.max_lateral_acc]] = UNCOMFORTABLE
     safe = np.flatnonzero(valid & (reasons == ""))
     # greedy order per scene: score descending, then (tie_break lateral_acc) RMS lateral acceleration ascending,
     # then candidate_id ascending
