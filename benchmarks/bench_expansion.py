@@ -12,7 +12,9 @@ expand stage's own code (``ExpandStage.expand``) with the same checkpoint (ddim:
 1.5 per (scene, intent) group, so up to 256 scorer calls in a challenging scene; search: the stage defaults,
 at most 256 scorer calls per scene split over its groups), then the score stage's ``score_scene`` and the
 select stage's ``select_rows`` with their defaults. ``--set FIELD=JSON`` changes search options (``--select FIELD=JSON`` select options, both samplers) for a
-comparison, ``--every N`` takes every N-th held-out scene, ``--samplers`` runs one of the two.
+comparison, ``--reselect VARIANT ...`` also re-selects the same scored samples with each variant of the select
+options (printing its figures; no extra expansion), ``--every N`` takes every N-th held-out scene, ``--samplers``
+runs one of the two.
 
 One line per sampler (``sampler=ddim ...``), the search sampler's last and without the prefix:
 ``pass95=<share of scored samples with PDMS > 0.95 and >= human> kept_per_scene=<non-GT kept>
@@ -100,7 +102,7 @@ def held_out(planner_run: Path, runs_root: Path, heldout: str) -> tuple[list[Sce
 def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], challenging: set[str], run: Path, seed: int,
                 overrides: dict | None = None, select: dict | None = None):
     """Expand + score + select of one sampler (``overrides``: ExpandConfig fields of the search sampler;
-    ``select``: SelectConfig fields, both samplers): (selected frame, expand stats, wall seconds)."""
+    ``select``: SelectConfig fields, both samplers): (selected frame, expand stats, wall seconds, score table)."""
     config = ExpandConfig(**{**SAMPLERS[name], **((overrides or {}) if name == "search" else {})})
     ctx = RunContext(run_dir=run, stage="expand", seed=seed, show_progress=False)
     start = time.perf_counter()
@@ -113,10 +115,11 @@ def run_sampler(name: str, planner: DiffusionPlanner, scenes: list[Scene], chall
     tables = [score_scene(s, table.take(rows[s.token]), poses[rows[s.token]], ScoreConfig(), ScoreConfig().scorer_config())
               for s in scenes]
     seconds = time.perf_counter() - start
-    selected, _ = select_rows(_to_table(tables), SelectConfig(**(select or {})))
+    scored = _to_table(tables)
+    selected, _ = select_rows(scored, SelectConfig(**(select or {})))
     if failures:
         print(f"# {name}: {len(failures)} failures, e.g. {failures[0].error}")
-    return selected.to_pandas(), stats, seconds
+    return selected.to_pandas(), stats, seconds, scored
 
 
 def _kinematics(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -224,6 +227,19 @@ def pictures(out: Path, frame: pd.DataFrame, scenes: list[Scene], planner_run: P
         plt.close(fig)
 
 
+def reselect(name: str, scored, select: dict, variants: list[str], scenes: list[Scene], challenging: set[str]) -> None:
+    """The figures and kept / human |lateral acceleration| of the same scored samples re-selected with each
+    variant (comma-separated FIELD=JSON SelectConfig fields over ``select``)."""
+    q = [50, 90, 99]
+    for variant in variants:
+        fields = {k: json.loads(v) for k, v in (item.split("=", 1) for item in variant.split(","))}
+        frame = select_rows(scored, SelectConfig(**{**select, **fields}))[0].to_pandas()
+        kept = np.stack(frame.poses[frame.selected & (frame.kind != "human")].to_numpy()).reshape(-1, 8, 3)
+        human = np.stack(frame.poses[frame.kind == "human"].to_numpy()).reshape(-1, 8, 3)
+        print(f"# {name} re-selected with {variant}: {figures(name, frame, scenes, challenging, {})} |lat acc| kept "
+              f"{np.percentile(lateral_acceleration(kept), q).round(2).tolist()} human {np.percentile(lateral_acceleration(human), q).round(2).tolist()}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--run", default="demo", help="run under --runs-root with train-planner done (its checkpoint is benchmarked)")
@@ -238,6 +254,8 @@ def main() -> None:
                         help="select options other than the stage defaults (both samplers), e.g. tie_break='\"lateral_acc\"' (JSON)")
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=JSON",
                         help="search sampler options other than the stage defaults, e.g. search_perturb_lateral=1.0 search_keep_speed=false")
+    parser.add_argument("--reselect", nargs="*", default=[], metavar="FIELD=JSON[,FIELD=JSON]",
+                        help="also re-select each sampler's scored samples with these select options (one variant per argument)")
     parser.add_argument("--pictures", default="", help="folder for the BEV pictures of the search sampler (empty: none)")
     args = parser.parse_args()
     if args.threads:
@@ -251,9 +269,10 @@ def main() -> None:
     lines = {}
     for name in args.samplers:
         overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-        frame, stats, seconds = run_sampler(name, planner, scenes, challenging, run, args.seed, overrides,
+        frame, stats, seconds, scored = run_sampler(name, planner, scenes, challenging, run, args.seed, overrides,
                                             {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
         tables(name, frame)
+        reselect(name, scored, {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)}, args.reselect, scenes, challenging)
         if name == "search":
             print(f"# search: infeasible intents: {len(stats.get('infeasible', []))}; groups per intent: {stats.get('intents')}")
             cand = frame[frame.kind != "human"]

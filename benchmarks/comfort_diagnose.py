@@ -126,7 +126,7 @@ def main() -> None:
     planner.refine_features = rec_refine
     search_mod.simulate_candidates = rec_simulate
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-    frame, stats, _ = run_sampler("search", planner, scenes, challenging, run, 0, overrides, {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
+    frame, stats, _, _ = run_sampler("search", planner, scenes, challenging, run, 0, overrides, {k: json.loads(v) for k, v in (item.split('=', 1) for item in args.select)})
     print(figures("search", frame, scenes, challenging, stats))
     print(f"# {len(scenes)} scenes, {len(challenging)} challenging; |lat acc| m/s^2 p50 p90 p99 (per waypoint)")
     cand = frame[frame.kind != "human"]
