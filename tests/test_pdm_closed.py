@@ -223,20 +223,27 @@ def test_corridor_objects_equal_geos_on_real_scenes():
     assert checked > 0
 
 def test_compiled_forecast_boxes_equal_numpy():
-    """``observation._forecast_boxes`` equals the numpy expressions it replaced, bit for bit (NaN speeds too)."""
-    from fte_pipeline.scoring import observation
+    """``observation._forecast_boxes`` equals the numpy expressions it replaced, bit for bit (NaN speeds too), and
+    its t0-overlap test the exact SAT of ``metrics.geometry.convex_intersects`` behind the circumcircle prefilter."""
+    from fte_pipeline.scoring import ego_geometry, observation
+    from fte_pipeline.scoring.metrics.geometry import convex_intersects
 
     rng = np.random.default_rng(7)
     n, steps = 300, observation.STEPS_V1
     pose = np.c_[rng.uniform(-100, 100, (n, 2)), rng.uniform(-4, 4, n)]
+    pose[3:60, :2] = rng.uniform(-6, 9, (57, 2))  # around the ego box: some touch it at t0, some do not
     speed = np.where(rng.random(n) < 0.3, 0.0, rng.uniform(0, 30, n))
     speed[:3] = np.nan
     heading = pose[:, 2] + np.where(rng.random(n) < 0.2, np.pi, 0.0)
     half_l, half_w = rng.uniform(0.2, 8, n), rng.uniform(0.2, 2, n)
     radius = np.hypot(half_l, half_w)
     c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    corners, centres, lo, hi = observation._forecast_boxes(pose, speed, np.cos(heading), np.sin(heading), c, s,
-                                                           half_l, half_w, radius, steps)
+    ego = observation._ego_box()
+    corners, centres, lo, hi, hit = observation._forecast_boxes(pose, speed, np.cos(heading), np.sin(heading), c, s,
+                                                                half_l, half_w, radius, steps, ego)
+    near = np.hypot(*(centres[:, 0] - ego[ego_geometry.CENTER]).T) - radius <= ego_geometry.CIRCUMRADIUS + 1.0
+    assert np.array_equal(hit, near & convex_intersects(np.broadcast_to(ego[:4], (n, 4, 2)), corners[:, 0]))
+    assert 0 < hit.sum() < near.sum()
     dxy = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
     fx, fy, lx, ly = c * half_l, s * half_l, -s * half_w, c * half_w
     box0 = np.stack([np.stack([fx + lx, fy + ly], 1), np.stack([-fx + lx, -fy + ly], 1),

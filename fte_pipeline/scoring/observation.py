@@ -11,6 +11,7 @@ ego box.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -18,7 +19,7 @@ import numpy as np
 
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, AGENT_TYPES, Scene
 from fte_pipeline.scoring import ego_geometry
-from fte_pipeline.scoring.metrics.geometry import convex_intersects
+from fte_pipeline.scoring.simulation import _wrap
 
 KEYFRAME_STRIDE = 5
 STEPS_V1 = 51  # t = 0.0 .. 5.0 s
@@ -63,97 +64,152 @@ class Observation:
 
 
 @numba.njit(cache=True)
-def _interpolate_tracks(poses, sighted, num_steps, half_l, half_w):
-    """Per track, boxes on the 0.1 s grid from its 2 Hz keyframe sightings (see the module docstring).
+def _interpolate_tracks(poses, valid, sizes, velocities, is_agent, num_steps, ego_box):
+    """The observation's tracks from the scene's (N, 66) agent arrays (see the module docstring): the tracks
+    sighted (valid, finite pose) in a 2 Hz keyframe of the ``num_steps`` steps, less those whose t0 box meets
+    the ego box ``ego_box`` (5, 2) FL, RL, RR, FR, CENTER (no such test when it has no rows).
 
-    poses (N, F, 3) keyframe box centres / headings, sighted (N, F); returns corners (N, S, 4, 2) and
-    centres (N, S, 2) (NaN where absent), present (N, S) and the (N, 2) bounds of each track's boxes.
+    Returns the kept tracks' agent indices (M,), corners (M, S, 4, 2) and centres (M, S, 2) (NaN where absent),
+    present (M, S), the (M, 2) bounds of each track's boxes, half lengths / widths (M,) and the first sighting's
+    velocity (M, 2) (0 for static objects).
     """
-    n, nf = sighted.shape
-    corners = np.full((n, num_steps, 4, 2), np.nan)
-    centres = np.full((n, num_steps, 2), np.nan)
-    present = np.zeros((n, num_steps), dtype=np.bool_)
-    lo = np.full((n, 2), np.inf)
-    hi = np.full((n, 2), -np.inf)
-    radius = np.hypot(half_l, half_w)
+    n = poses.shape[0]
+    nf = (num_steps - 1) // KEYFRAME_STRIDE + 1
+    sighted = np.zeros((n, nf), dtype=np.bool_)
+    seen = np.empty(n, dtype=np.int64)
+    m = 0
     for i in range(n):
-        count = 0
         for f in range(nf):
-            count += sighted[i, f]
+            j = AGENT_T0_INDEX + KEYFRAME_STRIDE * f
+            sighted[i, f] = valid[i, j] and np.isfinite(poses[i, j, 0]) and np.isfinite(poses[i, j, 1]) \
+                and np.isfinite(poses[i, j, 2])
+            if sighted[i, f] and (m == 0 or seen[m - 1] != i):
+                seen[m] = i
+                m += 1
+    half_l, half_w = np.empty(m), np.empty(m)
+    for k in range(m):
+        half_l[k], half_w[k] = np.abs(sizes[seen[k], 0]) / 2, np.abs(sizes[seen[k], 1]) / 2
+    corners = np.full((m, num_steps, 4, 2), np.nan)
+    centres = np.full((m, num_steps, 2), np.nan)
+    present = np.zeros((m, num_steps), dtype=np.bool_)
+    lo = np.full((m, 2), np.inf)
+    hi = np.full((m, 2), -np.inf)
+    velocity = np.zeros((m, 2))
+    radius = np.hypot(half_l, half_w)
+    for k in range(m):
+        i = seen[k]
+        count, first = 0, -1
+        for f in range(nf):
+            if sighted[i, f]:
+                count += 1
+                first = f if first < 0 else first
+        if is_agent[i]:
+            j = AGENT_T0_INDEX + KEYFRAME_STRIDE * first
+            velocity[k, 0], velocity[k, 1] = velocities[i, j, 0], velocities[i, j, 1]
         h_prev, c, sn = np.nan, 1.0, 0.0
+        a_prev, b_prev, dh = -1, -1, 0.0
         for s in range(num_steps):
-            f_lo, f_hi = s // KEYFRAME_STRIDE, (s + KEYFRAME_STRIDE - 1) // KEYFRAME_STRIDE
             if count == 1:  # seen in exactly one keyframe: that box at every step
-                a = 0
-                while not sighted[i, a]:
-                    a += 1
-                b = a
-                w = 0.0
+                a, b, w = first, first, 0.0
             else:
-                a = f_lo
+                a = s // KEYFRAME_STRIDE
                 while a >= 0 and not sighted[i, a]:
                     a -= 1
-                b = f_hi
+                b = (s + KEYFRAME_STRIDE - 1) // KEYFRAME_STRIDE
                 while b < nf and not sighted[i, b]:
                     b += 1
                 if a < 0 or b >= nf:
                     continue
                 w = (s - KEYFRAME_STRIDE * a) / (KEYFRAME_STRIDE * (b - a)) if b > a else 0.0
-            x = poses[i, a, 0] + w * (poses[i, b, 0] - poses[i, a, 0])
-            y = poses[i, a, 1] + w * (poses[i, b, 1] - poses[i, a, 1])
-            dh = ((poses[i, b, 2] - poses[i, a, 2]) + np.pi) % (2.0 * np.pi) - np.pi
-            h = ((poses[i, a, 2] + w * dh) + np.pi) % (2.0 * np.pi) - np.pi
-            present[i, s] = True
-            centres[i, s, 0], centres[i, s, 1] = x, y
+            ja, jb = AGENT_T0_INDEX + KEYFRAME_STRIDE * a, AGENT_T0_INDEX + KEYFRAME_STRIDE * b
+            if a != a_prev or b != b_prev:  # the heading change of a keyframe pair, once per pair
+                dh = _wrap(poses[i, jb, 2] - poses[i, ja, 2])
+                a_prev, b_prev = a, b
+            x = poses[i, ja, 0] + w * (poses[i, jb, 0] - poses[i, ja, 0])
+            y = poses[i, ja, 1] + w * (poses[i, jb, 1] - poses[i, ja, 1])
+            h = _wrap(poses[i, ja, 2] + w * dh)
+            present[k, s] = True
+            centres[k, s, 0], centres[k, s, 1] = x, y
             if h != h_prev:  # static objects keep their heading: reuse its cos / sin
                 c, sn, h_prev = np.cos(h), np.sin(h), h
-            fx, fy, lx, ly = c * half_l[i], sn * half_l[i], -sn * half_w[i], c * half_w[i]
-            corners[i, s, 0, 0], corners[i, s, 0, 1] = x + fx + lx, y + fy + ly
-            corners[i, s, 1, 0], corners[i, s, 1, 1] = x - fx + lx, y - fy + ly
-            corners[i, s, 2, 0], corners[i, s, 2, 1] = x - fx - lx, y - fy - ly
-            corners[i, s, 3, 0], corners[i, s, 3, 1] = x + fx - lx, y + fy - ly
-            lo[i, 0], lo[i, 1] = min(lo[i, 0], x - radius[i]), min(lo[i, 1], y - radius[i])
-            hi[i, 0], hi[i, 1] = max(hi[i, 0], x + radius[i]), max(hi[i, 1], y + radius[i])
-    return corners, centres, present, lo, hi
+            fx, fy, lx, ly = c * half_l[k], sn * half_l[k], -sn * half_w[k], c * half_w[k]
+            corners[k, s, 0, 0], corners[k, s, 0, 1] = x + fx + lx, y + fy + ly
+            corners[k, s, 1, 0], corners[k, s, 1, 1] = x - fx + lx, y - fy + ly
+            corners[k, s, 2, 0], corners[k, s, 2, 1] = x - fx - lx, y - fy - ly
+            corners[k, s, 3, 0], corners[k, s, 3, 1] = x + fx - lx, y + fy - ly
+            lo[k, 0], lo[k, 1] = min(lo[k, 0], x - radius[k]), min(lo[k, 1], y - radius[k])
+            hi[k, 0], hi[k, 1] = max(hi[k, 0], x + radius[k]), max(hi[k, 1], y + radius[k])
+    if ego_box.shape[0] == 0:
+        return seen[:m], corners, centres, present, lo, hi, half_l, half_w, velocity
+    keep = np.ones(m, dtype=np.bool_)
+    cx, cy = ego_box[ego_geometry.CENTER, 0], ego_box[ego_geometry.CENTER, 1]
+    for k in range(m):
+        # exact SAT only for boxes whose circumcircle comes within the margin of the ego's (others cannot touch)
+        if present[k, 0] and np.hypot(centres[k, 0, 0] - cx, centres[k, 0, 1] - cy) - radius[k] \
+                <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN:
+            keep[k] = not _boxes_intersect(ego_box[:4], corners[k, 0])
+    if keep.all():
+        return seen[:m], corners, centres, present, lo, hi, half_l, half_w, velocity
+    kept = np.flatnonzero(keep)
+    return (seen[kept], corners[kept], centres[kept], present[kept], lo[kept], hi[kept], half_l[kept], half_w[kept],
+            velocity[kept])
+
+
+@numba.njit(cache=True, inline="always")
+def _separated(axes, a, b) -> bool:
+    """Whether an edge normal of the (4, 2) box ``axes`` separates (4, 2) boxes a and b (SAT)."""
+    for e in range(4):
+        q = (e + 1) % 4
+        ax, ay = -(axes[q, 1] - axes[e, 1]), axes[q, 0] - axes[e, 0]
+        a_lo, a_hi, b_lo, b_hi = np.inf, -np.inf, np.inf, -np.inf
+        for p in range(4):
+            pa = a[p, 0] * ax + a[p, 1] * ay
+            pb = b[p, 0] * ax + b[p, 1] * ay
+            a_lo, a_hi, b_lo, b_hi = min(a_lo, pa), max(a_hi, pa), min(b_lo, pb), max(b_hi, pb)
+        if a_hi < b_lo or b_hi < a_lo:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def _boxes_intersect(a, b) -> bool:
+    """``metrics.geometry.convex_intersects`` of two (4, 2) boxes (closed sets)."""
+    return not (_separated(a, a, b) or _separated(b, a, b))
+
+
+_NO_BOX = np.zeros((0, 2))
+_NO_BOX.flags.writeable = False  # read-only like the ego box: one specialisation of the kernel
+
+
+@functools.cache
+def _ego_box() -> np.ndarray:
+    """(5, 2) FL, RL, RR, FR, CENTER of the t0 ego box (read-only)."""
+    box = ego_geometry.ego_coords(np.zeros(3))
+    box.flags.writeable = False
+    return box
 
 
 def build_observation(scene: Scene, num_steps: int, log_replay: bool) -> Observation:
     """The observation over ``num_steps`` 0.1 s steps from t0 (51: v1.1, 41: HEAD with ``log_replay``)."""
     agents = scene.agents
-    frames = AGENT_T0_INDEX + KEYFRAME_STRIDE * np.arange((num_steps - 1) // KEYFRAME_STRIDE + 1)
-    poses = agents.poses[:, frames].reshape(len(agents), len(frames), 3)
-    sighted = agents.valid[:, frames].reshape(poses.shape[:2]) & np.isfinite(poses).all(axis=2)
-    seen = np.flatnonzero(sighted.any(axis=1))
-    poses, sighted = np.ascontiguousarray(poses[seen]), np.ascontiguousarray(sighted[seen])
-    half_l = np.abs(agents.sizes[seen, 0]) / 2
-    half_w = np.abs(agents.sizes[seen, 1]) / 2
-    corners, centres, present, lo, hi = _interpolate_tracks(poses, sighted, num_steps, half_l, half_w)
-    is_agent = np.array([str(t) in _AGENT_SET for t in agents.types[seen]], dtype=bool)
-    first = np.argmax(sighted, axis=1)
-    velocity = agents.velocities[seen, frames[first], :2].reshape(len(seen), 2)
-    velocity = np.where(is_agent[:, None], velocity, 0.0)
-    obs = Observation(
-        ids=np.asarray(agents.ids)[seen],
+    is_agent = np.array([t in _AGENT_SET for t in agents.types], dtype=bool)
+    keep, corners, centres, present, lo, hi, half_l, half_w, velocity = _interpolate_tracks(
+        np.ascontiguousarray(agents.poses, dtype=np.float64), np.ascontiguousarray(agents.valid, dtype=bool),
+        np.ascontiguousarray(agents.sizes, dtype=np.float64), np.ascontiguousarray(agents.velocities, dtype=np.float64),
+        is_agent, num_steps, _ego_box() if log_replay else _NO_BOX)
+    return Observation(
+        ids=np.asarray(agents.ids)[keep],
         corners=corners,
         centroids=centres,
         present=present,
         radius=np.hypot(half_l, half_w),
-        is_agent=is_agent,
+        is_agent=is_agent[keep],
         speed=np.hypot(velocity[:, 0], velocity[:, 1]),
         velocity=velocity,
         bounds_lo=lo,
         bounds_hi=hi,
     )
-    if log_replay and len(obs.ids):
-        ego0 = ego_geometry.ego_coords(np.zeros(3))
-        # exact SAT only for boxes whose circumcircle comes within the margin of the ego's (others cannot touch)
-        gap = np.hypot(*(centres[:, 0] - ego0[ego_geometry.CENTER]).T) - obs.radius
-        idx = np.flatnonzero(present[:, 0] & (gap <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN))
-        if len(idx):
-            hit = np.zeros(len(obs.ids), dtype=bool)
-            hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), obs.corners[idx, 0])
-            obs = obs.select(~hit) if hit.any() else obs
-    return obs
+
 
 
 #: PDM-Closed forecast (NAVSIM ``PDMObjectManager``): nearest objects kept per class, static objects 50.
@@ -163,18 +219,25 @@ FORECAST_RADIUS = 100.0  # m, from the ego centre (PDM-Closed map_radius)
 FORECAST_RESOLUTION = 2  # steps: the forecast is sampled every 0.2 s and held for two 0.1 s steps
 
 
+_FORECAST_CLASS = {name: g for g, name in enumerate(FORECAST_MAX_OBJECTS, 1)}  # 0: static objects
+_FORECAST_MOST = (FORECAST_MAX_STATIC, *FORECAST_MAX_OBJECTS.values())
+
+
 @numba.njit(cache=True)
-def _forecast_boxes(pose, speed, cos_t, sin_t, c, sn, half_l, half_w, radius, num_steps):
+def _forecast_boxes(pose, speed, cos_t, sin_t, c, sn, half_l, half_w, radius, num_steps, ego_box):
     """The forecast's boxes (N, S, 4, 2) FL, RL, RR, FR and centres (N, S, 2): t0 pose (N, 3) moved by speed (N,)
     along the track heading (cos_t, sin_t (N,)) for t = (s // FORECAST_RESOLUTION) * FORECAST_RESOLUTION * 0.1 s,
-    box heading kept (c, sn (N,)); and the (N, 2) bounds of the centres -+ ``radius`` (the centres move
-    monotonically in t, so their extremes are at the first and last step)."""
+    box heading kept (c, sn (N,)); the (N, 2) bounds of the centres -+ ``radius`` (the centres move
+    monotonically in t, so their extremes are at the first and last step); and (N,) whether the t0 box meets
+    the t0 ego box ``ego_box`` (5, 2)."""
     n = pose.shape[0]
     corners = np.empty((n, num_steps, 4, 2))
     centres = np.empty((n, num_steps, 2))
     lo = np.empty((n, 2))
     hi = np.empty((n, 2))
+    hit = np.zeros(n, dtype=np.bool_)
     box = np.empty((4, 2))
+    cx, cy = ego_box[ego_geometry.CENTER, 0], ego_box[ego_geometry.CENTER, 1]
     for i in range(n):
         dx, dy = speed[i] * cos_t[i], speed[i] * sin_t[i]
         fx, fy, lx, ly = c[i] * half_l[i], sn[i] * half_l[i], -sn[i] * half_w[i], c[i] * half_w[i]
@@ -193,7 +256,11 @@ def _forecast_boxes(pose, speed, cos_t, sin_t, c, sn, half_l, half_w, radius, nu
             nan = a != a or b != b  # np.minimum / np.maximum propagate NaN
             lo[i, d] = (np.nan if nan else min(a, b)) - radius[i]
             hi[i, d] = (np.nan if nan else max(a, b)) + radius[i]
-    return corners, centres, lo, hi
+        # exact SAT only for boxes whose circumcircle comes within the margin of the ego's (others cannot touch)
+        if np.hypot(centres[i, 0, 0] - cx, centres[i, 0, 1] - cy) - radius[i] \
+                <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN:
+            hit[i] = _boxes_intersect(ego_box[:4], corners[i, 0])
+    return corners, centres, lo, hi, hit
 
 
 def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation, np.ndarray]:
@@ -207,43 +274,34 @@ def build_forecast(scene: Scene, num_steps: int = STEPS_V1) -> tuple[Observation
     """
     agents = scene.agents
     pose = np.asarray(agents.poses[:, AGENT_T0_INDEX], dtype=np.float64).reshape(-1, 3)
-    vel = np.asarray(agents.velocities[:, AGENT_T0_INDEX], dtype=np.float64).reshape(-1, 2)
-    types = np.asarray(agents.types).astype(str)
+    group = np.array([_FORECAST_CLASS.get(t, 0) for t in agents.types], dtype=np.int64)
     ok = np.asarray(agents.valid[:, AGENT_T0_INDEX], dtype=bool) & np.isfinite(pose).all(axis=1)
-    ego_centre = np.array([ego_geometry.REAR_AXLE_TO_CENTER, 0.0])
-    dist = np.hypot(pose[:, 0] - ego_centre[0], pose[:, 1] - ego_centre[1])
+    dist = np.hypot(pose[:, 0] - ego_geometry.REAR_AXLE_TO_CENTER, pose[:, 1])
     ok &= dist <= FORECAST_RADIUS
-    is_agent = np.isin(types, AGENT_TYPES)
-    groups = [np.flatnonzero(ok & ~is_agent)[np.argsort(dist[ok & ~is_agent])][:FORECAST_MAX_STATIC]]
-    for name, most in FORECAST_MAX_OBJECTS.items():
-        idx = np.flatnonzero(ok & (types == name))
-        groups.append(idx[np.argsort(dist[idx])][:most])
-    keep = np.concatenate(groups).astype(np.int64)
-    pose, vel, is_agent = pose[keep], np.where(is_agent[keep, None], vel[keep], 0.0), is_agent[keep]
+    keep = []
+    for g, most in enumerate(_FORECAST_MOST):
+        idx = np.flatnonzero(ok & (group == g))
+        keep.append(idx[np.argsort(dist[idx])][:most] if len(idx) > 1 else idx)
+    keep = np.concatenate(keep)
+    pose, is_agent = pose[keep], group[keep] > 0
+    vel = np.asarray(agents.velocities[keep, AGENT_T0_INDEX], dtype=np.float64).reshape(-1, 2)
+    vel[~is_agent] = 0.0
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    forward = np.abs(np.arctan2(np.sin(pose[:, 2] - np.arctan2(vel[:, 1], vel[:, 0])),
-                                np.cos(pose[:, 2] - np.arctan2(vel[:, 1], vel[:, 0])))) < np.pi / 2
-    track_heading = np.where(forward, pose[:, 2], pose[:, 2] + np.pi)
+    heading = pose[:, 2]
     # trigonometry and hypot in numpy (its vectorised functions may differ from libm in the last bit)
-    cos_t, sin_t = np.cos(track_heading), np.sin(track_heading)
+    course = heading - np.arctan2(vel[:, 1], vel[:, 0])
+    track_heading = np.where(np.abs(np.arctan2(np.sin(course), np.cos(course))) < np.pi / 2, heading, heading + np.pi)
     half_l = np.abs(agents.sizes[keep, 0]) / 2
     half_w = np.abs(agents.sizes[keep, 1]) / 2
     radius = np.hypot(half_l, half_w)
-    corners, centres, lo, hi = _forecast_boxes(np.ascontiguousarray(pose), speed, cos_t, sin_t, np.cos(pose[:, 2]),
-                                               np.sin(pose[:, 2]), half_l, half_w, radius, num_steps)
+    corners, centres, lo, hi, hit = _forecast_boxes(pose, speed, np.cos(track_heading), np.sin(track_heading),
+                                                    np.cos(heading), np.sin(heading), half_l, half_w, radius,
+                                                    num_steps, _ego_box())
     obs = Observation(
         ids=np.asarray(agents.ids)[keep], corners=corners, centroids=centres,
         present=np.ones(centres.shape[:2], dtype=bool), radius=radius, is_agent=is_agent, speed=speed,
         velocity=vel, bounds_lo=lo, bounds_hi=hi,
     )
-    hit = np.zeros(len(keep), dtype=bool)
-    if len(keep):
-        ego0 = ego_geometry.ego_coords(np.zeros(3))
-        # exact SAT only for boxes whose circumcircle comes within the margin of the ego's (others cannot touch)
-        gap = np.hypot(*(centres[:, 0] - ego0[ego_geometry.CENTER]).T) - radius
-        idx = np.flatnonzero(gap <= ego_geometry.CIRCUMRADIUS + _LOG_REPLAY_MARGIN)
-        if len(idx):
-            hit[idx] = convex_intersects(np.broadcast_to(ego0[:4], (len(idx), 4, 2)), corners[idx, 0])
     if not hit.any():  # nothing collided (the usual case): no copy
-        return obs, pose[:, 2].copy()
-    return obs.select(~hit), pose[~hit, 2]
+        return obs, heading.copy()
+    return obs.select(~hit), heading[~hit]
