@@ -48,11 +48,14 @@ _SG_HC = ((8, 2, 0), (15, 2, 1), (5, 3, 2), (5, 2, 1))
 
 
 # ---------------------------------------------------------------------------------------------- per scene
-def _observation_args(obs: Observation, last_step: int, config: ScorerConfig) -> tuple:
-    win = ttc_windows(obs.centroids, obs.present, obs.radius, last_step, max(config.ttc_future_steps))
-    return (obs.corners, obs.centroids, obs.present, obs.radius, obs.is_agent, obs.speed, obs.bounds_lo,
-            obs.bounds_hi, win, chunk_windows(win), nc_chunk_windows(obs.centroids, obs.present, obs.radius),
-            len(obs.ids))
+def _observation_args(obs: Observation, last_steps: tuple[int, ...], config: ScorerConfig) -> list[tuple]:
+    """The NC / TTC arguments of ``obs`` for each TTC loop end ``last_steps`` (one observation serves both
+    versions in PDM-Closed's forecast context): the TTC windows once, to the latest, a prefix for the others."""
+    win = ttc_windows(obs.centroids, obs.present, obs.radius, max(last_steps), max(config.ttc_future_steps))
+    nc_chunk = nc_chunk_windows(obs.centroids, obs.present, obs.radius)
+    fields = (obs.corners, obs.centroids, obs.present, obs.radius, obs.is_agent, obs.speed, obs.bounds_lo,
+              obs.bounds_hi)
+    return [fields + (win[:last + 1], chunk_windows(win[:last + 1]), nc_chunk, len(obs.ids)) for last in last_steps]
 
 
 def _band_layout(coef: np.ndarray, start: np.ndarray) -> tuple:
@@ -78,25 +81,36 @@ def _bands(n: int, filters: tuple) -> tuple:
     return tuple(_band_layout(*comfort.savgol_bands(n, *f)) for f in filters)
 
 
+@functools.cache
+def _no_rings() -> tuple:
+    """The index arrays of an empty ring set (most scenes have no red light on their route); shared."""
+    return PolygonIndex.build([], cell=0.5).arrays()
+
+
 def kernel_args(ctx: SceneContext, config: ScorerConfig) -> tuple:
     """The per-scene argument tuple of :func:`_rollout_raw` (built once per (context, config), cached on it)."""
     cache = ctx.__dict__.setdefault("_kernel_args", {})
     if config not in cache:
         red = ctx.red_lights
         rings = [np.asarray(r, dtype=np.float64) for r in red.rings]
-        ring_index = PolygonIndex.build([[r] for r in rings], cell=0.5)
+        ring_index = PolygonIndex.build([[r] for r in rings], cell=0.5).arrays() if rings else _no_rings()
         ring_pts = np.concatenate(rings) if rings else np.zeros((0, 2))
         ring_start = np.r_[0, np.cumsum([len(r) for r in rings])].astype(np.int64)
         cl = ctx.centerline
         n_steps = config.num_steps + 1
+        last_v2, last_v1 = config.ttc_last_step_v2, config.ttc_last_step_v1
+        if ctx.obs_v2 is ctx.obs_v1:
+            obs_args = _observation_args(ctx.obs_v1, (last_v2, last_v1), config)
+        else:
+            obs_args = [*_observation_args(ctx.obs_v2, (last_v2,), config),
+                        *_observation_args(ctx.obs_v1, (last_v1,), config)]
         cache[config] = (
             ctx.drivable.arrays() + (ctx.drivable.union,),
             ctx.lanes.arrays(), np.asarray(ctx.lane_on_route, dtype=np.bool_),
             ctx.intersections.arrays() + (ctx.intersections.union,),
             (cl.points, cl.progress, cl.threshold, cl.origin, cl.cell, cl.nx, cl.ny, cl.cell_start, cl.cell_seg),
-            _observation_args(ctx.obs_v2, config.ttc_last_step_v2, config),
-            _observation_args(ctx.obs_v1, config.ttc_last_step_v1, config),
-            (ring_index.arrays(), ring_pts, ring_start, np.asarray(red.bbox, dtype=np.float64).reshape(-1, 4),
+            *obs_args,
+            (ring_index, ring_pts, ring_start, np.asarray(red.bbox, dtype=np.float64).reshape(-1, 4),
              np.asarray(red.active, dtype=np.bool_).reshape(-1, red.active.shape[-1]), len(rings)),
             np.ascontiguousarray(ctx.history, dtype=np.float64),
             _bands(n_steps, ((n_steps, 2, 0), (8, 2, 0), (n_steps, 2, 1), (5, 3, 2), (5, 2, 1))),

@@ -120,11 +120,22 @@ def _objects_meeting_box(bx0, by0, bx1, by1, near, n_near, windows, c, out) -> i
     return n_out
 
 
+@numba.njit(cache=True)
 def nc_chunk_windows(cent: np.ndarray, present: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """(C, N, 4) per chunk of :data:`TTC_CHUNK` steps (of all the observation's steps) and object: the bounding box
     of its circumcircles at its present steps of the chunk (NC's prefilter; per scene, independent of the
     candidates)."""
-    return chunk_windows(ttc_windows(cent, present, radius, present.shape[1] - 1, 0))
+    n_obj, n_steps = cent.shape[0], cent.shape[1]
+    out = np.empty(((n_steps + TTC_CHUNK - 1) // TTC_CHUNK, n_obj, 4))
+    for n in range(n_obj):
+        for c in range(out.shape[0]):
+            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+            for s in range(c * TTC_CHUNK, min((c + 1) * TTC_CHUNK, n_steps)):
+                if present[n, s]:
+                    x0, y0 = min(x0, cent[n, s, 0] - radius[n]), min(y0, cent[n, s, 1] - radius[n])
+                    x1, y1 = max(x1, cent[n, s, 0] + radius[n]), max(y1, cent[n, s, 1] + radius[n])
+            out[c, n, 0], out[c, n, 1], out[c, n, 2], out[c, n, 3] = x0, y0, x1, y1
+    return out
 
 
 @numba.njit(cache=True)
@@ -188,17 +199,47 @@ def nc_kernel(states, coords, non_drivable, memo, lanes, corners, cent, present,
 def ttc_windows(cent, present, radius, last_step, f_max):
     """(last_step + 1, N, 4) per step t and object: the bounding box (x0, y0, x1, y1) of its boxes' circumcircles
     over steps t .. t + f_max (TTC's conservative prefilter; per scene, independent of the candidates; step-major,
-    as the TTC loop reads it)."""
+    as the TTC loop reads it; a window depends on its step only, so a shorter loop's windows are a prefix).
+
+    The steps split into runs of f_max + 1; a window is the union of the part of its first run from t and of the
+    next run's up to t + f_max (van Herk / Gil-Werman): running bounds from each run's end and from its start,
+    the same min / max of the same values in another order, objects side by side."""
     n_obj, n_steps = cent.shape[0], cent.shape[1]
-    win = np.empty((last_step + 1, n_obj, 4))
-    for n in range(n_obj):
-        for t in range(last_step + 1):
+    width = f_max + 1
+    head = np.empty((n_steps, n_obj, 4))  # bounds from the start of the step's run to the step
+    tail = np.empty((n_steps, n_obj, 4))  # bounds from the step to the end of its run
+    for n in range(n_obj):  # first each step's circumcircle bounds (inf / -inf where absent)
+        r = radius[n]
+        for s in range(n_steps):
             x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
-            for s in range(t, min(t + f_max, n_steps - 1) + 1):
-                if present[n, s]:
-                    x0, y0 = min(x0, cent[n, s, 0] - radius[n]), min(y0, cent[n, s, 1] - radius[n])
-                    x1, y1 = max(x1, cent[n, s, 0] + radius[n]), max(y1, cent[n, s, 1] + radius[n])
-            win[t, n, 0], win[t, n, 1], win[t, n, 2], win[t, n, 3] = x0, y0, x1, y1
+            if present[n, s]:
+                x0, y0, x1, y1 = cent[n, s, 0] - r, cent[n, s, 1] - r, cent[n, s, 0] + r, cent[n, s, 1] + r
+            head[s, n, 0], head[s, n, 1], head[s, n, 2], head[s, n, 3] = x0, y0, x1, y1
+            tail[s, n, 0], tail[s, n, 1], tail[s, n, 2], tail[s, n, 3] = x0, y0, x1, y1
+    for lo in range(0, n_steps, width):
+        hi = min(lo + width, n_steps) - 1
+        for s in range(lo + 1, hi + 1):
+            for n in range(n_obj):
+                for d in range(2):
+                    head[s, n, d] = min(head[s - 1, n, d], head[s, n, d])
+                    head[s, n, d + 2] = max(head[s - 1, n, d + 2], head[s, n, d + 2])
+        for s in range(hi - 1, lo - 1, -1):
+            for n in range(n_obj):
+                for d in range(2):
+                    tail[s, n, d] = min(tail[s + 1, n, d], tail[s, n, d])
+                    tail[s, n, d + 2] = max(tail[s + 1, n, d + 2], tail[s, n, d + 2])
+    win = np.empty((last_step + 1, n_obj, 4))
+    for t in range(last_step + 1):
+        e = min(t + f_max, n_steps - 1)
+        for n in range(n_obj):
+            for d in range(2):
+                if t >= n_steps:  # past the last step: no box
+                    win[t, n, d], win[t, n, d + 2] = np.inf, -np.inf
+                elif e // width != t // width:  # the window ends in the next run
+                    win[t, n, d] = min(tail[t, n, d], head[e, n, d])
+                    win[t, n, d + 2] = max(tail[t, n, d + 2], head[e, n, d + 2])
+                else:
+                    win[t, n, d], win[t, n, d + 2] = tail[t, n, d], tail[t, n, d + 2]
     return win
 
 
