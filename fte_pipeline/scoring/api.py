@@ -24,7 +24,7 @@ from fte_pipeline.scoring import fused, scene_cache
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import SceneContext, ScoringInputError, build_context
 from fte_pipeline.scoring.metrics.comfort import extended_comfort
-from fte_pipeline.scoring.simulation import interpolate_poses, simulate_poses
+from fte_pipeline.scoring.simulation import simulate_poses
 
 __all__ = ["ScorerConfig", "ScoringInputError", "score_trajectories", "score_columns", "score_human", "simulate_candidates",
            "scene_context", "scene_entry", "pdm_closed_references", "forget_scenes", "SCORE_COLUMNS"]
@@ -128,7 +128,7 @@ def _baselines(scene: Scene | str, ctx: SceneContext, config: ScorerConfig, need
         refs = _reference_paths(ctx, config) if {"pdm_closed", "pdm_closed_v1"} & set(missing) else {}
         human = np.asarray(scene.ego.future_poses, dtype=np.float64)[None]
         paths = {"pdm_closed": lambda: refs["head"], "pdm_closed_v1": lambda: refs["v1"],
-                 "human": lambda: interpolate_poses(human, ctx.start[:3])[0]}
+                 "human": lambda: fused.reference_poses(human, ctx.start)[0]}
         _, raw = fused.raw_of_references(ctx, np.stack([paths[name]() for name in missing]), config, use_history=False)
         m = fused.raw_dict(raw)
         for i, name in enumerate(missing):

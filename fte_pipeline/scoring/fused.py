@@ -95,7 +95,7 @@ def kernel_args(ctx: SceneContext, config: ScorerConfig) -> tuple:
         rings = [np.asarray(r, dtype=np.float64) for r in red.rings]
         ring_index = PolygonIndex.build([[r] for r in rings], cell=0.5).arrays() if rings else _no_rings()
         ring_pts = np.concatenate(rings) if rings else np.zeros((0, 2))
-        ring_start = np.r_[0, np.cumsum([len(r) for r in rings])].astype(np.int64)
+        ring_start = np.cumsum([0] + [len(r) for r in rings], dtype=np.int64)
         cl = ctx.centerline
         n_steps = config.num_steps + 1
         last_v2, last_v1 = config.ttc_last_step_v2, config.ttc_last_step_v1
@@ -629,6 +629,12 @@ def rollout_raw(ctx: SceneContext, reference: np.ndarray, fit_inputs: tuple, con
     _rollout_raw(reference, velocity, dpsi, cos_ref, sin_ref, ctx.start, use_history, kernel_args(ctx, config), states,
                  raw)
     return states, raw
+
+
+def reference_poses(poses: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """(K, 41, 3) reference poses at 0.1 s of (K, 8, 3) poses at 0.5 s from the start state (11,) (its pose):
+    ``simulation.interpolate_poses``, bit for bit, compiled (:func:`_prepare`)."""
+    return _prepare(np.ascontiguousarray(poses, dtype=np.float64), start)[0]
 
 
 def raw_of_poses(ctx: SceneContext, poses: np.ndarray, config: ScorerConfig, use_history: bool = True):
