@@ -187,6 +187,38 @@ def test_observation_keyframe_rules():
     np.testing.assert_allclose(obs.centroids[1, 20:31, 0], 30.0 + 5.0 * np.arange(20, 31) * 0.1)
 
 
+def test_history_states_equal_numpy():
+    """``context.history_states`` (compiled) equals the numpy interp / unwrap expressions it replaced, bit for bit:
+    heading jumps of +-pi and more, repeated knots' values, NaN / inf entries."""
+    from types import SimpleNamespace
+
+    from fte_pipeline.geometry.se2 import wrap_angle
+    from fte_pipeline.scene.datatypes import EGO_HISTORY_TIMES
+    from fte_pipeline.scoring.context import history_states
+
+    rng = np.random.default_rng(3)
+    for case in range(400):
+        poses = rng.normal(size=(4, 3)) * [10.0, 3.0, 4.0]
+        poses[-1] = 0.0
+        vel, acc = rng.normal(size=(4, 2)) * 5.0, rng.normal(size=(4, 2))
+        if case % 4 == 1:
+            poses[1, 2] = poses[0, 2] + np.pi * rng.choice([-1.0, 1.0])
+            vel[2] = vel[1]
+        if case % 4 == 2:
+            [poses, vel, acc][case % 3][rng.integers(4), rng.integers(2)] = rng.choice([np.nan, np.inf, -np.inf])
+        dt = (0.1, 0.05, 0.25)[case % 3]
+        t_us = np.round(EGO_HISTORY_TIMES * 1e6).astype(np.int64)
+        times = np.arange(t_us[0], t_us[-1], int(round(dt * 1e6)))[:-1] / 1e6
+        want = np.zeros((len(times), 11))
+        for col, values in ((0, poses[:, 0]), (1, poses[:, 1]), (3, vel[:, 0]), (4, vel[:, 1]), (5, acc[:, 0]),
+                            (6, acc[:, 1])):
+            want[:, col] = np.interp(times, EGO_HISTORY_TIMES, values)
+        want[:, 2] = wrap_angle(np.interp(times, EGO_HISTORY_TIMES, np.unwrap(poses[:, 2])))
+        ego = SimpleNamespace(history_poses=poses, history_velocities=vel, history_accelerations=acc)
+        got = history_states(SimpleNamespace(ego=ego), dt)
+        assert got.tobytes() == want.tobytes(), case
+
+
 def test_log_replay_drops_t0_overlaps_only_for_head():
     parked = dict(type="vehicle", **agent_track(1.5, 0.5, 0.0))  # overlaps the ego box at t0
     row = _one(make_scene("1000000000000011", agents=[parked]), straight(10.0))

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
@@ -13,7 +15,7 @@ from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, EGO_HISTORY_TIMES, Map
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.map_index import PolygonIndex, PolylineIndex
 from fte_pipeline.scoring.observation import STEPS_V1, STEPS_V2, Observation, build_forecast, build_observation
-from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, initial_state
+from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, _wrap, initial_state
 from fte_pipeline.scene.datatypes import TRAFFIC_LIGHT_TIMES
 
 
@@ -78,22 +80,78 @@ def _area_polygons(scene: Scene, indices: np.ndarray) -> list[list[np.ndarray]]:
     return [[m.area_polygons[int(i)]] + holes.get(int(i), []) for i in indices]
 
 
-def history_states(scene: Scene, dt: float = 0.1) -> np.ndarray:
-    """(n, 11) past ego states at arange(-1.5, 0, dt) minus the last element (NAVSIM HC history)."""
-    ego = scene.ego
+@functools.lru_cache(maxsize=8)
+def _history_times(dt: float) -> np.ndarray:
+    """arange(-1.5, 0, dt) minus the last element (s, on a microsecond grid); read-only."""
     t_us = np.round(EGO_HISTORY_TIMES * 1e6).astype(np.int64)
     times = np.arange(t_us[0], t_us[-1], int(round(dt * 1e6)))[:-1] / 1e6
-    knots = EGO_HISTORY_TIMES
-    out = np.zeros((len(times), NUM_STATE))
-    heading = np.unwrap(ego.history_poses[:, 2])
-    out[:, X] = np.interp(times, knots, ego.history_poses[:, 0])
-    out[:, Y] = np.interp(times, knots, ego.history_poses[:, 1])
-    out[:, HEADING] = wrap_angle(np.interp(times, knots, heading))
-    out[:, VX] = np.interp(times, knots, ego.history_velocities[:, 0])
-    out[:, VY] = np.interp(times, knots, ego.history_velocities[:, 1])
-    out[:, AX] = np.interp(times, knots, ego.history_accelerations[:, 0])
-    out[:, AY] = np.interp(times, knots, ego.history_accelerations[:, 1])
+    times.flags.writeable = False
+    return times
+
+
+@numba.njit(cache=True)
+def _interp(x, xp, fp) -> float:
+    """``numpy.interp`` at one point, operation by operation (increasing xp, the end values outside)."""
+    n = xp.shape[0]
+    if x != x:
+        return x
+    if x < xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    j = 0
+    while xp[j + 1] <= x:
+        j += 1
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = slope * (x - xp[j]) + fp[j]
+    if y != y:  # NaN in one direction: numpy tries the other
+        y = slope * (x - xp[j + 1]) + fp[j + 1]
+        if y != y and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y
+
+
+@numba.njit(cache=True)
+def _history_kernel(times, knots, poses, velocities, accelerations):
+    """(n, 11) states at ``times`` (n,) interpolated from the (4,) history knots: poses (4, 3) (heading unwrapped
+    as ``numpy.unwrap`` does, the result wrapped), velocities and accelerations (4, 2); zeros elsewhere."""
+    m = knots.shape[0]
+    heading = np.empty(m)
+    heading[0] = poses[0, 2]
+    acc = 0.0
+    for i in range(1, m):  # numpy.unwrap (period 2 pi, discontinuity pi), operation by operation
+        dd = poses[i, 2] - poses[i - 1, 2]
+        ddmod = _wrap(dd)
+        if ddmod == -np.pi and dd > 0:
+            ddmod = np.pi
+        correct = ddmod - dd
+        if abs(dd) < np.pi:
+            correct = 0.0
+        acc += correct
+        heading[i] = poses[i, 2] + acc
+    out = np.zeros((times.shape[0], NUM_STATE))
+    for i in range(times.shape[0]):
+        t = times[i]
+        out[i, X], out[i, Y] = _interp(t, knots, poses[:, 0]), _interp(t, knots, poses[:, 1])
+        out[i, HEADING] = _wrap(_interp(t, knots, heading))
+        out[i, VX], out[i, VY] = _interp(t, knots, velocities[:, 0]), _interp(t, knots, velocities[:, 1])
+        out[i, AX], out[i, AY] = _interp(t, knots, accelerations[:, 0]), _interp(t, knots, accelerations[:, 1])
     return out
+
+
+def history_states(scene: Scene, dt: float = 0.1) -> np.ndarray:
+    """(n, 11) past ego states at arange(-1.5, 0, dt) minus the last element (NAVSIM HC history): the logged
+    history linearly interpolated (``numpy.interp`` / ``numpy.unwrap`` bit for bit, compiled)."""
+    ego = scene.ego
+    if not len(ego.history_poses) == len(ego.history_velocities) == len(ego.history_accelerations) \
+            == len(EGO_HISTORY_TIMES):
+        raise ValueError(f"ego history must have {len(EGO_HISTORY_TIMES)} rows (one per EGO_HISTORY_TIMES)")
+    return _history_kernel(_history_times(float(dt)), EGO_HISTORY_TIMES,
+                           np.ascontiguousarray(ego.history_poses, dtype=np.float64),
+                           np.ascontiguousarray(ego.history_velocities, dtype=np.float64),
+                           np.ascontiguousarray(ego.history_accelerations, dtype=np.float64))
 
 
 def _red_lights(scene: Scene, num_steps: int) -> RedLights:
