@@ -210,6 +210,8 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
     sorted by cell then polygon: (cell_start (nx*ny+1,), pair_poly, pair_inside, union (nx*ny,) uint8)."""
     n_poly = bbox.shape[0]
     half_diag = cell * 0.7072
+    reach = half_diag + 0.01 * cell  # a cell centre farther than this from a piece is never near it
+    inv = 1.0 / cell  # cell ranges only: their rounding is far inside the slack of reach
     lo_x = np.zeros(n_poly, np.int64)
     lo_y = np.zeros(n_poly, np.int64)
     w = np.zeros(n_poly, np.int64)
@@ -237,20 +239,32 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
         status = np.zeros((h[p], w[p]), np.uint8)  # 1 inside, 2 boundary
         for e in range(edge_start[p], edge_start[p + 1]):
             ax, ay, bx, by = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
-            length = np.hypot(bx - ax, by - ay)
-            pieces = max(1, int(np.ceil(length / (4.0 * cell))))
+            ux, uy = bx - ax, by - ay
+            pieces = 1  # pieces of at most 4 cells; the hypot is skipped where the edge is clearly shorter
+            if not (ux * ux + uy * uy < 15.99 * cell * cell):
+                pieces = max(1, int(np.ceil(np.hypot(ux, uy) / (4.0 * cell))))
             for k in range(pieces):
-                sx, sy = ax + (bx - ax) * k / pieces, ay + (by - ay) * k / pieces
-                tx, ty = ax + (bx - ax) * (k + 1) / pieces, ay + (by - ay) * (k + 1) / pieces
+                if pieces == 1:  # (b - a) * k / pieces at k = 0, 1 without the divisions (the same values)
+                    sx, sy, tx, ty = ax + ux * 0.0, ay + uy * 0.0, ax + ux, ay + uy
+                else:
+                    sx, sy = ax + ux * k / pieces, ay + uy * k / pieces
+                    tx, ty = ax + ux * (k + 1) / pieces, ay + uy * (k + 1) / pieces
                 dx, dy = tx - sx, ty - sy
                 den = dx * dx + dy * dy
-                cx0 = int(np.floor((min(sx, tx) - origin[0]) / cell)) - 1
-                cx1 = int(np.floor((max(sx, tx) - origin[0]) / cell)) + 1
-                cy0 = int(np.floor((min(sy, ty) - origin[1]) / cell)) - 1
-                cy1 = int(np.floor((max(sy, ty) - origin[1]) / cell)) + 1
-                for cy in range(max(cy0, lo_y[p]), min(cy1, lo_y[p] + h[p] - 1) + 1):
+                steep = abs(dy) > 1e-6 * cell
+                inv_dy = 1.0 / dy if steep else 0.0
+                cy0 = max(int(np.ceil((min(sy, ty) - reach - origin[1]) * inv - 0.5)), lo_y[p])
+                cy1 = min(int(np.floor((max(sy, ty) + reach - origin[1]) * inv - 0.5)), lo_y[p] + h[p] - 1)
+                for cy in range(cy0, cy1 + 1):
                     py = origin[1] + (cy + 0.5) * cell
-                    for cx in range(max(cx0, lo_x[p]), min(cx1, lo_x[p] + w[p] - 1) + 1):
+                    xl, xh = min(sx, tx), max(sx, tx)
+                    if steep:  # only the piece's points within reach of this row's centre line in y
+                        ta, tb = (py - reach - sy) * inv_dy, (py + reach - sy) * inv_dy
+                        xa, xb = sx + max(min(ta, tb), 0.0) * dx, sx + min(max(ta, tb), 1.0) * dx
+                        xl, xh = min(xa, xb), max(xa, xb)
+                    cx0 = max(int(np.ceil((xl - reach - origin[0]) * inv - 0.5)), lo_x[p])
+                    cx1 = min(int(np.floor((xh + reach - origin[0]) * inv - 0.5)), lo_x[p] + w[p] - 1)
+                    for cx in range(cx0, cx1 + 1):
                         px = origin[0] + (cx + 0.5) * cell
                         t = ((px - sx) * dx + (py - sy) * dy) / den if den > 0 else 0.0
                         t = min(1.0, max(0.0, t))
