@@ -151,10 +151,11 @@ def test_scene_grid_window_keeps_metrics():
         lanes = [[np.asarray(m.lane_polygons[i], dtype=np.float64)] for i in range(m.num_lanes)
                  if len(m.lane_polygons[i]) >= 3]
         wide = dataclasses.replace(
-            ctx, drivable=PolygonIndex.build(context._area_polygons(scene, np.array(drivable)), cell=config.map_cell_size),
+            ctx, drivable=PolygonIndex.from_rings(*context._area_rings(scene, np.array(drivable)),
+                                                  cell=config.map_cell_size),
             lanes=PolygonIndex.build(lanes, cell=config.map_cell_size),
-            intersections=PolygonIndex.build(context._area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)),
-                                             cell=config.map_cell_size))
+            intersections=PolygonIndex.from_rings(*context._area_rings(scene, m.areas_of(MapLayer.INTERSECTION)),
+                                                  cell=config.map_cell_size))
         cands = _random_candidates(scene, 40, rng)
         cands[20:, :, :2] *= rng.uniform(2.0, 6.0, (20, 1, 1))  # far beyond the window
         window = context.grid_window(scene, ctx.start)

@@ -72,12 +72,23 @@ class SceneContext:
     speed_limit: float = float("nan")
 
 
-def _area_polygons(scene: Scene, indices: np.ndarray) -> list[list[np.ndarray]]:
+def _area_rings(scene: Scene, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """The rings of the area polygons ``indices`` (distinct) for :meth:`PolygonIndex.from_rings`: each polygon's shell,
+    then its holes in map order, rings under 3 points dropped: (pts (V, 2), starts (R,), sizes (R,), owners (R,)
+    positions in ``indices``, P)."""
     m = scene.map
-    holes: dict[int, list[np.ndarray]] = {}
-    for j, owner in enumerate(np.asarray(m.area_hole_owner, dtype=np.int64)):
-        holes.setdefault(int(owner), []).append(m.area_holes[j])
-    return [[m.area_polygons[int(i)]] + holes.get(int(i), []) for i in indices]
+    shells, holes = m.area_polygons, m.area_holes
+    indices = np.asarray(indices, dtype=np.int64)
+    position = np.full(len(shells), -1, dtype=np.int64)
+    position[indices] = np.arange(len(indices))
+    owners = np.concatenate([np.arange(len(indices)), position[np.asarray(m.area_hole_owner, dtype=np.int64)]])
+    starts = np.concatenate([shells.offsets[indices], holes.offsets[:-1] + len(shells.values)])
+    sizes = np.concatenate([np.diff(shells.offsets)[indices], np.diff(holes.offsets)])
+    keep = np.flatnonzero((owners >= 0) & (sizes >= 3))
+    keep = keep[np.argsort(owners[keep], kind="stable")]  # shells come first: each shell before its holes
+    pts = np.concatenate([np.asarray(shells.values, dtype=np.float64).reshape(-1, 2),
+                          np.asarray(holes.values, dtype=np.float64).reshape(-1, 2)])
+    return pts, starts[keep], sizes[keep], owners[keep], len(indices)
 
 
 @functools.lru_cache(maxsize=8)
@@ -248,22 +259,21 @@ def grid_window(scene: Scene, start: np.ndarray) -> np.ndarray:
 def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     """Validates the scene's map/route and precomputes the per-scene scorer structures."""
     m = scene.map
-    drivable_idx = m.areas_of(*DRIVABLE_LAYERS)
-    drivable_idx = [i for i in drivable_idx if len(m.area_polygons[int(i)]) >= 3]
-    if not drivable_idx:
+    layers = np.asarray(m.area_layers)
+    drivable = np.diff(m.area_polygons.offsets) >= 3
+    drivable &= np.logical_or.reduce([layers == int(layer) for layer in DRIVABLE_LAYERS])
+    if not drivable.any():
         raise ScoringInputError(
             scene.token, "map has no drivable-area polygon (ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE)"
         )
     centerline = np.asarray(scene.route.centerline, dtype=np.float64).reshape(-1, 3)
     if len(centerline) < 2 or not np.isfinite(centerline).all():
         raise ScoringInputError(scene.token, "route has no centerline (need >= 2 finite points)")
-    ends = m.lane_polygons.offsets[: m.num_lanes + 1]
-    lane_sizes = np.diff(ends)
-    lane_keep = np.flatnonzero(lane_sizes >= 3)  # lane rings stay back to back: no per-lane arrays
-    lane_points = np.asarray(m.lane_polygons.values[: ends[-1]], dtype=np.float64).reshape(-1, 2)
-    lane_points = lane_points[np.repeat(lane_sizes >= 3, lane_sizes)]
+    lane_ends = m.lane_polygons.offsets[: m.num_lanes + 1]
+    lane_keep = np.flatnonzero(np.diff(lane_ends) >= 3)  # lane rings are read in place: no per-lane arrays
     on_route = route_lane_set(scene)
-    lane_on_route = np.array([str(m.lane_ids[i]) in on_route for i in lane_keep], dtype=bool)
+    lane_ids = m.lane_ids.tolist()
+    lane_on_route = np.array([str(lane_ids[i]) in on_route for i in lane_keep.tolist()], dtype=bool)
     cell = config.map_cell_size
     forecast, forecast_heading = build_forecast(scene, STEPS_V1)
     start = initial_state(scene)
@@ -271,12 +281,12 @@ def build_context(scene: Scene, config: ScorerConfig) -> SceneContext:
     return SceneContext(
         token=scene.token,
         start=start,
-        drivable=PolygonIndex.build(_area_polygons(scene, np.array(drivable_idx)), cell=cell, window=window),
-        lanes=PolygonIndex.from_rings(lane_points, lane_sizes[lane_keep], np.arange(len(lane_keep)), len(lane_keep),
-                                      cell=cell, window=window),
+        drivable=PolygonIndex.from_rings(*_area_rings(scene, np.flatnonzero(drivable)), cell=cell, window=window),
+        lanes=PolygonIndex.from_rings(m.lane_polygons.values, lane_ends[lane_keep], np.diff(lane_ends)[lane_keep],
+                                      np.arange(len(lane_keep)), len(lane_keep), cell=cell, window=window),
         lane_on_route=lane_on_route,
-        intersections=PolygonIndex.build(_area_polygons(scene, m.areas_of(MapLayer.INTERSECTION)), cell=cell,
-                                         window=window),
+        intersections=PolygonIndex.from_rings(*_area_rings(scene, np.flatnonzero(layers == int(MapLayer.INTERSECTION))),
+                                              cell=cell, window=window),
         centerline=PolylineIndex.build(centerline[:, :2], config.lane_keeping_deviation),
         obs_v1=build_observation(scene, STEPS_V1, log_replay=False),
         obs_v2=build_observation(scene, STEPS_V2, log_replay=True),

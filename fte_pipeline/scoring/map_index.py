@@ -61,22 +61,21 @@ class PolygonIndex:
         ``window`` (xmin, ymin, xmax, ymax) bounds the grid (queries outside it take the exact fallback)."""
         rings = [(p, np.asarray(r, dtype=np.float64).reshape(-1, 2)) for p, group in enumerate(polygons) for r in group]
         rings = [(p, r) for p, r in rings if len(r) >= 3]
-        if not rings:
-            return cls.from_rings(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), len(polygons), cell,
-                                  window)
-        pts = np.concatenate([r for _, r in rings])
+        pts = np.concatenate([r for _, r in rings]) if rings else np.zeros((0, 2))
         sizes = np.array([len(r) for _, r in rings], dtype=np.int64)
         owners = np.array([p for p, _ in rings], dtype=np.int64)
-        return cls.from_rings(pts, sizes, owners, len(polygons), cell, window)
+        return cls.from_rings(pts, np.cumsum(sizes) - sizes, sizes, owners, len(polygons), cell, window)
 
     @classmethod
-    def from_rings(cls, pts: np.ndarray, sizes: np.ndarray, owners: np.ndarray, num: int,
+    def from_rings(cls, pts: np.ndarray, starts: np.ndarray, sizes: np.ndarray, owners: np.ndarray, num: int,
                    cell: float = 0.5, window: np.ndarray = GRID_WINDOW) -> "PolygonIndex":
-        """Index over ``num`` polygons from rings stored back to back: ``pts`` (V, 2) float64, ring r has
-        ``sizes[r]`` (>= 3) points and belongs to polygon ``owners[r]`` (non-decreasing); the grid covers the
-        polygons' bounding boxes within ``window`` (xmin, ymin, xmax, ymax), m (see :meth:`build`)."""
+        """Index over ``num`` polygons from rings stored in ``pts`` (V, 2): ring r is the ``sizes[r]`` (>= 3) points
+        from ``pts[starts[r]]`` and belongs to polygon ``owners[r]`` (non-decreasing); the grid covers the polygons'
+        bounding boxes within ``window`` (xmin, ymin, xmax, ymax), m (see :meth:`build`)."""
         edges, edge_poly, edge_start, bbox, origin, nx, ny, band_start, band_edge = _index_arrays(
-            pts, sizes, owners, num, float(cell), np.asarray(window, dtype=np.float64))
+            np.ascontiguousarray(pts, dtype=np.float64), np.asarray(starts, dtype=np.int64),
+            np.asarray(sizes, dtype=np.int64), np.asarray(owners, dtype=np.int64), num, float(cell),
+            np.asarray(window, dtype=np.float64))
         index = cls(num, edges, edge_poly, edge_start, bbox, origin, float(cell), int(nx), int(ny), None, None, None,
                     band_start, band_edge, None)
         index.cell_start, index.pair_poly, index.pair_inside, index.union = _rasterize(
@@ -112,37 +111,40 @@ class PolygonIndex:
 
 
 @numba.njit(cache=True)
-def _ring_edges(pts, sizes, owners, num_polygons):
-    """Edges of closed rings stored back to back in ``pts`` (n, 2) (``sizes`` (R,) points each, ring r owned
-    by polygon ``owners[r]``): edges (n, 4) x1, y1, x2, y2 (each ring closes on its first point), edge_poly (n,)
-    and bbox (P, 4) xmin, ymin, xmax, ymax per polygon (+-inf without edges; NaN propagates like np.minimum)."""
-    edges = np.empty((pts.shape[0], 4))
-    edge_poly = np.empty(pts.shape[0], np.int64)
+def _ring_edges(pts, starts, sizes, owners, num_polygons):
+    """Edges of closed rings in ``pts`` (V, 2) (ring r: ``sizes[r]`` points from ``starts[r]``, owned by polygon
+    ``owners[r]``): edges (n, 4) x1, y1, x2, y2 (each ring closes on its first point; n = sizes.sum()), edge_poly
+    (n,) and bbox (P, 4) xmin, ymin, xmax, ymax per polygon (+-inf without edges; NaN propagates like np.minimum)."""
+    n = 0
+    for r in range(sizes.shape[0]):
+        n += sizes[r]
+    edges = np.empty((n, 4))
+    edge_poly = np.empty(n, np.int64)
     bbox = np.empty((num_polygons, 4))
     bbox[:, :2], bbox[:, 2:] = np.inf, -np.inf
-    start = 0
+    e = 0
     for r in range(sizes.shape[0]):
-        p = owners[r]
-        for i in range(start, start + sizes[r]):
-            j = i + 1 if i + 1 < start + sizes[r] else start
-            edges[i, 0], edges[i, 1], edges[i, 2], edges[i, 3] = pts[i, 0], pts[i, 1], pts[j, 0], pts[j, 1]
-            edge_poly[i] = p
+        p, first, size = owners[r], starts[r], sizes[r]
+        for i in range(first, first + size):
+            j = i + 1 if i + 1 < first + size else first
+            edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3] = pts[i, 0], pts[i, 1], pts[j, 0], pts[j, 1]
+            edge_poly[e] = p
+            e += 1
             for c in range(2):
                 v = pts[i, c]
                 if v < bbox[p, c] or v != v:
                     bbox[p, c] = v
                 if v > bbox[p, 2 + c] or v != v:
                     bbox[p, 2 + c] = v
-        start += sizes[r]
     return edges, edge_poly, bbox
 
 
 @numba.njit(cache=True)
-def _index_arrays(pts, sizes, owners, num_polygons, cell, window):
-    """Everything of a :class:`PolygonIndex` but its cells, from rings stored back to back (``from_rings``):
-    edges, edge_poly, edge_start (P + 1,), bbox (P, 4) (+-inf where not finite), the grid over the polygons'
-    bounding boxes clipped to ``window`` (xmin, ymin, xmax, ymax) (origin (2,), nx, ny) and the row bands (``_bands``)."""
-    edges, edge_poly, bbox = _ring_edges(pts, sizes, owners, num_polygons)
+def _index_arrays(pts, starts, sizes, owners, num_polygons, cell, window):
+    """Everything of a :class:`PolygonIndex` but its cells, from its rings (``from_rings``): edges, edge_poly,
+    edge_start (P + 1,), bbox (P, 4) (+-inf where not finite), the grid over the polygons' bounding boxes clipped to
+    ``window`` (xmin, ymin, xmax, ymax) (origin (2,), nx, ny) and the row bands (``_bands``)."""
+    edges, edge_poly, bbox = _ring_edges(pts, starts, sizes, owners, num_polygons)
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
     found = False
