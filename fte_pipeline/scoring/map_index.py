@@ -512,17 +512,9 @@ class PolylineIndex:
 
     @classmethod
     def build(cls, points: np.ndarray, threshold: float, cell: float = 1.0) -> "PolylineIndex":
-        pts = np.asarray(points, dtype=np.float64)[:, :2]
-        keep = np.r_[True, np.any(np.diff(pts, axis=0) != 0, axis=1)]
-        pts = pts[keep]
-        progress = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-        a, b = pts[:-1], pts[1:]
-        lo = np.minimum(a, b) - threshold
-        hi = np.maximum(a, b) + threshold
-        origin = np.floor((lo.min(axis=0) if len(lo) else np.zeros(2)) / cell) * cell - cell
-        top = hi.max(axis=0) if len(hi) else np.ones(2)
-        nx, ny = (np.ceil((top - origin) / cell).astype(np.int64) + 2).tolist()
-        start, segs = _segment_cells(lo, hi, origin, float(cell), int(nx), int(ny))
+        """Index of the polyline ``points`` (C, >= 2) (x, y first, m; consecutive repeats dropped)."""
+        pts, progress, origin, nx, ny, start, segs = _polyline_arrays(np.asarray(points, dtype=np.float64),
+                                                                      float(threshold), float(cell))
         return cls(pts, progress, float(threshold), origin, float(cell), int(nx), int(ny), start, segs)
 
     def beyond(self, points: np.ndarray) -> np.ndarray:
@@ -535,6 +527,47 @@ class PolylineIndex:
         """(Q,) arc length of the nearest polyline point (first nearest segment on ties), metres."""
         points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 2))
         return _project_kernel(points, self.points, self.progress)
+
+
+@numba.njit(cache=True)
+def _polyline_arrays(points, threshold, cell):
+    """:meth:`PolylineIndex.build`'s arrays from points (C, >= 2): the points without consecutive repeats (C', 2),
+    their arc lengths (C',), m, and the grid over the threshold-padded segment boxes (origin (2,), nx, ny) with its
+    cell -> segment lists (``_segment_cells``)."""
+    n = points.shape[0]
+    keep = np.empty(n, np.bool_)
+    m = 0
+    for i in range(n):
+        keep[i] = i == 0 or points[i, 0] - points[i - 1, 0] != 0 or points[i, 1] - points[i - 1, 1] != 0
+        m += keep[i]
+    pts = np.empty((m, 2))
+    j = 0
+    for i in range(n):
+        if keep[i]:
+            pts[j, 0], pts[j, 1] = points[i, 0], points[i, 1]
+            j += 1
+    progress = np.zeros(m)
+    for s in range(m - 1):  # the running sum np.cumsum makes
+        progress[s + 1] = progress[s] + math.hypot(pts[s + 1, 0] - pts[s, 0], pts[s + 1, 1] - pts[s, 1])
+    lo = np.empty((max(m - 1, 0), 2))
+    hi = np.empty((max(m - 1, 0), 2))
+    origin = np.empty(2)
+    size = np.empty(2, np.int64)
+    for c in range(2):
+        for s in range(m - 1):
+            a, b = pts[s, c], pts[s + 1, c]
+            lo[s, c] = (a if a <= b or a != a else b) - threshold  # np.minimum / np.maximum: NaN propagates
+            hi[s, c] = (a if a >= b or a != a else b) + threshold
+        low, top = (lo[0, c], hi[0, c]) if m > 1 else (0.0, 1.0)  # no segment: the extent (0, 1)
+        for s in range(1, m - 1):
+            if lo[s, c] < low or lo[s, c] != lo[s, c]:
+                low = lo[s, c]
+            if hi[s, c] > top or hi[s, c] != hi[s, c]:
+                top = hi[s, c]
+        origin[c] = np.floor(low / cell) * cell - cell
+        size[c] = int(np.ceil((top - origin[c]) / cell)) + 2
+    start, segs = _segment_cells(lo, hi, origin, cell, size[0], size[1])
+    return pts, progress, origin, size[0], size[1], start, segs
 
 
 @numba.njit(cache=True)
