@@ -254,3 +254,22 @@ def test_compiled_forecast_boxes_equal_numpy():
     np.testing.assert_array_equal(corners, want[:, :, None, :] + box0[:, None])
     np.testing.assert_array_equal(lo, np.minimum(want[:, 0], want[:, -1]) - radius[:, None])
     np.testing.assert_array_equal(hi, np.maximum(want[:, 0], want[:, -1]) + radius[:, None])
+
+
+def test_unroll_in_one_call_equals_numpy_pow_per_step(monkeypatch):
+    """Where numpy's pow is libm's (``NUMPY_POW_IS_LIBM``), the compiled pow of the one-call unroll equals numpy's
+    bit for bit, and so do its proposals the per-step unroll's with numpy's pow between (braking for a lead car)."""
+    if not pdm_closed.NUMPY_POW_IS_LIBM:
+        pytest.skip("numpy's float64 power loop is not libm's on this host: the unroll runs step by step")
+    rng = np.random.default_rng(2)
+    v, targets = rng.uniform(0.0, 40.0, (20000, 2)), rng.uniform(0.5, 30.0, 20000)
+    power, flat = np.empty(len(v)), np.zeros(0)
+    pdm_closed._steps(1, 2, True, power, targets, np.zeros_like(v), v, np.zeros((len(v), 3)), 5,
+                      np.zeros((0, 1, 1), bool), np.zeros((0, 1, 1)), np.zeros((1, 1, 2)), np.zeros(2, np.int64), flat,
+                      flat, np.zeros((0, 1, 2)), np.zeros((0, 1)), np.zeros((0, 1)), 1.0, 1.0, 1.0, 1.0, 1.0)
+    np.testing.assert_array_equal(power, (v[:, 0] / targets) ** pdm_closed.IDM_EXPONENT)
+    car = dict(type="vehicle", **agent_track(25.0, 3.5, 4.0, -0.55))
+    ctx = scene_context(make_scene("3000000000000007", agents=[car]), CONFIG)
+    one_call = pdm_closed.pdm_closed_proposals(ctx, CONFIG)
+    monkeypatch.setattr(pdm_closed, "NUMPY_POW_IS_LIBM", False)
+    np.testing.assert_array_equal(pdm_closed.pdm_closed_proposals(ctx, CONFIG), one_call)

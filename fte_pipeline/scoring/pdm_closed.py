@@ -10,15 +10,15 @@ brakes the first step) among the objects of the constant-velocity forecast (``ob
 and the red route lanes at t0 that intersect the path corridor (path from the start progress to
 + max target speed x 5 s, buffered by half the ego width with square caps) and lie ahead: gap = polygon
 distance from the ego box, lead speed = |v| projected on the ego heading. All paths and policies are
-stepped together (one compiled call per step, :func:`_step`; numpy's pow between). The corridor test is
-decided by the objects' distance to the corridor's centre line where that is conclusive
-(:func:`_corridor_classes`) and by GEOS on the buffered corridor in the band around its edge; projections
-onto the path (:func:`line_locate`) and the per-step search (path pose, ego box, GEOS polygon distance,
-nearest object, :func:`_lead_search`) are compiled operation by operation as GEOS and numpy compute them,
-so the reference is bit-identical to the shapely loop they replaced. Proposals are LQR-simulated
-and scored on the forecast with the version's own rules: v1.1 NC*DAC*(5 EP + 5 TTC + 2 C)/12 (DDC weight
-0), HEAD NC*DAC*DDC*TLC*(5 EP + 5 TTC + 2 LK + 2 HC)/14 (no history: HC 1), EP normalised over the 15
-proposals. The reference is the best proposal's (unsimulated) path poses, first pose = the projected
+stepped together in one compiled call (:func:`_steps`; one call per step, numpy's pow between, where
+numpy's pow is not libm's). The corridor test is decided by the objects' distance to the corridor's centre
+line where that is conclusive (:func:`_corridor_classes`) and by GEOS on the buffered corridor in the band
+around its edge; projections onto the path (:func:`line_locate`) and the per-step search (path pose, ego box,
+GEOS polygon distance, nearest object, :func:`_lead_search`) are compiled operation by operation as GEOS and
+numpy compute them, so the reference is bit-identical to the shapely loop they replaced. Proposals are
+LQR-simulated and scored on the forecast with the version's own rules: v1.1 NC*DAC*(5 EP + 5 TTC + 2 C)/12
+(DDC weight 0), HEAD NC*DAC*DDC*TLC*(5 EP + 5 TTC + 2 LK + 2 HC)/14 (no history: HC 1), EP normalised over
+the 15 proposals. The reference is the best proposal's (unsimulated) path poses, first pose = the projected
 start, as NAVSIM's metric cache stores it; the scorer simulates it like a candidate.
 """
 
@@ -331,29 +331,50 @@ def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed,
         lead[p, 2] = 0.0
 
 
-@numba.njit(cache=True)
-def _step(t, s, v, lead, power, n_p, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading, progress,
-          min_gap, headway, root, accel_max, decel_max):
-    """One 0.1 s step of every (path, policy) row of s, v (R = paths x n_p, 51): on update steps the lead search
-    of each path's n_p rows (``_lead_search``; ``hits`` / ``obj_s`` (paths, U, M), path arrays (paths, C, ...)),
-    then the IDM Euler step into s[:, t], v[:, t] (NAVSIM ``BatchIDMPolicy``), given ``power`` = (v / v_target)
-    ** 10 from numpy (its vectorised pow differs from libm's in the last bit for some inputs, and the reference
-    must stay bit-identical), in numpy's operation order."""
-    if t % LEAD_UPDATE_STEPS == 0:
-        u = t // LEAD_UPDATE_STEPS - 1
-        for i in range(points.shape[0]):
-            rows = slice(i * n_p, (i + 1) * n_p)
-            _lead_search(s[rows, t - 1], hits[i, u], obj_s[i, u], vertices[u], offsets, obj_heading, obj_speed,
-                         points[i], heading[i], progress[i], lead[rows])
-    for p in range(s.shape[0]):
-        vp = v[p, t - 1]
-        s_star = min_gap + vp * headway + vp * (vp - lead[p, 1]) / root
-        s_alpha = max(lead[p, 0] - s[p, t - 1] - lead[p, 2], min_gap)
-        ratio = s_star / s_alpha
-        accel = accel_max * (1.0 - power[p] - ratio * ratio)
-        accel = min(max(accel, -decel_max), accel_max)
-        s[p, t] = s[p, t - 1] + DT * vp
-        v[p, t] = vp + DT * accel
+def _numpy_pow_is_libm() -> bool:
+    """Whether numpy's float64 power loop on this host is its scalar baseline, which calls libm's ``pow`` as
+    compiled code does; the AVX-512 (X86_V4) loop uses SVML's, which differs from libm's in the last bit for
+    some inputs. False where numpy cannot say (numpy < 2.1)."""
+    try:
+        from numpy.lib.introspect import opt_func_info
+    except ImportError:
+        return False
+    current = opt_func_info(func_name="^power$", signature="^float64")["power"]["ddd"]["current"]
+    return current.startswith("baseline") and "X86_V4" not in current and "AVX512" not in current
+
+
+#: numpy's ``x ** IDM_EXPONENT`` equals libm's pow bit for bit here, so ``_steps`` runs the whole unroll at once.
+NUMPY_POW_IS_LIBM = _numpy_pow_is_libm()
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _steps(t0, t1, own_pow, power, targets, s, v, lead, n_p, hits, obj_s, vertices, offsets, obj_heading, obj_speed,
+           points, heading, progress, min_gap, headway, root, accel_max, decel_max):
+    """The 0.1 s steps t0 .. t1 - 1 of every (path, policy) row of s, v (R = paths x n_p, 51): on update steps
+    the lead search of each path's n_p rows (``_lead_search``; ``hits`` / ``obj_s`` (paths, U, M), path arrays
+    (paths, C, ...)), then the IDM Euler step into s[:, t], v[:, t] (NAVSIM ``BatchIDMPolicy``) in numpy's
+    operation order. ``power`` (R,) = (v / ``targets``) ** 10 is computed here with libm's pow when
+    ``own_pow`` (only where it equals numpy's, :data:`NUMPY_POW_IS_LIBM`: the reference must stay
+    bit-identical), else given by numpy for the one step t0 (t1 = t0 + 1)."""
+    for t in range(t0, t1):
+        if own_pow:
+            for p in range(s.shape[0]):
+                power[p] = (v[p, t - 1] / targets[p]) ** IDM_EXPONENT
+        if t % LEAD_UPDATE_STEPS == 0:
+            u = t // LEAD_UPDATE_STEPS - 1
+            for i in range(points.shape[0]):
+                rows = slice(i * n_p, (i + 1) * n_p)
+                _lead_search(s[rows, t - 1], hits[i, u], obj_s[i, u], vertices[u], offsets, obj_heading, obj_speed,
+                             points[i], heading[i], progress[i], lead[rows])
+        for p in range(s.shape[0]):
+            vp = v[p, t - 1]
+            s_star = min_gap + vp * headway + vp * (vp - lead[p, 1]) / root
+            s_alpha = max(lead[p, 0] - s[p, t - 1] - lead[p, 2], min_gap)
+            ratio = s_star / s_alpha
+            accel = accel_max * (1.0 - power[p] - ratio * ratio)
+            accel = min(max(accel, -decel_max), accel_max)
+            s[p, t] = s[p, t - 1] + DT * vp
+            v[p, t] = vp + DT * accel
 
 
 #: Corridor test margins (metres from the centre line; GEOS buffers it by HALF_WIDTH with square caps, round
@@ -483,10 +504,15 @@ def _unroll(paths: list[_Path], ctx: SceneContext, targets: np.ndarray, objects:
     lead = np.zeros((len(s), 3))  # progress, speed, rear length: zero until the first update (NAVSIM)
     root = 2.0 * np.sqrt(config.pdm_accel_max * config.pdm_decel_max)
     all_targets = np.tile(targets, len(paths))
-    for t in range(1, NUM_STEPS + 1):
-        power = (v[:, t - 1] / all_targets) ** IDM_EXPONENT  # numpy's pow (see _step)
-        _step(t, s, v, lead, power, n_p, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading,
-              progress, config.pdm_min_gap, config.pdm_headway, root, config.pdm_accel_max, config.pdm_decel_max)
+    power = np.empty(len(s))
+    args = (all_targets, s, v, lead, n_p, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading,
+            progress, config.pdm_min_gap, config.pdm_headway, root, config.pdm_accel_max, config.pdm_decel_max)
+    if NUMPY_POW_IS_LIBM:
+        _steps(1, NUM_STEPS + 1, True, power, *args)
+    else:
+        for t in range(1, NUM_STEPS + 1):
+            power[:] = (v[:, t - 1] / all_targets) ** IDM_EXPONENT  # numpy's pow (see _steps)
+            _steps(t, t + 1, False, power, *args)
     return np.concatenate([path.interpolate(s[i * n_p:(i + 1) * n_p]) for i, path in enumerate(paths)])
 
 
