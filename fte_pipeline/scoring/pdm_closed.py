@@ -25,6 +25,7 @@ start, as NAVSIM's metric cache stores it; the scorer simulates it like a candid
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numba
@@ -47,17 +48,16 @@ VERSIONS = ("v1", "head")
 
 @dataclasses.dataclass
 class _Path:
-    """One proposal path: vertices (C, 2), unwrapped vertex headings (C,), arc length (C,), shapely line."""
+    """One proposal path: vertices (C, 2), unwrapped vertex headings (C,), arc length (C,)."""
 
     points: np.ndarray
     heading: np.ndarray
     progress: np.ndarray
-    line: shapely.LineString
 
-    @classmethod
-    def build(cls, points: np.ndarray, heading: np.ndarray) -> "_Path":
-        progress = np.r_[0.0, np.cumsum(np.hypot(*np.diff(points, axis=0).T))]
-        return cls(points, np.unwrap(heading), progress, shapely.linestrings(points))
+    @functools.cached_property
+    def line(self) -> shapely.LineString:
+        """The path as a shapely line, built on first use (only an exact corridor substring needs it)."""
+        return shapely.linestrings(self.points)
 
     @property
     def length(self) -> float:
@@ -75,9 +75,9 @@ class _Path:
         fast path: (coords (n, 2), None), the line built only when needed) else the exact substring (its
         coordinates, the line)."""
         lo, hi = np.clip([start, start + length], 0.0, self.length)
-        inside = (self.progress >= lo) & (self.progress <= hi)
-        if inside.sum() > 1:
-            return self.points[inside], None
+        i0, i1 = np.searchsorted(self.progress, lo, "left"), np.searchsorted(self.progress, hi, "right")
+        if i1 - i0 > 1:  # progress is sorted: the vertices within [lo, hi] are points[i0:i1]
+            return self.points[i0:i1], None
         line = shapely.ops.substring(self.line, lo, hi)
         return shapely.get_coordinates(line), line
 
@@ -94,9 +94,14 @@ def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
     base = ctx.centerline.points
     d = np.diff(base, axis=0)
     seg_h = np.arctan2(d[:, 1], d[:, 0])
-    heading = np.r_[seg_h, seg_h[-1:]]
+    heading = np.concatenate([seg_h, seg_h[-1:]])
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-    return [_Path.build(base + off * normal, heading) for off in config.pdm_lateral_offsets]
+    points = base + np.asarray(config.pdm_lateral_offsets, dtype=np.float64)[:, None, None] * normal  # (paths, C, 2)
+    step = np.diff(points, axis=1)
+    progress = np.zeros(points.shape[:2])
+    np.cumsum(np.hypot(step[..., 0], step[..., 1]), axis=1, out=progress[:, 1:])
+    unwrapped = np.unwrap(heading)
+    return [_Path(pts, unwrapped, prog) for pts, prog in zip(points, progress)]
 
 
 #: Steps at which the lead object is searched (NAVSIM updates it every second step; step 1 keeps the zeros).
