@@ -225,25 +225,57 @@ def polygon_distance(a, a_lo, a_hi, b, b_lo, b_hi) -> float:
     return best
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def _locate(line, px, py) -> float:
-    """GEOS ``LengthIndexOfPoint::indexOf`` of (px, py) on the polyline ``line`` (C, 2) (see :func:`line_locate`)."""
-    best, measure, start = np.finfo(np.float64).max, -1.0, 0.0
-    for i in range(line.shape[0] - 1):
+#: Segments per chunk of :func:`_line_index` (a chunk's bounding box bounds the distance to its segments).
+LOCATE_CHUNK = 16
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _line_index(line):
+    """Of the polyline ``line`` (C, 2): each segment's length and start measure as GEOS sums them ((C - 1,)
+    each), and the bounding boxes (x0, y0, x1, y1) of its runs of LOCATE_CHUNK segments (K, 4)."""
+    n_s = max(line.shape[0] - 1, 0)
+    lens, starts = np.empty(n_s), np.empty(n_s)
+    boxes = np.empty(((n_s + LOCATE_CHUNK - 1) // LOCATE_CHUNK, 4))
+    start = 0.0
+    for i in range(n_s):
         ax, ay, bx, by = line[i, 0], line[i, 1], line[i + 1, 0], line[i + 1, 1]
-        seg_len = math.sqrt((ax - bx) * (ax - bx) + (ay - by) * (ay - by))
-        d = _point_to_segment(px, py, ax, ay, bx, by)
-        if px == ax and py == ay:
-            f = 0.0
-        elif px == bx and py == by:
-            f = 1.0
+        lens[i] = math.sqrt((ax - bx) * (ax - bx) + (ay - by) * (ay - by))
+        starts[i] = start
+        start += lens[i]
+        k = i // LOCATE_CHUNK
+        if i % LOCATE_CHUNK == 0:
+            boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3] = min(ax, bx), min(ay, by), max(ax, bx), max(ay, by)
         else:
-            dx, dy = bx - ax, by - ay
-            f = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
-        at = start if f <= 0.0 else (start + f * seg_len if f <= 1.0 else start + seg_len)
-        if d < best and at > -1.0:
-            measure, best = at, d
-        start += seg_len
+            boxes[k, 0], boxes[k, 1] = min(boxes[k, 0], bx), min(boxes[k, 1], by)
+            boxes[k, 2], boxes[k, 3] = max(boxes[k, 2], bx), max(boxes[k, 3], by)
+    return lens, starts, boxes
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _locate(line, lens, starts, boxes, px, py) -> float:
+    """GEOS ``LengthIndexOfPoint::indexOf`` of (px, py) on the polyline ``line`` (C, 2) with its
+    :func:`_line_index` (see :func:`line_locate`); a chunk whose box lies over 1 um farther than the least
+    distance so far is skipped (none of its segments could replace that segment)."""
+    best, measure = np.finfo(np.float64).max, -1.0
+    for k in range(boxes.shape[0]):
+        dx = max(boxes[k, 0] - px, px - boxes[k, 2], 0.0)
+        dy = max(boxes[k, 1] - py, py - boxes[k, 3], 0.0)
+        if math.sqrt(dx * dx + dy * dy) > best + 1e-6:
+            continue
+        for i in range(k * LOCATE_CHUNK, min((k + 1) * LOCATE_CHUNK, lens.shape[0])):
+            ax, ay, bx, by = line[i, 0], line[i, 1], line[i + 1, 0], line[i + 1, 1]
+            d = _point_to_segment(px, py, ax, ay, bx, by)
+            if px == ax and py == ay:
+                f = 0.0
+            elif px == bx and py == by:
+                f = 1.0
+            else:
+                dx, dy = bx - ax, by - ay
+                f = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
+            start = starts[i]
+            at = start if f <= 0.0 else (start + f * lens[i] if f <= 1.0 else start + lens[i])
+            if d < best and at > -1.0:
+                measure, best = at, d
     return measure
 
 
@@ -251,9 +283,10 @@ def _locate(line, px, py) -> float:
 def line_locate(line, points) -> np.ndarray:
     """(Q,) GEOS ``LengthIndexOfPoint::indexOf`` (shapely ``line_locate_point``) of points (Q, 2) on the polyline
     ``line`` (C, 2), operation by operation: the measure of the first segment at least distance."""
+    lens, starts, boxes = _line_index(line)
     out = np.empty(points.shape[0])
     for q in range(points.shape[0]):
-        out[q] = _locate(line, points[q, 0], points[q, 1])
+        out[q] = _locate(line, lens, starts, boxes, points[q, 0], points[q, 1])
     return out
 
 
@@ -262,6 +295,7 @@ def _locate_hits(line, hits, centroids) -> np.ndarray:
     """(U, N) :func:`line_locate` of the centroids (U, N, 2) where ``hits`` (U, N), NaN elsewhere; an object's
     centroid equal to its previous hit's (static objects, red lights) reuses that measure."""
     n_u, n_o = hits.shape
+    lens, starts, boxes = _line_index(line)
     out = np.full((n_u, n_o), np.nan)
     for o in range(n_o):
         last = -1
@@ -272,7 +306,7 @@ def _locate_hits(line, hits, centroids) -> np.ndarray:
             if last >= 0 and px == centroids[last, o, 0] and py == centroids[last, o, 1]:
                 out[u, o] = out[last, o]
             else:
-                out[u, o] = _locate(line, px, py)
+                out[u, o] = _locate(line, lens, starts, boxes, px, py)
             last = u
     return out
 
