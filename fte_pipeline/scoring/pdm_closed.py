@@ -335,6 +335,19 @@ def _interp(x, xp, fp) -> float:
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def _box_gap(x0, y0, x1, y1, ring, lo, hi) -> float:
+    """Distance of the box [x0, x1] x [y0, y1] to the bounding box of ring[lo:hi]: at most the distance of any
+    polygons within them."""
+    rx0, ry0, rx1, ry1 = ring[lo, 0], ring[lo, 1], ring[lo, 0], ring[lo, 1]
+    for i in range(lo + 1, hi):
+        rx0, ry0 = min(rx0, ring[i, 0]), min(ry0, ring[i, 1])
+        rx1, ry1 = max(rx1, ring[i, 0]), max(ry1, ring[i, 1])
+    dx = max(rx0 - x1, x0 - rx1, 0.0)
+    dy = max(ry0 - y1, y0 - ry1, 0.0)
+    return math.sqrt(dx * dx + dy * dy)
+
+
 @numba.njit(cache=True)
 def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed, points, heading, progress, lead):
     """One lead update of ``_unroll`` for every policy p in place into ``lead`` (P, 3): among the objects in
@@ -357,11 +370,17 @@ def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed,
         pose[0, 1] = _interp(at, progress, points[:, 1])
         pose[0, 2] = _wrap(_interp(at, progress, heading))
         box = ego_geometry._ego_coords(pose)[0]
+        x0, y0, x1, y1 = box[:4, 0].min(), box[:4, 1].min(), box[:4, 0].max(), box[:4, 1].max()
         best, best_m = np.inf, -1
         for m in range(hits.shape[0]):
             if not hits[m]:
                 continue
-            gap = polygon_distance(box, 0, 4, vertices, offsets[m], offsets[m + 1]) if obj_s[m] > prev else np.inf
+            gap = np.inf
+            if obj_s[m] > prev:
+                # an object whose bounding box lies over 1 um farther than the best gap cannot replace it
+                if best_m >= 0 and _box_gap(x0, y0, x1, y1, vertices, offsets[m], offsets[m + 1]) > best + 1e-6:
+                    continue
+                gap = polygon_distance(box, 0, 4, vertices, offsets[m], offsets[m + 1])
             if best_m < 0 or gap < best:
                 best, best_m = gap, m
         rel = _wrap(obj_heading[best_m] - pose[0, 2])
