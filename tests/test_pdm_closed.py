@@ -208,14 +208,15 @@ def test_corridor_objects_equal_geos_on_real_scenes():
     for scene in scenes:
         ctx = scene_context(scene, CONFIG)
         objects = pdm_closed._objects(ctx)
-        vertices, offsets, _, polys, centroids, _, _ = objects
+        vertices, offsets, _, lights, centroids, _, _ = objects
+        n_box = len(offsets) - 1 - len(lights)
         for path in pdm_closed.proposal_paths(ctx, CONFIG):
             start = float(pdm_closed.line_locate(path.points, np.zeros((1, 2)))[0])
             hits, obj_s = pdm_closed._corridor_objects(path, start, 75.0, objects)
             corridor = path.corridor(start, 75.0)
             for u in range(len(vertices)):
-                rings = [shapely.polygons(vertices[u, offsets[o]:offsets[o + 1]]) if polys[u, o] is None else polys[u, o]
-                         for o in range(polys.shape[1])]
+                rings = [shapely.polygons(vertices[u, offsets[o]:offsets[o + 1]]) if o < n_box else lights[o - n_box]
+                         for o in range(len(offsets) - 1)]
                 np.testing.assert_array_equal(hits[u], shapely.intersects(corridor, rings))
                 want = shapely.line_locate_point(path.line, shapely.points(centroids[u]))
                 np.testing.assert_array_equal(obj_s[u][hits[u]], want[hits[u]])

@@ -74,7 +74,7 @@ class _Path:
         """The corridor's centre line: vertices with progress in [start, start + length] (NAVSIM's ``substring``
         fast path: (coords (n, 2), None), the line built only when needed) else the exact substring (its
         coordinates, the line)."""
-        lo, hi = np.clip([start, start + length], 0.0, self.length)
+        lo, hi = min(max(start, 0.0), self.length), min(max(start + length, 0.0), self.length)
         i0, i1 = np.searchsorted(self.progress, lo, "left"), np.searchsorted(self.progress, hi, "right")
         if i1 - i0 > 1:  # progress is sorted: the vertices within [lo, hi] are points[i0:i1]
             return self.points[i0:i1], None
@@ -114,31 +114,31 @@ def _objects(ctx: SceneContext) -> tuple:
     boxes over all update steps (N + J, 4), the red lights' shapely polygons (J,), centroids (U, N + J, 2), t0
     headings (N + J,) and speeds (N + J,) (0 for static objects and red lights). Red lanes the t0 ego box
     lies within are dropped (NAVSIM's collided red lights)."""
-    obs, heading = ctx.forecast, ctx.forecast_heading
-    n_u = len(UPDATE_STEPS)
+    obs, n_u, n = ctx.forecast, len(UPDATE_STEPS), len(ctx.forecast.ids)
     red = ctx.red_lights
-    ego0 = shapely.polygons(ego_geometry.ego_coords(np.zeros(3))[:4])
-    lights = [shapely.Polygon(r) for j, r in enumerate(red.rings) if red.active[j, 0]]
-    lights = [p for p in lights if not ego0.within(p)]
+    lights = [shapely.Polygon(r) for r, on in zip(red.rings, red.active[:, 0]) if on]
+    if lights:
+        ego0 = shapely.polygons(ego_geometry.ego_coords(np.zeros(3))[:4])
+        lights = [p for p in lights if not ego0.within(p)]
     light_c = np.array([[p.centroid.x, p.centroid.y] for p in lights]).reshape(-1, 2)
     centroids = np.concatenate(
         [obs.centroids[:, UPDATE_STEPS].transpose(1, 0, 2), np.broadcast_to(light_c, (n_u,) + light_c.shape)], 1
     )
-    speeds = np.r_[np.where(obs.is_agent, obs.speed, 0.0), np.zeros(len(lights))]
+    zeros = np.zeros(len(lights))
+    speeds = np.concatenate([np.where(obs.is_agent, obs.speed, 0.0), zeros])
     light_rings = [shapely.get_coordinates(p.exterior)[:-1] for p in lights]  # as GEOS holds them, unclosed
     boxes = obs.corners[:, UPDATE_STEPS]  # (N, U, 4, 2)
     vertices = np.concatenate([boxes.transpose(1, 0, 2, 3).reshape(n_u, -1, 2)]
                               + [np.broadcast_to(r, (n_u,) + r.shape) for r in light_rings], axis=1)
-    offsets = np.r_[0, np.cumsum([4] * len(obs.ids) + [len(r) for r in light_rings])].astype(np.int64)
+    offsets = np.concatenate([np.arange(0, 4 * n + 1, 4),
+                              4 * n + np.cumsum([len(r) for r in light_rings], dtype=np.int64)])
     # per object: x and y of all its corners at every update step as contiguous rows (numpy's reduction over
     # axes (1, 2) of (N, U, 4, 2) is ~20x slower); min / max select a value, whatever the order
-    xy = np.ascontiguousarray(boxes.reshape(len(boxes), n_u * 4, 2).transpose(0, 2, 1))
+    xy = np.ascontiguousarray(boxes.reshape(n, n_u * 4, 2).transpose(0, 2, 1))
     bounds = np.concatenate([np.concatenate([xy.min(axis=2), xy.max(axis=2)], axis=1).reshape(-1, 4),
                              np.array([p.bounds for p in lights]).reshape(-1, 4)])
-    polys = np.concatenate([np.full((n_u, len(obs.ids)), None, dtype=object),
-                            np.tile(np.array(lights, dtype=object), (n_u, 1))], axis=1)
-    return (np.ascontiguousarray(vertices), offsets, bounds, polys, centroids, np.r_[heading, np.zeros(len(lights))],
-            speeds)
+    return (np.ascontiguousarray(vertices), offsets, bounds, np.array(lights, dtype=object), centroids,
+            np.concatenate([ctx.forecast_heading, zeros]), speeds)
 
 
 @numba.njit(cache=True, inline="always")
@@ -524,8 +524,8 @@ def _corridor_objects(path: _Path, start: float, length: float, objects: tuple) 
     intersect the corridor of ``path`` from ``start`` over ``length`` metres at each update step. Objects whose
     distance to the corridor's centre line decides the test (:func:`_corridor_classes`) skip GEOS; the rest
     become shapely polygons and are tested against the buffered corridor."""
-    vertices, offsets, bounds, polys, centroids, _, _ = objects
-    n_u, n_obj = polys.shape
+    vertices, offsets, bounds, lights, centroids, _, _ = objects
+    n_u, n_obj = len(vertices), len(offsets) - 1
     if not n_obj:
         return np.zeros((n_u, n_obj), dtype=bool), np.full((n_u, n_obj), np.nan)
     coords, line = path.corridor_coords(start, length)
@@ -533,10 +533,11 @@ def _corridor_objects(path: _Path, start: float, length: float, objects: tuple) 
     hits = cls == 1
     ui, oi = np.nonzero(cls == 2)
     if len(ui):
-        rings = polys[ui, oi]
-        box = np.equal(rings, None)  # forecast boxes (4 vertices each); red lights keep their polygons
-        starts = offsets[oi[box]]
-        rings[box] = shapely.polygons(vertices[ui[box][:, None], starts[:, None] + np.arange(4)])
+        n_box = n_obj - len(lights)
+        box = oi < n_box  # forecast boxes (4 vertices each); red lights keep their polygons
+        rings = np.empty(len(ui), dtype=object)
+        rings[box] = shapely.polygons(vertices[ui[box][:, None], offsets[oi[box]][:, None] + np.arange(4)])
+        rings[~box] = lights[oi[~box] - n_box]
         line = shapely.linestrings(coords) if line is None else line
         corridor = line.buffer(ego_geometry.HALF_WIDTH, cap_style="square")
         shapely.prepare(corridor)
