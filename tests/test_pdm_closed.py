@@ -274,3 +274,25 @@ def test_unroll_in_one_call_equals_numpy_pow_per_step(monkeypatch):
     one_call = pdm_closed.pdm_closed_proposals(ctx, CONFIG)
     monkeypatch.setattr(pdm_closed, "NUMPY_POW_IS_LIBM", False)
     np.testing.assert_array_equal(pdm_closed.pdm_closed_proposals(ctx, CONFIG), one_call)
+
+
+def test_compiled_path_poses_equal_numpy():
+    """``_path_poses`` equals numpy's clip / interp / angle wrap (NAVSIM ``PDMPath.interpolate``) bit for bit:
+    arc lengths before the start, past the end, on vertices, NaN, on paths with a zero-length segment."""
+    from fte_pipeline.geometry.se2 import wrap_angle
+
+    rng = np.random.default_rng(13)
+    points = np.cumsum(rng.normal([1.0, 0.0], 0.7, (3, 80, 2)), axis=1)
+    points[1, 5] = points[1, 4]  # a repeated vertex: a repeated arc length
+    step = np.diff(points, axis=1)
+    progress = np.concatenate([np.zeros((3, 1)), np.cumsum(np.hypot(step[..., 0], step[..., 1]), axis=1)], axis=1)
+    heading = np.unwrap(rng.uniform(-np.pi, np.pi, (3, 80)), axis=1)
+    s = rng.uniform(-5.0, progress[:, -1].max() + 5.0, (15, 41))
+    s[5, :6], s[7, 3], s[14, 0] = progress[1, :6], np.nan, 0.0
+    got = pdm_closed._path_poses(s, 5, points, heading, progress)
+    for r in range(15):
+        i = r // 5
+        at = np.clip(s[r], 1e-5, progress[i, -1])
+        want = np.stack([np.interp(at, progress[i], points[i, :, 0]), np.interp(at, progress[i], points[i, :, 1]),
+                         wrap_angle(np.interp(at, progress[i], heading[i]))], axis=-1)
+        np.testing.assert_array_equal(got[r], want)

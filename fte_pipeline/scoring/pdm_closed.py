@@ -33,7 +33,6 @@ import numpy as np
 import shapely
 import shapely.ops
 
-from fte_pipeline.geometry.se2 import wrap_angle
 from fte_pipeline.scoring import aggregate, ego_geometry, fused
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights, SceneContext
@@ -62,13 +61,6 @@ class _Path:
     @property
     def length(self) -> float:
         return float(self.progress[-1])
-
-    def interpolate(self, s: np.ndarray) -> np.ndarray:
-        """(..., 3) poses at arc lengths ``s``, clipped to [1e-5, length] (NAVSIM ``PDMPath.interpolate``)."""
-        s = np.clip(s, 1e-5, self.length)
-        x = np.interp(s, self.progress, self.points[:, 0])
-        y = np.interp(s, self.progress, self.points[:, 1])
-        return np.stack([x, y, wrap_angle(np.interp(s, self.progress, self.heading))], axis=-1)
 
     def corridor_coords(self, start: float, length: float) -> tuple[np.ndarray, shapely.LineString | None]:
         """The corridor's centre line: vertices with progress in [start, start + length] (NAVSIM's ``substring``
@@ -389,6 +381,27 @@ def _lead_search(s_prev, hits, obj_s, vertices, offsets, obj_heading, obj_speed,
         lead[p, 2] = 0.0
 
 
+@numba.njit(cache=True)
+def _path_poses(s, n_p, points, heading, progress) -> np.ndarray:
+    """(R, T, 3) poses of the rows of arc lengths s (R, T) on their paths (row r on path r // n_p; path arrays
+    (paths, C, ...)), clipped to [1e-5, length] (NAVSIM ``PDMPath.interpolate``) as numpy's clip, interp and
+    angle wrap compute them (NaN stays NaN)."""
+    out = np.empty((s.shape[0], s.shape[1], 3))
+    for r in range(s.shape[0]):
+        i = r // n_p
+        length = progress[i, progress.shape[1] - 1]
+        for t in range(s.shape[1]):
+            at = s[r, t]
+            if np.isnan(at):
+                out[r, t, 0], out[r, t, 1], out[r, t, 2] = at, at, at
+                continue
+            at = min(max(at, 1e-5), length)
+            out[r, t, 0] = _interp(at, progress[i], points[i, :, 0])
+            out[r, t, 1] = _interp(at, progress[i], points[i, :, 1])
+            out[r, t, 2] = _wrap(_interp(at, progress[i], heading[i]))
+    return out
+
+
 def _numpy_pow_is_libm() -> bool:
     """Whether numpy's float64 power loop on this host is its scalar baseline, which calls libm's ``pow`` as
     compiled code does; the AVX-512 (X86_V4) loop uses SVML's, which differs from libm's in the last bit for
@@ -572,7 +585,7 @@ def _unroll(paths: list[_Path], ctx: SceneContext, targets: np.ndarray, objects:
         for t in range(1, NUM_STEPS + 1):
             power[:] = (v[:, t - 1] / all_targets) ** IDM_EXPONENT  # numpy's pow (see _steps)
             _steps(t, t + 1, False, power, *args)
-    return np.concatenate([path.interpolate(s[i * n_p:(i + 1) * n_p]) for i, path in enumerate(paths)])
+    return _path_poses(s, n_p, points, heading, progress)
 
 
 def pdm_closed_proposals(ctx: SceneContext, config: ScorerConfig) -> np.ndarray:
