@@ -15,7 +15,7 @@ from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, EGO_HISTORY_TIMES, Map
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.map_index import PolygonIndex, PolylineIndex
 from fte_pipeline.scoring.observation import STEPS_V1, STEPS_V2, Observation, build_forecast, build_observation
-from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, _wrap, initial_state
+from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, _unwrap_correction, _wrap, initial_state
 from fte_pipeline.scene.datatypes import TRAFFIC_LIGHT_TIMES
 
 
@@ -133,14 +133,7 @@ def _history_kernel(times, knots, poses, velocities, accelerations):
     heading[0] = poses[0, 2]
     acc = 0.0
     for i in range(1, m):  # numpy.unwrap (period 2 pi, discontinuity pi), operation by operation
-        dd = poses[i, 2] - poses[i - 1, 2]
-        ddmod = _wrap(dd)
-        if ddmod == -np.pi and dd > 0:
-            ddmod = np.pi
-        correct = ddmod - dd
-        if abs(dd) < np.pi:
-            correct = 0.0
-        acc += correct
+        acc += _unwrap_correction(poses[i, 2] - poses[i - 1, 2])
         heading[i] = poses[i, 2] + acc
     out = np.zeros((times.shape[0], NUM_STATE))
     for i in range(times.shape[0]):

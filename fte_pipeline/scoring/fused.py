@@ -31,7 +31,7 @@ from fte_pipeline.scoring.metrics.collision import chunk_windows, nc_chunk_windo
 from fte_pipeline.scoring.observation import Observation
 from fte_pipeline.scoring.simulation import (
     AX, AY, HEADING, KNOT_STRIDE, NUM_STATE, YAW_ACCEL, YAW_RATE, _curvature_fit, _hypot, _track_trig,
-    _velocity_fit_operator, _wrap,
+    _unwrap_correction, _velocity_fit_operator, _wrap,
 )
 
 #: Rows of the raw table (HEAD, then v1.1), as in ``metrics.evaluate.raw_metrics``.
@@ -147,13 +147,7 @@ def _prepare(poses, start):
         for i in range(1, n_knots):
             dd = knots[i, 2] - prev
             prev = knots[i, 2]
-            ddmod = _wrap(dd)  # (dd + pi) % (2 pi) - pi
-            if ddmod == -np.pi and dd > 0:
-                ddmod = np.pi
-            correct = ddmod - dd
-            if abs(dd) < np.pi:
-                correct = 0.0
-            acc += correct
+            acc += _unwrap_correction(dd)
             knots[i, 2] = knots[i, 2] + acc
         for i in range(n_knots - 1):
             for j in range(KNOT_STRIDE):

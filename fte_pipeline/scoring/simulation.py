@@ -172,6 +172,16 @@ def _wrap(a: float) -> float:
     return x % _TWO_PI - np.pi
 
 
+@numba.njit(cache=True, inline="always")
+def _unwrap_correction(dd: float) -> float:
+    """``numpy.unwrap``'s correction (period 2 pi, discontinuity pi) of one heading difference ``dd``, rad,
+    operation by operation: add the running sum of these to each later heading."""
+    ddmod = _wrap(dd)
+    if ddmod == -np.pi and dd > 0:
+        ddmod = np.pi
+    return 0.0 if abs(dd) < np.pi else ddmod - dd
+
+
 @numba.njit(cache=True)
 def _track(reference, velocity, curvature, start, states):
     """LQR tracker + kinematic bicycle, in place into states (K, 41, 11); closed-form lateral LQR."""
