@@ -258,8 +258,9 @@ def arc_lengths(poses: np.ndarray) -> np.ndarray:
 
 def comfortable_speed_scale(poses: np.ndarray, speed_scale: np.ndarray, lateral_acc: float) -> np.ndarray:
     """(N,) ``speed_scale`` capped so that retiming (N, 8, 3) ``poses`` along their paths keeps their peak lateral
-    acceleration (:func:`lateral_acceleration`, which grows with the square of the scale) within ``lateral_acc``
-    m/s^2; a trajectory already above it keeps at most scale 1 (0: no cap)."""
+    acceleration (:func:`~fte_pipeline.geometry.kinematics.peak_lateral_acceleration`, which grows with the
+    square of the scale) within ``lateral_acc`` m/s^2; a trajectory already above it keeps at most scale 1 (0: no
+    cap)."""
     scale = np.asarray(speed_scale, dtype=np.float64)
     if lateral_acc <= 0:
         return scale
