@@ -15,7 +15,7 @@ from fte_pipeline.scene.datatypes import DRIVABLE_LAYERS, EGO_HISTORY_TIMES, Map
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.map_index import PolygonIndex, PolylineIndex
 from fte_pipeline.scoring.observation import STEPS_V1, STEPS_V2, Observation, build_forecast, build_observation
-from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, _unwrap_correction, _wrap, initial_state
+from fte_pipeline.scoring.simulation import AX, AY, HEADING, NUM_STATE, VX, VY, X, Y, _interp, _unwrap_correction, _wrap, initial_state
 from fte_pipeline.scene.datatypes import TRAFFIC_LIGHT_TIMES
 
 
@@ -98,30 +98,6 @@ def _history_times(dt: float) -> np.ndarray:
     times = np.arange(t_us[0], t_us[-1], int(round(dt * 1e6)))[:-1] / 1e6
     times.flags.writeable = False
     return times
-
-
-@numba.njit(cache=True)
-def _interp(x, xp, fp) -> float:
-    """``numpy.interp`` at one point, operation by operation (increasing xp, the end values outside)."""
-    n = xp.shape[0]
-    if x != x:
-        return x
-    if x < xp[0]:
-        return fp[0]
-    if x >= xp[n - 1]:
-        return fp[n - 1]
-    j = 0
-    while xp[j + 1] <= x:
-        j += 1
-    if xp[j] == x:
-        return fp[j]
-    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
-    y = slope * (x - xp[j]) + fp[j]
-    if y != y:  # NaN in one direction: numpy tries the other
-        y = slope * (x - xp[j + 1]) + fp[j + 1]
-        if y != y and fp[j] == fp[j + 1]:
-            y = fp[j]
-    return y
 
 
 @numba.njit(cache=True)

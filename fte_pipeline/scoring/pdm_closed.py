@@ -36,7 +36,7 @@ import shapely.ops
 from fte_pipeline.scoring import aggregate, ego_geometry, fused
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights, SceneContext
-from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, _wrap
+from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, _interp, _wrap
 
 IDM_EXPONENT = 10.0
 LEAD_UPDATE_STEPS = 2  # NAVSIM leading_agent_update_rate
@@ -300,30 +300,6 @@ def _locate_hits(line, hits, centroids) -> np.ndarray:
             else:
                 out[u, o] = _locate(line, lens, starts, boxes, px, py)
             last = u
-    return out
-
-
-@numba.njit(cache=True, inline="always")
-def _interp(x, xp, fp) -> float:
-    """``numpy.interp`` of one x (xp strictly increasing, x within [xp[0], xp[-1]]), operation by operation."""
-    n = xp.shape[0]
-    if x >= xp[n - 1]:
-        return fp[n - 1]
-    lo, hi = 0, n - 1  # invariant: xp[lo] <= x < xp[hi]
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if xp[mid] <= x:
-            lo = mid
-        else:
-            hi = mid
-    if xp[lo] == x:
-        return fp[lo]
-    slope = (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo])
-    out = slope * (x - xp[lo]) + fp[lo]
-    if np.isnan(out):
-        out = slope * (x - xp[lo + 1]) + fp[lo + 1]
-        if np.isnan(out) and fp[lo] == fp[lo + 1]:
-            out = fp[lo]
     return out
 
 

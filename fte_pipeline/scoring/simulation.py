@@ -173,6 +173,35 @@ def _wrap(a: float) -> float:
 
 
 @numba.njit(cache=True, inline="always")
+def _interp(x, xp, fp) -> float:
+    """``numpy.interp`` at one point, operation by operation (xp non-decreasing; NaN stays NaN, the end values
+    outside [xp[0], xp[-1]]): the last knot at or below x by bisection, as numpy finds it."""
+    n = xp.shape[0]
+    if x != x:
+        return x
+    if x < xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo, hi = 0, n - 1  # invariant: xp[lo] <= x < xp[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    if xp[lo] == x:
+        return fp[lo]
+    slope = (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo])
+    y = slope * (x - xp[lo]) + fp[lo]
+    if y != y:  # NaN in one direction: numpy tries the other
+        y = slope * (x - xp[lo + 1]) + fp[lo + 1]
+        if y != y and fp[lo] == fp[lo + 1]:
+            y = fp[lo]
+    return y
+
+
+@numba.njit(cache=True, inline="always")
 def _unwrap_correction(dd: float) -> float:
     """``numpy.unwrap``'s correction (period 2 pi, discontinuity pi) of one heading difference ``dd``, rad,
     operation by operation: add the running sum of these to each later heading."""
