@@ -181,6 +181,8 @@ def test_parents_pass_the_comfort_bar():
     assert passes(group, result, SearchSettings()).tolist() == [False, True]
     assert passes(group, result, SearchSettings(max_lateral_acc=0.0)).tolist() == [True, True]
     assert passes(group, result, SearchSettings(max_lateral_acc=1.5)).tolist() == [False, False]
+    with pytest.raises(ValueError, match="max_lateral_acc"):
+        SearchSettings(max_lateral_acc=-1.0)
 
 
 def test_smooth_noise_is_smooth_and_deterministic():

@@ -135,8 +135,10 @@ class SearchSettings:
         lo, hi = self.speed_range
         if self.scene_budget < 1 or not 0 <= self.smooth_basis <= 8 or not 0.5 <= lo <= hi <= 2.0 or self.perturb_lateral < 0:
             raise ValueError("search: scene budget must be >= 1, smooth basis 0..8, speed range lo <= hi within [0.5, 2], lateral >= 0")
-        if not 0.0 < self.perturb_shrink <= 1.0 or self.lateral_acc < 0 or not 0.0 <= self.residual_scale <= 1.0:
-            raise ValueError("search: perturb_shrink must be in (0, 1], lateral_acc >= 0 and residual_scale in [0, 1]")
+        if (not 0.0 < self.perturb_shrink <= 1.0 or self.lateral_acc < 0 or not 0.0 <= self.residual_scale <= 1.0
+                or self.max_lateral_acc < 0):
+            raise ValueError("search: perturb_shrink must be in (0, 1], lateral_acc and max_lateral_acc >= 0 and "
+                             "residual_scale in [0, 1]")
         unknown = set(self.along_path) - set(PATH_KINDS)
         if unknown:
             raise ValueError(f"search: along_path kinds must be among {PATH_KINDS}, got {sorted(unknown)}")
