@@ -19,6 +19,7 @@ import numpy as np
 
 from fte_pipeline.scene.datatypes import AGENT_T0_INDEX, AGENT_TYPES, Scene
 from fte_pipeline.scoring import ego_geometry
+from fte_pipeline.scoring.metrics.geometry import _separated_on_axes
 from fte_pipeline.scoring.simulation import _wrap
 
 KEYFRAME_STRIDE = 5
@@ -155,26 +156,10 @@ def _interpolate_tracks(poses, valid, sizes, velocities, is_agent, num_steps, eg
             velocity[kept])
 
 
-@numba.njit(cache=True, inline="always")
-def _separated(axes, a, b) -> bool:
-    """Whether an edge normal of the (4, 2) box ``axes`` separates (4, 2) boxes a and b (SAT)."""
-    for e in range(4):
-        q = (e + 1) % 4
-        ax, ay = -(axes[q, 1] - axes[e, 1]), axes[q, 0] - axes[e, 0]
-        a_lo, a_hi, b_lo, b_hi = np.inf, -np.inf, np.inf, -np.inf
-        for p in range(4):
-            pa = a[p, 0] * ax + a[p, 1] * ay
-            pb = b[p, 0] * ax + b[p, 1] * ay
-            a_lo, a_hi, b_lo, b_hi = min(a_lo, pa), max(a_hi, pa), min(b_lo, pb), max(b_hi, pb)
-        if a_hi < b_lo or b_hi < a_lo:
-            return True
-    return False
-
-
 @numba.njit(cache=True)
 def _boxes_intersect(a, b) -> bool:
-    """``metrics.geometry.convex_intersects`` of two (4, 2) boxes (closed sets)."""
-    return not (_separated(a, a, b) or _separated(b, a, b))
+    """``metrics.geometry.convex_intersects`` of two (4, 2) boxes (closed sets): SAT on all 4 + 4 edges."""
+    return not (_separated_on_axes(a, 4, b, 4, a, 4) or _separated_on_axes(a, 4, b, 4, b, 4))
 
 
 _NO_BOX = np.zeros((0, 2))

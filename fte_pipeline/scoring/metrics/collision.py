@@ -19,32 +19,11 @@ from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights
 from fte_pipeline.scoring.map_index import PolygonIndex, box_membership
 from fte_pipeline.scoring.metrics.area import EgoAreas
-from fte_pipeline.scoring.metrics.geometry import polygon_intersects_boxes
+from fte_pipeline.scoring.metrics.geometry import _separated_on_axes, polygon_intersects_boxes
 from fte_pipeline.scoring.observation import Observation
 
 FL, FR, CENTER = ego_geometry.FRONT_LEFT, ego_geometry.FRONT_RIGHT, ego_geometry.CENTER
 _EGO_REACH = ego_geometry.CIRCUMRADIUS
-
-
-@numba.njit(cache=True, inline="always")
-def _separated_on_axes(a, na, b, nb, axes_of, n_axes) -> bool:
-    """True if the normal of one of the first ``n_axes`` edges of ring ``axes_of`` strictly separates a and b."""
-    n_pts = axes_of.shape[0]
-    for i in range(n_axes):
-        j = (i + 1) % n_pts
-        ax = -(axes_of[j, 1] - axes_of[i, 1])
-        ay = axes_of[j, 0] - axes_of[i, 0]
-        amin, amax = np.inf, -np.inf
-        for p in range(na):
-            v = a[p, 0] * ax + a[p, 1] * ay
-            amin, amax = min(amin, v), max(amax, v)
-        bmin, bmax = np.inf, -np.inf
-        for p in range(nb):
-            v = b[p, 0] * ax + b[p, 1] * ay
-            bmin, bmax = min(bmin, v), max(bmax, v)
-        if amax < bmin or bmax < amin:
-            return True
-    return False
 
 
 @numba.njit(cache=True, inline="always")

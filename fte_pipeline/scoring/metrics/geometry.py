@@ -1,7 +1,9 @@
-"""Vectorised exact 2-D predicates used by the metrics (touching counts as intersecting)."""
+"""Exact 2-D predicates used by the metrics (touching counts as intersecting): vectorised numpy, and the
+compiled SAT step the kernels share."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -22,6 +24,27 @@ def convex_intersects(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     pb = b[..., None, :, 0] * ax + b[..., None, :, 1] * ay
     separated = (pa.max(axis=-1) < pb.min(axis=-1)) | (pb.max(axis=-1) < pa.min(axis=-1))
     return ~separated.any(axis=-1)
+
+
+@numba.njit(cache=True, inline="always")
+def _separated_on_axes(a, na, b, nb, axes_of, n_axes) -> bool:
+    """True if the normal of one of the first ``n_axes`` edges of ring ``axes_of`` strictly separates a and b."""
+    n_pts = axes_of.shape[0]
+    for i in range(n_axes):
+        j = (i + 1) % n_pts
+        ax = -(axes_of[j, 1] - axes_of[i, 1])
+        ay = axes_of[j, 0] - axes_of[i, 0]
+        amin, amax = np.inf, -np.inf
+        for p in range(na):
+            v = a[p, 0] * ax + a[p, 1] * ay
+            amin, amax = min(amin, v), max(amax, v)
+        bmin, bmax = np.inf, -np.inf
+        for p in range(nb):
+            v = b[p, 0] * ax + b[p, 1] * ay
+            bmin, bmax = min(bmin, v), max(bmax, v)
+        if amax < bmin or bmax < amin:
+            return True
+    return False
 
 
 def segments_intersect(p1, p2, q1, q2) -> np.ndarray:
