@@ -37,6 +37,15 @@ def request_from_messages(body: dict) -> VLMRequest:
     )
 
 
+class _JoiningHTTPServer(ThreadingHTTPServer):
+    """ThreadingHTTPServer whose ``server_close()`` waits for the request threads still running (the stdlib's are
+    daemon threads, never joined: one still inside the tiny model's generation after its client timed out was
+    torn down at interpreter exit, and the whole pytest process aborted with "terminate called without an active
+    exception", rc 134, after every test had passed)."""
+
+    daemon_threads = False
+
+
 class LoopbackServer:
     """A chat-completions server on 127.0.0.1:<ephemeral>; ``answer(request, body) -> text`` makes replies.
 
@@ -86,7 +95,7 @@ class LoopbackServer:
                 self.end_headers()
                 self.wfile.write(data)
 
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd = _JoiningHTTPServer(("127.0.0.1", 0), Handler)
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
 
     @property
