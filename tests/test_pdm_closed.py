@@ -133,7 +133,7 @@ def _classes(line, boxes):
     bounds = np.concatenate([boxes.min(axis=1), boxes.max(axis=1)], axis=1)
     return pdm_closed._corridor_classes(np.ascontiguousarray(line, dtype=np.float64), vertices, offsets, bounds,
                                         pdm_closed.CORRIDOR_INNER, pdm_closed.CORRIDOR_OUTER_SIDE,
-                                        pdm_closed.CORRIDOR_OUTER)[0]
+                                        pdm_closed.CORRIDOR_OUTER, pdm_closed.CORRIDOR_MIN_SEGMENT)[0]
 
 
 def _buffered(line):
@@ -162,8 +162,8 @@ def test_corridor_classes_edge_cases_agree_with_geos():
     """Constructed edge cases around each margin: boxes touching the corridor's side (at exactly half width),
     just inside / outside the side margin, around the square caps (their corners at half width x sqrt 2), on
     the inner side of sharp bends, containing the whole line, degenerate (a point, a segment), and lines with
-    repeated vertices or two vertices; every decided class agrees with GEOS, and the side rule decides some
-    boxes nearer than CORRIDOR_OUTER that the cap rule alone would leave to GEOS."""
+    repeated vertices (all left to GEOS) or two vertices; every decided class agrees with GEOS, and the side rule
+    decides some boxes nearer than CORRIDOR_OUTER that the cap rule alone would leave to GEOS."""
     hw = ego_coords(np.zeros(3))[0, 1]
     lines = [np.array([[0.0, 0.0], [20.0, 0.0]]),
              np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 0.0]]),
@@ -187,10 +187,56 @@ def test_corridor_classes_edge_cases_agree_with_geos():
         cls = _classes(line, rings)
         truth = shapely.intersects(_buffered(line), shapely.polygons(rings))
         assert truth[cls == 1].all() and not truth[cls == 0].any()
+        if np.hypot(*np.diff(line, axis=0).T).min() < pdm_closed.CORRIDOR_MIN_SEGMENT:
+            assert (cls == 2).all()  # GEOS may simplify the line: every object is left to it
+            continue
         assert cls[-1] == 1
         d = shapely.distance(shapely.linestrings(line), shapely.polygons(rings))
         side_decided += int(((cls == 0) & (d < pdm_closed.CORRIDOR_OUTER)).sum())
     assert side_decided > 0
+
+
+def _random_corridor(rng) -> np.ndarray:
+    """A scorer-like corridor centre line: :meth:`_Path.corridor_coords` of a random ~1 m spaced path (its heading
+    a random walk, some sharp bends), from a random start over 10 to 75 m."""
+    n = int(rng.integers(30, 120))
+    heading = np.cumsum(rng.normal(0.0, rng.choice([0.01, 0.05, 0.3]), n - 1))
+    step = rng.uniform(0.8, 1.2, (n - 1, 1)) * np.c_[np.cos(heading), np.sin(heading)]
+    points = np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+    progress = np.r_[0.0, np.cumsum(np.hypot(step[:, 0], step[:, 1]))]
+    path = pdm_closed._Path(points, np.r_[heading, heading[-1]], progress)
+    return path.corridor_coords(float(rng.uniform(-2.0, 0.3 * progress[-1])), float(rng.uniform(10.0, 75.0)))[0]
+
+
+def test_corridor_margins_hold_at_the_geos_buffer_edge():
+    """The tightened margins (CORRIDOR_INNER / _OUTER_SIDE / _OUTER, their bound in pdm_closed) never contradict
+    GEOS: on 60 seeded scorer-like corridors, boxes from 2 cm to 4 m wide at random headings, each with a vertex
+    within 8 % of the half width of the GEOS corridor's boundary (along the sides, at the round joins and the
+    square caps' corners): class 1 intersects the buffer, class 0 does not; most of them are still decided."""
+    rng = np.random.default_rng(2026)
+    hw = ego_coords(np.zeros(3))[0, 1]
+    decided = total = 0
+    for _ in range(60):
+        line = _random_corridor(rng)
+        edge = shapely.get_exterior_ring(_buffered(line))
+        at = shapely.line_interpolate_point(edge, rng.uniform(0.0, 1.0, 400), normalized=True)
+        corners = shapely.get_coordinates(edge)[:-1]
+        anchor = np.concatenate([shapely.get_coordinates(at), corners[rng.integers(0, len(corners), 100)]])
+        anchor += rng.normal(0.0, 1.0, anchor.shape) * rng.uniform(0.0, 0.08 * hw, (len(anchor), 1))
+        size = rng.uniform(0.02, 4.0, (len(anchor), 2))
+        turn = rng.uniform(-np.pi, np.pi, len(anchor))
+        u = np.stack([np.cos(turn), np.sin(turn)], axis=1)
+        v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+        local = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+        boxes = anchor[:, None] + (local[None, :, :1] * size[:, None, :1]) * u[:, None] \
+            + (local[None, :, 1:] * size[:, None, 1:]) * v[:, None]
+        boxes = np.roll(boxes, rng.integers(0, 4), axis=1)  # the anchor vertex first or not
+        cls = _classes(line, boxes)
+        truth = shapely.intersects(_buffered(line), shapely.polygons(boxes))
+        assert truth[cls == 1].all() and not truth[cls == 0].any()
+        decided += int((cls != 2).sum())
+        total += len(cls)
+    assert decided > 0.6 * total
 
 
 def test_corridor_objects_equal_geos_on_real_scenes():

@@ -424,14 +424,27 @@ def _steps(t0, t1, own_pow, power, targets, s, v, lead, n_p, hits, obj_s, vertic
             v[p, t] = vp + DT * accel
 
 
-#: Corridor test margins (metres from the centre line; GEOS buffers it by HALF_WIDTH with square caps, round
-#: joins of 8 segments per quadrant, its input simplified by 1 % of the half width): the buffered corridor holds
-#: every point nearer than CORRIDOR_INNER to the line (round joins are chords of the half-width circle), and no
-#: point farther than CORRIDOR_OUTER_SIDE from it unless within CORRIDOR_OUTER of an end (square caps reach half
-#: width x sqrt 2 from the end points). Each margin keeps more than 5 % of the half width to spare.
-CORRIDOR_INNER = 0.9 * ego_geometry.HALF_WIDTH
-CORRIDOR_OUTER_SIDE = 1.1 * ego_geometry.HALF_WIDTH + 0.05
-CORRIDOR_OUTER = 1.5 * ego_geometry.HALF_WIDTH + 0.05
+#: Corridor test margins (metres from the centre line) bounding GEOS's ``buffer(HALF_WIDTH = H, square caps,
+#: quad_segs 8)`` of a line none of whose segments is shorter than CORRIDOR_MIN_SEGMENT (GEOS 3.14
+#: ``OffsetCurveBuilder`` / ``OffsetSegmentGenerator``; the buffer keeps the areas of positive depth of the raw
+#: offset curve, each curve point is within H of the line but for the deviations below). Inward: a round join's
+#: fillet splits its angle a into round(a / (pi / 16)) chords (none below pi / 32), each under 1.5 x pi / 16 wide,
+#: so inside the arc by under H (1 - cos(3 pi / 64)) = 0.01083 H; an outside turn whose offset ends are under
+#: 1e-3 H apart keeps only the first; a point under 1e-4 H from the one before is dropped; square caps hold the
+#: end discs: every point nearer than H (1 - 0.01083 - 0.0011) = 0.9880 H to the line is in the corridor.
+#: Outward: offset points lie at H, fillet points on the H circle, inside-turn closing points between an offset
+#: point and its vertex, the two skips above add at most 1.1e-3 H, square-cap corners lie at H sqrt 2 from their
+#: end: no point of the corridor is farther than 1.0011 H from the line unless within (sqrt 2 + 0.0011) H of an
+#: end. Each margin keeps over 2.5e-3 H (2.9 mm) to spare for rounding; GEOS's snap-rounded retry after a failed
+#: exact noding is not covered. tests/test_pdm_closed.py checks them against GEOS at the edges of random
+#: scorer-like corridors.
+CORRIDOR_INNER = 0.985 * ego_geometry.HALF_WIDTH
+CORRIDOR_OUTER_SIDE = 1.004 * ego_geometry.HALF_WIDTH
+CORRIDOR_OUTER = (math.sqrt(2.0) + 0.004) * ego_geometry.HALF_WIDTH
+#: GEOS simplifies the buffer's input line first (``BufferInputLineSimplifier``, tolerance H / 100), deleting a
+#: vertex only nearer than that to the vertex kept before it (its sampled check starts at that vertex): a line
+#: with no segment shorter than twice that is buffered as given; other lines are left to GEOS.
+CORRIDOR_MIN_SEGMENT = ego_geometry.HALF_WIDTH / 50
 
 
 @numba.njit(cache=True, inline="always")
@@ -445,15 +458,23 @@ def _ring_point_distance(px, py, ring, lo, hi) -> float:
 
 
 @numba.njit(cache=True)
-def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer):
+def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer, min_segment):
     """(U, N) int8 per update step and object (rings vertices[u, offsets[o]:offsets[o + 1]], bounds (N, 4) over
     all steps): 1 when the polygon lies nearer than ``inner`` to the polyline ``line`` (C, 2) (its first vertex
     inside the polygon, or an edge pair within ``inner``); 0 when its bounds are farther than ``outer`` from the
     line's bounding box, or it lies farther than ``outer_side`` from the line and than ``outer`` from both line
-    ends; else 2 (left to GEOS)."""
+    ends; else 2 (left to GEOS). All 2 when the line is closed (GEOS buffers it as a ring, without caps) or has a
+    segment shorter than ``min_segment`` (metres; GEOS may simplify it)."""
     n_u, n_o, n_c = vertices.shape[0], bounds.shape[0], line.shape[0]
     out = np.zeros((n_u, n_o), np.int8)
     if n_c == 0:
+        return out
+    undecided = line[0, 0] == line[n_c - 1, 0] and line[0, 1] == line[n_c - 1, 1]
+    for c in range(n_c - 1):
+        dx, dy = line[c + 1, 0] - line[c, 0], line[c + 1, 1] - line[c, 1]
+        undecided |= dx * dx + dy * dy < min_segment * min_segment
+    if undecided:
+        out[:] = 2
         return out
     lx0, ly0, lx1, ly1 = line[0, 0], line[0, 1], line[0, 0], line[0, 1]
     for c in range(1, n_c):
@@ -476,9 +497,6 @@ def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer)
                 segs[n_s] = c
                 n_s += 1
         for u in range(n_u):
-            if n_c < 2:
-                out[u, k] = 2
-                continue
             ring = vertices[u]
             x0, y0 = ring[lo:hi, 0].min(), ring[lo:hi, 1].min()
             x1, y1 = ring[lo:hi, 0].max(), ring[lo:hi, 1].max()
@@ -518,7 +536,8 @@ def _corridor_objects(path: _Path, start: float, length: float, objects: tuple) 
     if not n_obj:
         return np.zeros((n_u, n_obj), dtype=bool), np.full((n_u, n_obj), np.nan)
     coords, line = path.corridor_coords(start, length)
-    cls = _corridor_classes(coords, vertices, offsets, bounds, CORRIDOR_INNER, CORRIDOR_OUTER_SIDE, CORRIDOR_OUTER)
+    cls = _corridor_classes(coords, vertices, offsets, bounds, CORRIDOR_INNER, CORRIDOR_OUTER_SIDE, CORRIDOR_OUTER,
+                            CORRIDOR_MIN_SEGMENT)
     hits = cls == 1
     ui, oi = np.nonzero(cls == 2)
     if len(ui):
