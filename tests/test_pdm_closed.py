@@ -133,7 +133,8 @@ def _classes(line, boxes):
     bounds = np.concatenate([boxes.min(axis=1), boxes.max(axis=1)], axis=1)
     return pdm_closed._corridor_classes(np.ascontiguousarray(line, dtype=np.float64), vertices, offsets, bounds,
                                         pdm_closed.CORRIDOR_INNER, pdm_closed.CORRIDOR_OUTER_SIDE,
-                                        pdm_closed.CORRIDOR_OUTER, pdm_closed.CORRIDOR_MIN_SEGMENT)[0]
+                                        pdm_closed.CORRIDOR_OUTER, pdm_closed.CORRIDOR_CAP_GAP,
+                                        pdm_closed.CORRIDOR_MIN_SEGMENT)[0]
 
 
 def _buffered(line):

@@ -433,38 +433,49 @@ def _steps(t0, t1, own_pow, power, targets, s, v, lead, n_p, hits, obj_s, vertic
 #: 1e-3 H apart keeps only the first; a point under 1e-4 H from the one before is dropped; square caps hold the
 #: end discs: every point nearer than H (1 - 0.01083 - 0.0011) = 0.9880 H to the line is in the corridor.
 #: Outward: offset points lie at H, fillet points on the H circle, inside-turn closing points between an offset
-#: point and its vertex, the two skips above add at most 1.1e-3 H, square-cap corners lie at H sqrt 2 from their
-#: end: no point of the corridor is farther than 1.0011 H from the line unless within (sqrt 2 + 0.0011) H of an
-#: end. Each margin keeps over 2.5e-3 H (2.9 mm) to spare for rounding; GEOS's snap-rounded retry after a failed
-#: exact noding is not covered. tests/test_pdm_closed.py checks them against GEOS at the edges of random
-#: scorer-like corridors.
+#: point and its vertex, the two skips above add at most 1.1e-3 H: no point of the corridor is farther than
+#: 1.0011 H from the line unless within 1.1e-3 H of a cap (the rectangle reaching H beyond an end along its
+#: segment, H to either side; :func:`_caps`), so within (sqrt 2 + 0.0011) H of that end. Each margin keeps over
+#: 2.5e-3 H (2.9 mm) to spare for rounding; GEOS's snap-rounded retry after a failed exact noding is not covered.
+#: tests/test_pdm_closed.py checks them against GEOS at the edges of random scorer-like corridors.
 CORRIDOR_INNER = 0.985 * ego_geometry.HALF_WIDTH
 CORRIDOR_OUTER_SIDE = 1.004 * ego_geometry.HALF_WIDTH
 CORRIDOR_OUTER = (math.sqrt(2.0) + 0.004) * ego_geometry.HALF_WIDTH
+CORRIDOR_CAP_GAP = 0.004 * ego_geometry.HALF_WIDTH
 #: GEOS simplifies the buffer's input line first (``BufferInputLineSimplifier``, tolerance H / 100), deleting a
 #: vertex only nearer than that to the vertex kept before it (its sampled check starts at that vertex): a line
 #: with no segment shorter than twice that is buffered as given; other lines are left to GEOS.
 CORRIDOR_MIN_SEGMENT = ego_geometry.HALF_WIDTH / 50
 
 
-@numba.njit(cache=True, inline="always")
-def _ring_point_distance(px, py, ring, lo, hi) -> float:
-    """Least distance of (px, py) to the edges of the closed ring ring[lo:hi]."""
-    best = np.inf
-    for i in range(lo, hi):
-        i2 = i + 1 if i + 1 < hi else lo
-        best = min(best, _point_to_segment(px, py, ring[i, 0], ring[i, 1], ring[i2, 0], ring[i2, 1]))
-    return best
+@numba.njit(cache=True)
+def _caps(line) -> np.ndarray:
+    """(8, 2) the square caps of ``line`` (C >= 2, 2) buffered by HALF_WIDTH, at its start then its end: the
+    rectangles reaching HALF_WIDTH beyond each end along its segment, HALF_WIDTH to either side (unclosed rings)."""
+    h, n_c = ego_geometry.HALF_WIDTH, line.shape[0]
+    caps = np.empty((8, 2))
+    for e in range(2):
+        end, prev = (0, 1) if e == 0 else (n_c - 1, n_c - 2)
+        dx, dy = line[end, 0] - line[prev, 0], line[end, 1] - line[prev, 1]
+        norm = math.sqrt(dx * dx + dy * dy)
+        dx, dy = h * dx / norm, h * dy / norm
+        ex, ey = line[end, 0], line[end, 1]
+        caps[4 * e] = ex - dy, ey + dx
+        caps[4 * e + 1] = ex - dy + dx, ey + dx + dy
+        caps[4 * e + 2] = ex + dy + dx, ey - dx + dy
+        caps[4 * e + 3] = ex + dy, ey - dx
+    return caps
 
 
 @numba.njit(cache=True)
-def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer, min_segment):
+def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer, cap_gap, min_segment):
     """(U, N) int8 per update step and object (rings vertices[u, offsets[o]:offsets[o + 1]], bounds (N, 4) over
     all steps): 1 when the polygon lies nearer than ``inner`` to the polyline ``line`` (C, 2) (its first vertex
     inside the polygon, or an edge pair within ``inner``); 0 when its bounds are farther than ``outer`` from the
-    line's bounding box, or it lies farther than ``outer_side`` from the line and than ``outer`` from both line
-    ends; else 2 (left to GEOS). All 2 when the line is closed (GEOS buffers it as a ring, without caps) or has a
-    segment shorter than ``min_segment`` (metres; GEOS may simplify it)."""
+    line's bounding box, or it lies farther than ``outer`` from the line, or farther than ``outer_side`` from it
+    and than ``cap_gap`` from both square caps (:func:`_caps`); else 2 (left to GEOS). All 2 when the line is
+    closed (GEOS buffers it as a ring, without caps) or has a segment shorter than ``min_segment`` (metres; GEOS
+    may simplify it)."""
     n_u, n_o, n_c = vertices.shape[0], bounds.shape[0], line.shape[0]
     out = np.zeros((n_u, n_o), np.int8)
     if n_c == 0:
@@ -481,7 +492,7 @@ def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer,
         lx0, ly0 = min(lx0, line[c, 0]), min(ly0, line[c, 1])
         lx1, ly1 = max(lx1, line[c, 0]), max(ly1, line[c, 1])
     lx0, ly0, lx1, ly1 = lx0 - outer, ly0 - outer, lx1 + outer, ly1 + outer
-    ex0, ey0, ex1, ey1 = line[0, 0], line[0, 1], line[n_c - 1, 0], line[n_c - 1, 1]
+    caps = _caps(line)
     segs = np.empty(max(n_c - 1, 0), np.int64)
     for k in range(n_o):
         if not (bounds[k, 0] <= lx1 and bounds[k, 2] >= lx0 and bounds[k, 1] <= ly1 and bounds[k, 3] >= ly0):
@@ -518,8 +529,8 @@ def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer,
                     break
             if best < inner:
                 out[u, k] = 1
-            elif best > outer or (best > outer_side and _ring_point_distance(ex0, ey0, ring, lo, hi) > outer
-                                  and _ring_point_distance(ex1, ey1, ring, lo, hi) > outer):
+            elif best > outer or (best > outer_side and polygon_distance(caps, 0, 4, ring, lo, hi) > cap_gap
+                                  and polygon_distance(caps, 4, 8, ring, lo, hi) > cap_gap):
                 out[u, k] = 0
             else:
                 out[u, k] = 2
@@ -537,7 +548,7 @@ def _corridor_objects(path: _Path, start: float, length: float, objects: tuple) 
         return np.zeros((n_u, n_obj), dtype=bool), np.full((n_u, n_obj), np.nan)
     coords, line = path.corridor_coords(start, length)
     cls = _corridor_classes(coords, vertices, offsets, bounds, CORRIDOR_INNER, CORRIDOR_OUTER_SIDE, CORRIDOR_OUTER,
-                            CORRIDOR_MIN_SEGMENT)
+                            CORRIDOR_CAP_GAP, CORRIDOR_MIN_SEGMENT)
     hits = cls == 1
     ui, oi = np.nonzero(cls == 2)
     if len(ui):
