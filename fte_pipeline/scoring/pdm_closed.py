@@ -507,6 +507,8 @@ def _corridor_classes(line, vertices, offsets, bounds, inner, outer_side, outer,
                     or min(ay, by) - bounds[k, 3] > outer or bounds[k, 1] - max(ay, by) > outer):
                 segs[n_s] = c
                 n_s += 1
+        if n_s == 0:  # farther than ``outer`` from the line at every step (its start point too): 0
+            continue
         for u in range(n_u):
             ring = vertices[u]
             x0, y0 = ring[lo:hi, 0].min(), ring[lo:hi, 1].min()
