@@ -253,19 +253,13 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
                     tx, ty = ax + ux * (k + 1) / pieces, ay + uy * (k + 1) / pieces
                 dx, dy = tx - sx, ty - sy
                 den = dx * dx + dy * dy
-                steep = abs(dy) > 1e-6 * cell
-                inv_dy = 1.0 / dy if steep else 0.0
                 cy0 = max(int(np.ceil((min(sy, ty) - reach - origin[1]) * inv - 0.5)), lo_y[p])
                 cy1 = min(int(np.floor((max(sy, ty) + reach - origin[1]) * inv - 0.5)), lo_y[p] + h[p] - 1)
+                # the piece's whole reach box: pieces are short, a per-row x range costs more than it saves
+                cx0 = max(int(np.ceil((min(sx, tx) - reach - origin[0]) * inv - 0.5)), lo_x[p])
+                cx1 = min(int(np.floor((max(sx, tx) + reach - origin[0]) * inv - 0.5)), lo_x[p] + w[p] - 1)
                 for cy in range(cy0, cy1 + 1):
                     py = origin[1] + (cy + 0.5) * cell
-                    xl, xh = min(sx, tx), max(sx, tx)
-                    if steep:  # only the piece's points within reach of this row's centre line in y
-                        ta, tb = (py - reach - sy) * inv_dy, (py + reach - sy) * inv_dy
-                        xa, xb = sx + max(min(ta, tb), 0.0) * dx, sx + min(max(ta, tb), 1.0) * dx
-                        xl, xh = min(xa, xb), max(xa, xb)
-                    cx0 = max(int(np.ceil((xl - reach - origin[0]) * inv - 0.5)), lo_x[p])
-                    cx1 = min(int(np.floor((xh + reach - origin[0]) * inv - 0.5)), lo_x[p] + w[p] - 1)
                     for cx in range(cx0, cx1 + 1):
                         px = origin[0] + (cx + 0.5) * cell
                         t = ((px - sx) * dx + (py - sy) * dy) / den if den > 0 else 0.0
