@@ -78,17 +78,50 @@ def _area_rings(scene: Scene, indices: np.ndarray) -> tuple[np.ndarray, np.ndarr
     positions in ``indices``, P)."""
     m = scene.map
     shells, holes = m.area_polygons, m.area_holes
-    indices = np.asarray(indices, dtype=np.int64)
-    position = np.full(len(shells), -1, dtype=np.int64)
-    position[indices] = np.arange(len(indices))
-    owners = np.concatenate([np.arange(len(indices)), position[np.asarray(m.area_hole_owner, dtype=np.int64)]])
-    starts = np.concatenate([shells.offsets[indices], holes.offsets[:-1] + len(shells.values)])
-    sizes = np.concatenate([np.diff(shells.offsets)[indices], np.diff(holes.offsets)])
-    keep = np.flatnonzero((owners >= 0) & (sizes >= 3))
-    keep = keep[np.argsort(owners[keep], kind="stable")]  # shells come first: each shell before its holes
     pts = np.concatenate([np.asarray(shells.values, dtype=np.float64).reshape(-1, 2),
                           np.asarray(holes.values, dtype=np.float64).reshape(-1, 2)])
-    return pts, starts[keep], sizes[keep], owners[keep], len(indices)
+    starts, sizes, owners = _ring_selection(np.asarray(shells.offsets, dtype=np.int64),
+                                            np.asarray(holes.offsets, dtype=np.int64),
+                                            np.asarray(m.area_hole_owner, dtype=np.int64),
+                                            np.asarray(indices, dtype=np.int64))
+    return pts, starts, sizes, owners, len(indices)
+
+
+@numba.njit(cache=True)
+def _ring_selection(shell_offsets, hole_offsets, hole_owner, indices):
+    """(starts, sizes, owners) of :func:`_area_rings`' rings (starts index its ``pts``: the hole points after all shell
+    points), grouped by owner by a counting sort: each polygon's shell, then its holes in map order."""
+    n_poly = indices.shape[0]
+    position = np.full(shell_offsets.shape[0] - 1, -1, np.int64)
+    for q in range(n_poly):
+        position[indices[q]] = q
+    shift = shell_offsets[-1]
+    n_holes = hole_owner.shape[0]
+    slot = np.zeros(n_poly + 1, np.int64)  # rings per polygon, then offsets
+    for q in range(n_poly):
+        slot[q + 1] += shell_offsets[indices[q] + 1] - shell_offsets[indices[q]] >= 3
+    for h in range(n_holes):
+        q = position[hole_owner[h]]
+        if q >= 0 and hole_offsets[h + 1] - hole_offsets[h] >= 3:
+            slot[q + 1] += 1
+    for q in range(n_poly):
+        slot[q + 1] += slot[q]
+    starts = np.empty(slot[n_poly], np.int64)
+    sizes = np.empty(slot[n_poly], np.int64)
+    owners = np.empty(slot[n_poly], np.int64)
+    for q in range(n_poly):
+        a = indices[q]
+        if shell_offsets[a + 1] - shell_offsets[a] >= 3:
+            j = slot[q]
+            starts[j], sizes[j], owners[j] = shell_offsets[a], shell_offsets[a + 1] - shell_offsets[a], q
+            slot[q] += 1
+    for h in range(n_holes):
+        q = position[hole_owner[h]]
+        if q >= 0 and hole_offsets[h + 1] - hole_offsets[h] >= 3:
+            j = slot[q]
+            starts[j], sizes[j], owners[j] = hole_offsets[h] + shift, hole_offsets[h + 1] - hole_offsets[h], q
+            slot[q] += 1
+    return starts, sizes, owners
 
 
 @functools.lru_cache(maxsize=8)
