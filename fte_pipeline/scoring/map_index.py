@@ -213,7 +213,8 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
     n_poly = bbox.shape[0]
     half_diag = cell * 0.7072
     reach = half_diag + 0.01 * cell  # a cell centre farther than this from a piece is never near it
-    inv = 1.0 / cell  # cell ranges only: their rounding is far inside the slack of reach
+    inv = 1.0 / cell  # cell ranges only: their rounding is far inside the slack of reach, and a centre that close
+    # to a scanline crossing is within half_diag of the edge, so a boundary cell either way
     lo_x = np.zeros(n_poly, np.int64)
     lo_y = np.zeros(n_poly, np.int64)
     w = np.zeros(n_poly, np.int64)
@@ -238,7 +239,7 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
     for p in range(n_poly):
         if w[p] == 0:
             continue
-        status = np.zeros((h[p], w[p]), np.uint8)  # 1 inside, 2 boundary
+        status = np.zeros((h[p], w[p]), np.uint8)  # 1 inside, 2 boundary (3: boundary, centre inside)
         for e in range(edge_start[p], edge_start[p + 1]):
             ax, ay, bx, by = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
             ux, uy = bx - ax, by - ay
@@ -285,12 +286,11 @@ def _rasterize(edges, edge_start, band_start, band_edge, bbox, origin, cell, nx,
                     xs[j + 1] = xs[j]
                     j -= 1
                 xs[j + 1] = v
-            for i in range(0, m - 1, 2):
-                c0 = max(int(np.ceil((xs[i] - origin[0]) / cell - 0.5)), lo_x[p])
-                c1 = min(int(np.floor((xs[i + 1] - origin[0]) / cell - 0.5)), lo_x[p] + w[p] - 1)
-                for c in range(c0, c1 + 1):
-                    if status[r, c - lo_x[p]] == 0:
-                        status[r, c - lo_x[p]] = 1
+            for i in range(0, m - 1, 2):  # centres between crossings: 0 -> 1 inside, 2 -> 3 boundary
+                c0 = max(int(np.ceil((xs[i] - origin[0]) * inv - 0.5)), lo_x[p])
+                c1 = min(int(np.floor((xs[i + 1] - origin[0]) * inv - 0.5)), lo_x[p] + w[p] - 1)
+                for c in range(c0 - lo_x[p], c1 - lo_x[p] + 1):
+                    status[r, c] |= np.uint8(1)
         for r in range(h[p]):
             for c in range(w[p]):
                 if status[r, c] != 0:
