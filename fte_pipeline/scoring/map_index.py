@@ -182,19 +182,26 @@ def _index_arrays(pts, starts, sizes, owners, num_polygons, cell, window):
 @numba.njit(cache=True)
 def _bands(edges, edge_poly, num_polygons, origin, cell, ny):
     """Edges overlapping each (polygon * ny + row) band, rows clipped to the grid: (band_start (P * ny + 1,)
-    int32 offsets, band_edge int32 edge ids, ascending within a band), by a counting sort over the edges."""
+    int32 offsets, band_edge int32 edge ids, ascending within a band), by a counting sort over the edges whose
+    counts come from a difference array (+1 at an edge's first band, -1 past its last: no loop over its rows)."""
     n_edges = edges.shape[0]
+    n_bands = num_polygons * ny
     r0 = np.empty(n_edges, np.int64)
     r1 = np.empty(n_edges, np.int64)
-    band_start = np.zeros(num_polygons * ny + 1, np.int32)
+    change = np.zeros(n_bands + 1, np.int32)  # a polygon's last row + 1 is the next one's first: the -1 lands right
     for e in range(n_edges):
         lo = int(np.floor((min(edges[e, 1], edges[e, 3]) - origin[1]) / cell))
         hi = int(np.floor((max(edges[e, 1], edges[e, 3]) - origin[1]) / cell))
         r0[e], r1[e] = min(max(lo, 0), ny - 1), min(max(hi, 0), ny - 1)
-        for r in range(r0[e], r1[e] + 1):
-            band_start[edge_poly[e] * ny + r + 1] += 1
-    for k in range(num_polygons * ny):
-        band_start[k + 1] += band_start[k]
+        spans = r0[e] <= r1[e]  # not where an infinite y made hi < lo: no band, as the row loops below
+        change[edge_poly[e] * ny + r0[e]] += spans
+        change[edge_poly[e] * ny + r1[e] + 1] -= spans
+    band_start = np.empty(n_bands + 1, np.int32)
+    band_start[0] = 0
+    overlapping = 0
+    for k in range(n_bands):
+        overlapping += change[k]
+        band_start[k + 1] = band_start[k] + overlapping
     fill = band_start[:-1].copy()
     band_edge = np.empty(band_start[-1], np.int32)
     for e in range(n_edges):
