@@ -106,31 +106,64 @@ def _objects(ctx: SceneContext) -> tuple:
     boxes over all update steps (N + J, 4), the red lights' shapely polygons (J,), centroids (U, N + J, 2), t0
     headings (N + J,) and speeds (N + J,) (0 for static objects and red lights). Red lanes the t0 ego box
     lies within are dropped (NAVSIM's collided red lights)."""
-    obs, n_u, n = ctx.forecast, len(UPDATE_STEPS), len(ctx.forecast.ids)
-    red = ctx.red_lights
+    obs, red = ctx.forecast, ctx.red_lights
     lights = [shapely.Polygon(r) for r, on in zip(red.rings, red.active[:, 0]) if on]
     if lights:
         ego0 = shapely.polygons(ego_geometry.ego_coords(np.zeros(3))[:4])
         lights = [p for p in lights if not ego0.within(p)]
-    light_c = np.array([[p.centroid.x, p.centroid.y] for p in lights]).reshape(-1, 2)
-    centroids = np.concatenate(
-        [obs.centroids[:, UPDATE_STEPS].transpose(1, 0, 2), np.broadcast_to(light_c, (n_u,) + light_c.shape)], 1
-    )
-    zeros = np.zeros(len(lights))
-    speeds = np.concatenate([np.where(obs.is_agent, obs.speed, 0.0), zeros])
     light_rings = [shapely.get_coordinates(p.exterior)[:-1] for p in lights]  # as GEOS holds them, unclosed
-    boxes = obs.corners[:, UPDATE_STEPS]  # (N, U, 4, 2)
-    vertices = np.concatenate([boxes.transpose(1, 0, 2, 3).reshape(n_u, -1, 2)]
-                              + [np.broadcast_to(r, (n_u,) + r.shape) for r in light_rings], axis=1)
-    offsets = np.concatenate([np.arange(0, 4 * n + 1, 4),
-                              4 * n + np.cumsum([len(r) for r in light_rings], dtype=np.int64)])
-    # per object: x and y of all its corners at every update step as contiguous rows (numpy's reduction over
-    # axes (1, 2) of (N, U, 4, 2) is ~20x slower); min / max select a value, whatever the order
-    xy = np.ascontiguousarray(boxes.reshape(n, n_u * 4, 2).transpose(0, 2, 1))
-    bounds = np.concatenate([np.concatenate([xy.min(axis=2), xy.max(axis=2)], axis=1).reshape(-1, 4),
-                             np.array([p.bounds for p in lights]).reshape(-1, 4)])
-    return (np.ascontiguousarray(vertices), offsets, bounds, np.array(lights, dtype=object), centroids,
-            np.concatenate([ctx.forecast_heading, zeros]), speeds)
+    arrays = _object_arrays(
+        obs.corners, obs.centroids, obs.is_agent, obs.speed, ctx.forecast_heading, UPDATE_STEPS,
+        np.concatenate(light_rings) if lights else np.empty((0, 2)),
+        np.cumsum([len(r) for r in light_rings], dtype=np.int64),
+        np.array([[p.centroid.x, p.centroid.y] for p in lights]).reshape(-1, 2),
+        np.array([p.bounds for p in lights]).reshape(-1, 4))
+    vertices, offsets, bounds, centroids, heading, speeds = arrays
+    return vertices, offsets, bounds, np.array(lights, dtype=object), centroids, heading, speeds
+
+
+@numba.njit(cache=True)
+def _object_arrays(corners, centres, is_agent, speed, heading, steps, light_pts, light_ends, light_c, light_bounds):
+    """:func:`_objects`' arrays (vertices, offsets, bounds, centroids, headings, speeds) of the forecast's boxes
+    corners (N, S, 4, 2), centres (N, S, 2), is_agent, speed, heading (N,) at ``steps`` (U,) and of the red
+    lights' unclosed rings light_pts (L, 2) (ring j ends at light_ends[j]), centroids (J, 2), bounds (J, 4).
+    A box's bounds are the least / greatest of its corners over all steps (NaN if any is NaN, as numpy's)."""
+    n, n_u, n_l = corners.shape[0], steps.shape[0], light_c.shape[0]
+    vertices = np.empty((n_u, 4 * n + light_pts.shape[0], 2))
+    centroids = np.empty((n_u, n + n_l, 2))
+    offsets = np.empty(n + n_l + 1, np.int64)
+    bounds = np.empty((n + n_l, 4))
+    obj_heading = np.zeros(n + n_l)
+    obj_speed = np.zeros(n + n_l)
+    for k in range(n):
+        offsets[k] = 4 * k
+        obj_heading[k] = heading[k]
+        obj_speed[k] = speed[k] if is_agent[k] else 0.0
+        x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+        nan_x = nan_y = False
+        for u in range(n_u):
+            st = steps[u]
+            centroids[u, k, 0], centroids[u, k, 1] = centres[k, st, 0], centres[k, st, 1]
+            for c in range(4):
+                x, y = corners[k, st, c, 0], corners[k, st, c, 1]
+                vertices[u, 4 * k + c, 0], vertices[u, 4 * k + c, 1] = x, y
+                nan_x |= x != x
+                nan_y |= y != y
+                x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+        bounds[k, 0] = np.nan if nan_x else x0
+        bounds[k, 1] = np.nan if nan_y else y0
+        bounds[k, 2] = np.nan if nan_x else x1
+        bounds[k, 3] = np.nan if nan_y else y1
+    offsets[n] = 4 * n
+    for j in range(n_l):
+        offsets[n + j + 1] = 4 * n + light_ends[j]
+        bounds[n + j] = light_bounds[j]
+        for u in range(n_u):
+            centroids[u, n + j] = light_c[j]
+    for i in range(light_pts.shape[0]):
+        for u in range(n_u):
+            vertices[u, 4 * n + i] = light_pts[i]
+    return vertices, offsets, bounds, centroids, obj_heading, obj_speed
 
 
 @numba.njit(cache=True, inline="always")
