@@ -658,11 +658,27 @@ def proposal_scores(m: dict[str, np.ndarray], config: ScorerConfig, version: str
     return aggregate.epdms(cols, config)
 
 
+def _best_proposals(raw: np.ndarray, config: ScorerConfig) -> tuple[int, int]:
+    """(v1, head) index of the best of P proposals by :func:`proposal_scores` from their raw table (RAW, P): in
+    one :func:`fused.columns` call, EP's normaliser (the proposals' greatest masked progress, m) passed as a
+    reference with that progress and multipliers 1, which computes the same operations; :func:`proposal_scores`
+    itself where a normaliser is NaN (the compiled max would drop it, numpy's keeps it)."""
+    ref = np.ones((2, len(fused.RAW) + 1))
+    ref[0, fused.PROGRESS] = np.max(raw[fused.PROGRESS] * (raw[fused.NC] * raw[fused.DAC] * raw[fused.DDC]
+                                                           * raw[fused.TLC]))
+    ref[1, fused.PROGRESS] = np.max(raw[fused.PROGRESS] * (raw[fused.NC_V1] * raw[fused.DAC]))
+    if np.isnan(ref[:, fused.PROGRESS]).any():
+        m = fused.raw_dict(raw)
+        return int(np.argmax(proposal_scores(m, config, "v1"))), int(np.argmax(proposal_scores(m, config, "head")))
+    cols = fused.columns(raw, np.full(raw.shape[1], np.nan), ref[0], ref[1], None, config)
+    return int(np.argmax(cols[fused.COLUMNS.index("pdms")])), int(np.argmax(cols[fused.COLUMNS.index("epdms")]))
+
+
 def pdm_closed_paths(ctx: SceneContext, config: ScorerConfig) -> dict[str, np.ndarray]:
     """{"v1": (41, 3), "head": (41, 3)}: the EP reference poses of each NAVSIM version (best proposal's path)."""
     proposals = pdm_closed_proposals(ctx, config)
-    m = fused.raw_dict(fused.raw_of_references(_forecast_context(ctx), proposals, config, use_history=False)[1])
-    return {ver: proposals[int(np.argmax(proposal_scores(m, config, ver)))].copy() for ver in VERSIONS}
+    raw = fused.raw_of_references(_forecast_context(ctx), proposals, config, use_history=False)[1]
+    return {ver: proposals[i].copy() for ver, i in zip(VERSIONS, _best_proposals(raw, config))}
 
 
 def pdm_closed_path(ctx: SceneContext, config: ScorerConfig, version: str = "head") -> np.ndarray:
