@@ -36,7 +36,7 @@ import shapely.ops
 from fte_pipeline.scoring import aggregate, ego_geometry, fused
 from fte_pipeline.scoring.config import ScorerConfig
 from fte_pipeline.scoring.context import RedLights, SceneContext
-from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, _interp, _wrap
+from fte_pipeline.scoring.simulation import DT, NUM_STEPS, VX, _interp, _unwrap_correction, _wrap
 
 IDM_EXPONENT = 10.0
 LEAD_UPDATE_STEPS = 2  # NAVSIM leading_agent_update_rate
@@ -85,15 +85,37 @@ def proposal_paths(ctx: SceneContext, config: ScorerConfig) -> list[_Path]:
     vertex's normal, heading kept); vertex headings are the centerline's segment directions."""
     base = ctx.centerline.points
     d = np.diff(base, axis=0)
-    seg_h = np.arctan2(d[:, 1], d[:, 0])
-    heading = np.concatenate([seg_h, seg_h[-1:]])
-    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-    points = base + np.asarray(config.pdm_lateral_offsets, dtype=np.float64)[:, None, None] * normal  # (paths, C, 2)
-    step = np.diff(points, axis=1)
-    progress = np.zeros(points.shape[:2])
-    np.cumsum(np.hypot(step[..., 0], step[..., 1]), axis=1, out=progress[:, 1:])
-    unwrapped = np.unwrap(heading)
-    return [_Path(pts, unwrapped, prog) for pts, prog in zip(points, progress)]
+    seg_h = np.arctan2(d[:, 1], d[:, 0])  # trigonometry in numpy (its vectorised functions may differ from libm)
+    points, heading, progress = _path_arrays(base, seg_h, np.sin(seg_h), np.cos(seg_h),
+                                             np.asarray(config.pdm_lateral_offsets, dtype=np.float64))
+    return [_Path(pts, heading, prog) for pts, prog in zip(points, progress)]
+
+
+@numba.njit(cache=True)
+def _path_arrays(base, seg_h, sin_h, cos_h, lateral):
+    """:func:`proposal_paths`' points (P, C, 2), unwrapped headings (C,) and arc lengths (P, C) of the centerline
+    base (C, 2) with segment headings seg_h (C - 1,) and their sines / cosines (the last one's again at the last
+    vertex), shifted by the lateral offsets (P,), m, as numpy computes them (``numpy.unwrap``, cumulative sum)."""
+    n_c, n_p = base.shape[0], lateral.shape[0]
+    heading = np.empty(n_c)
+    heading[0] = seg_h[0]
+    acc = 0.0
+    for c in range(1, n_c):
+        h = seg_h[min(c, n_c - 2)]
+        acc += _unwrap_correction(h - seg_h[c - 1])
+        heading[c] = h + acc
+    points = np.empty((n_p, n_c, 2))
+    progress = np.empty((n_p, n_c))
+    for p in range(n_p):
+        run = 0.0
+        for c in range(n_c):
+            k = min(c, n_c - 2)
+            points[p, c, 0] = base[c, 0] + lateral[p] * -sin_h[k]
+            points[p, c, 1] = base[c, 1] + lateral[p] * cos_h[k]
+            if c > 0:
+                run += math.hypot(points[p, c, 0] - points[p, c - 1, 0], points[p, c, 1] - points[p, c - 1, 1])
+            progress[p, c] = run
+    return points, heading, progress
 
 
 #: Steps at which the lead object is searched (NAVSIM updates it every second step; step 1 keeps the zeros).
