@@ -343,3 +343,38 @@ def test_compiled_path_poses_equal_numpy():
         want = np.stack([np.interp(at, progress[i], points[i, :, 0]), np.interp(at, progress[i], points[i, :, 1]),
                          wrap_angle(np.interp(at, progress[i], heading[i]))], axis=-1)
         np.testing.assert_array_equal(got[r], want)
+
+
+def test_best_proposals_equal_proposal_scores_argmax_on_real_scenes():
+    """``_best_proposals`` (one compiled ``fused.columns`` call) picks the proposal ``proposal_scores`` ranks first
+    for each version, on real AV2 sample scenes' proposals, with multipliers zeroed at random, and where a NaN
+    progress sends it to ``proposal_scores`` itself."""
+    from fte_pipeline.scoring import fused
+    from fte_pipeline.sources.registry import get_adapter
+    from fte_pipeline.sources.windowing import cut_windows
+
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample" / "av2"
+    if not sample.exists():
+        pytest.skip("data/sample/av2 not present")
+    adapter = get_adapter("av2")
+    scenes = [w for item in adapter.discover(sample) for w in cut_windows(adapter.load(item))[0][::6]]
+    rng = np.random.default_rng(0)
+    checked = 0
+    for scene in scenes:
+        ctx = scene_context(scene, CONFIG)
+        proposals = pdm_closed.pdm_closed_proposals(ctx, CONFIG)
+        raw = fused.raw_of_references(pdm_closed._forecast_context(ctx), proposals, CONFIG, use_history=False)[1]
+        variants = [raw]
+        for row in (fused.NC, fused.DAC, fused.TTC, fused.NC_V1):
+            zeroed = raw.copy()
+            zeroed[row, rng.random(raw.shape[1]) < 0.4] = 0.0
+            variants.append(zeroed)
+        nan = raw.copy()
+        nan[fused.PROGRESS, 3] = np.nan
+        variants.append(nan)
+        for table in variants:
+            m = fused.raw_dict(table)
+            want = tuple(int(np.argmax(pdm_closed.proposal_scores(m, CONFIG, v))) for v in ("v1", "head"))
+            assert pdm_closed._best_proposals(table, CONFIG) == want
+            checked += 1
+    assert checked >= 12
