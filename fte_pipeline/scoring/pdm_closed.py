@@ -665,15 +665,19 @@ def _forecast_context(ctx: SceneContext) -> SceneContext:
     return dataclasses.replace(ctx, obs_v1=ctx.forecast, obs_v2=ctx.forecast, red_lights=held)
 
 
+def _ep_multipliers(nc, dac, ddc, tlc, nc_v1) -> dict[str, np.ndarray]:
+    """(P,) multipliers that mask each version's EP normaliser over P proposals: HEAD NC*DAC*DDC*TLC, v1.1 NC*DAC."""
+    return {"head": nc * dac * ddc * tlc, "v1": nc_v1 * dac}
+
+
 def proposal_scores(m: dict[str, np.ndarray], config: ScorerConfig, version: str) -> np.ndarray:
     """(P,) PDM-Closed's own score of P proposals from their forecast ``raw_metrics`` (with v1.1 columns),
     ``version`` "v1" or "head"."""
+    mult = _ep_multipliers(m["nc"], m["dac"], m["ddc"], m["tlc"], m["nc_v1"])[version]
     if version == "v1":
-        mult = m["nc_v1"] * m["dac"]
         z = float(np.max(m["progress"] * mult))
         ep = aggregate.ego_progress_v1(m["progress"], mult, z, 1.0, config)
         return aggregate.pdms_v1(m["nc_v1"], m["dac"], ep, m["ttc_v1"], m["c"], config)
-    mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
     cols = {k: m[k] for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc")}
     cols["ep"] = aggregate.ego_progress_v2(m["progress"], mult, float(np.max(m["progress"] * mult)), 1.0, config)
     cols["ec"] = np.full(len(mult), np.nan)
@@ -685,10 +689,10 @@ def _best_proposals(raw: np.ndarray, config: ScorerConfig) -> tuple[int, int]:
     one :func:`fused.columns` call, EP's normaliser (the proposals' greatest masked progress, m) passed as a
     reference with that progress and multipliers 1, which computes the same operations; :func:`proposal_scores`
     itself where a normaliser is NaN (the compiled max would drop it, numpy's keeps it)."""
+    mult = _ep_multipliers(raw[fused.NC], raw[fused.DAC], raw[fused.DDC], raw[fused.TLC], raw[fused.NC_V1])
     ref = np.ones((2, len(fused.RAW) + 1))
-    ref[0, fused.PROGRESS] = np.max(raw[fused.PROGRESS] * (raw[fused.NC] * raw[fused.DAC] * raw[fused.DDC]
-                                                           * raw[fused.TLC]))
-    ref[1, fused.PROGRESS] = np.max(raw[fused.PROGRESS] * (raw[fused.NC_V1] * raw[fused.DAC]))
+    ref[0, fused.PROGRESS] = np.max(raw[fused.PROGRESS] * mult["head"])
+    ref[1, fused.PROGRESS] = np.max(raw[fused.PROGRESS] * mult["v1"])
     if np.isnan(ref[:, fused.PROGRESS]).any():
         m = fused.raw_dict(raw)
         return int(np.argmax(proposal_scores(m, config, "v1"))), int(np.argmax(proposal_scores(m, config, "head")))
